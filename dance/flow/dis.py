@@ -1,0 +1,38 @@
+"""OpenCV DIS optical flow: runs everywhere, needs no weights."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from dance.flow import FlowError, check_pairs
+
+PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+class DISBackend:
+    """Dense Inverse Search flow on grayscale frames."""
+
+    name = "dis"
+
+    def __init__(self, preset: str = "medium") -> None:
+        if preset not in PRESETS:
+            raise FlowError(f"unknown DIS preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        self.preset = preset
+        self._dis = cv2.DISOpticalFlow_create(PRESETS[preset])
+
+    def estimate(self, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
+        """uint8 (N, H, W, 3) RGB pairs -> float32 (N, 2, H, W) flow (x, y) in px/frame."""
+        check_pairs(frames_a, frames_b)
+        n, h, w, _ = frames_a.shape
+        out = np.empty((n, 2, h, w), dtype=np.float32)
+        for i in range(n):
+            gray_a = cv2.cvtColor(frames_a[i], cv2.COLOR_RGB2GRAY)
+            gray_b = cv2.cvtColor(frames_b[i], cv2.COLOR_RGB2GRAY)
+            flow = self._dis.calc(gray_a, gray_b, None)
+            out[i] = flow.transpose(2, 0, 1)
+        return out

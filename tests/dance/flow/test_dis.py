@@ -1,0 +1,48 @@
+import numpy as np
+import pytest
+
+from dance.flow import FlowError, get_backend
+
+
+def _textured(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """Smooth random texture: blurred noise has gradients everywhere, so flow is well-posed."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(0, 255, (h, w)).astype(np.float32)
+    tex = cv2.GaussianBlur(noise, (0, 0), 2.0)
+    tex = (tex - tex.min()) / (tex.max() - tex.min()) * 255
+    return np.repeat(tex.astype(np.uint8)[..., None], 3, axis=2)
+
+
+@pytest.mark.parametrize("dx,dy", [(3, 0), (0, -2), (2, 1)])
+def test_dis_recovers_known_integer_shift(dx, dy):
+    big = _textured(160, 160)
+    a = big[20:140, 20:140]
+    # Content moves by (+dx, +dy) from a to b, so b(x) = a(x - d).
+    b = big[20 - dy : 140 - dy, 20 - dx : 140 - dx]
+    flow = get_backend("dis", preset="medium").estimate(a[None], b[None])
+    assert flow.shape == (1, 2, 120, 120) and flow.dtype == np.float32
+    inner = flow[0, :, 16:-16, 16:-16]
+    assert abs(np.median(inner[0]) - dx) < 0.5
+    assert abs(np.median(inner[1]) - dy) < 0.5
+    assert np.mean(np.abs(inner[0] - dx) < 0.5) > 0.9
+
+
+def test_identical_frames_give_near_zero_flow():
+    a = _textured(96, 128, seed=3)
+    flow = get_backend("dis").estimate(np.stack([a, a]), np.stack([a, a]))
+    assert flow.shape == (2, 2, 96, 128)
+    assert np.abs(flow).max() < 0.05
+
+
+def test_bad_input_and_unknown_names():
+    dis = get_backend("dis", preset="ultrafast")
+    with pytest.raises(FlowError, match="uint8"):
+        dis.estimate(np.zeros((1, 8, 8, 3), np.float32), np.zeros((1, 8, 8, 3), np.float32))
+    with pytest.raises(FlowError, match="differ"):
+        dis.estimate(np.zeros((1, 8, 8, 3), np.uint8), np.zeros((2, 8, 8, 3), np.uint8))
+    with pytest.raises(FlowError, match="preset"):
+        get_backend("dis", preset="slowest")
+    with pytest.raises(FlowError, match="unknown flow backend"):
+        get_backend("farneback")
