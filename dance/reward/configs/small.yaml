@@ -1,0 +1,25 @@
+# A CPU-sized reward model: a compact CNN on 64x64 flows and a 2-layer, 128-wide Transformer over
+# the same +-60-frame music window, projected to the same 512-d h and z as the paper config (the
+# RL observation is h^m). Trained in minutes on two CPU cores.
+model:
+  flow_encoder: cnn
+  input_size: 64
+  flow_gain: 100.0
+  cnn_channels: [32, 64, 128, 256]
+  window: 60
+  d_model: 128
+  n_layers: 2
+  n_heads: 4
+  ff_dim: 256
+  dropout: 0.1
+  embed_dim: 512
+  head_hidden: 512
+train:
+  steps: 3000
+  batch_size: 128
+  lr: 1.0e-3
+  weight_decay: 0.05
+  warmup_steps: 150
+  crop_min: 0.7
+  checkpoint_every: 250
+  eval_every: 250
