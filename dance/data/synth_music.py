@@ -23,6 +23,7 @@ SR = 30720
 GENRES = ("BR", "PO", "LO", "MH", "LH", "HO", "WA", "KR", "JS", "JB")
 STEPS_PER_BAR = 16  # the drum grid is in 16th notes
 BEATS_PER_BAR = 4
+PHRASE_BARS = 8
 # The loudness envelope is sampled like the music features (hop 512 at 30720 Hz = 60 per second).
 ENVELOPE_HOP = 512
 MIN_BPM, MAX_BPM = 40.0, 240.0
@@ -186,10 +187,20 @@ def _beat_accents(n_bars: int, rng: np.random.Generator) -> np.ndarray:
     bar_level = rng.uniform(0.75, 1.0, size=n_bars)
     # Phrases of 8 bars swell from a quieter start; every other phrase is a calmer section.
     bar = np.arange(n_bars)
-    phrase_shape = 0.75 + 0.25 * (bar % 8) / 7
-    section = np.where((bar // 8) % 2 == 1, 0.8, 1.0)
+    phrase_shape = 0.75 + 0.25 * (bar % PHRASE_BARS) / (PHRASE_BARS - 1)
+    section = np.where(_calm_bar(bar), 0.8, 1.0)
     per_bar = bar_level * phrase_shape * section
     return np.clip(np.repeat(per_bar, BEATS_PER_BAR) * np.tile(in_bar, n_bars), 0.0, 1.0)
+
+
+def _calm_bar(bar: int) -> bool:
+    """Every other 8-bar phrase is a calmer section (the same one _beat_accents softens)."""
+    return (bar // PHRASE_BARS) % 2 == 1
+
+
+def _fill_step(step: int) -> bool:
+    """A snare roll in 16ths over the last beat of each 8-bar phrase leads into the next one."""
+    return step % (PHRASE_BARS * STEPS_PER_BAR) >= PHRASE_BARS * STEPS_PER_BAR - 4
 
 
 def _step_time(step: int, beat_s: float, swing: float) -> float:
@@ -218,13 +229,19 @@ def _add_drums(mix: np.ndarray, style: GenreStyle, cfg: SynthMusicConfig, accent
     n_steps = accents.size * 4
     for step in range(n_steps):
         t = _step_time(step, beat_s, style.swing)
+        bar = step // STEPS_PER_BAR
         on_beat = step % 4 == 0
         # Hits between the beats follow the level of the beat they belong to, but softer.
         level = accents[step // 4] * (1.0 if on_beat else 0.6)
-        for sound, pattern, gain in patterns:
-            if pattern[step % STEPS_PER_BAR]:
+        for i, (sound, pattern, gain) in enumerate(patterns):
+            hit = pattern[step % STEPS_PER_BAR]
+            if i >= 2 and _calm_bar(bar):
+                hit = hit and step % 4 == 0  # calm sections: hats on the beat only
+            if hit:
                 # Small random velocity changes keep repeated hits from sounding mechanical.
                 _place(mix, sound, t, gain * level * rng.uniform(0.9, 1.0), sr)
+        if _fill_step(step):
+            _place(mix, snare, t, 0.5 * level * (0.6 + 0.1 * (step % 4)), sr)
 
 
 def _add_bass(mix: np.ndarray, style: GenreStyle, cfg: SynthMusicConfig, chords: np.ndarray,
@@ -255,9 +272,10 @@ def _add_melody(mix: np.ndarray, style: GenreStyle, cfg: SynthMusicConfig, chord
     scale = _MINOR if style.minor else _MAJOR
     degree_now = 0
     for eighth in range(accents.size * 2):
-        if rng.random() > style.lead_density:
-            continue
         bar = eighth // 8
+        density = style.lead_density * (0.5 if _calm_bar(bar) else 1.0)
+        if rng.random() > density:
+            continue
         chord = chords[bar % chords.size]
         # A random walk over the scale that leans towards the chord tones on the beat.
         if eighth % 2 == 0:
