@@ -1,0 +1,163 @@
+"""UR5e with a gripper that dances, simulated by robosuite in an empty arena at 60 Hz.
+
+Paper §4.1 and its supplement: 7 DoF (6 arm joints + gripper), robosuite's joint-position
+controller with the joint torques clipped to 90 % of the actuator range ("between -0.9 and 0.9"
+of the maximum 1.0), random initial joints, -1 on every step where any link of the arm or
+gripper is lower than the arm's base. DESIGN.md pitfalls: the light EmptyArena scene, offscreen
+images drawn upright, and robosuite's own horizon disabled (``ignore_done``) so that time
+limits are gymnasium truncations.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from clients.rl.envs.frames import DEFAULT_FRAME_SIZE
+
+FPS = 60
+TORQUE_FRACTION = 0.9
+BELOW_BASE_PENALTY = -1.0
+INITIAL_JOINT_NOISE = 0.5
+"""Half-width in radians of the uniform noise added to robosuite's default arm pose on reset."""
+CAMERA = "dance_front"
+CAMERA_POSE = ((1.5, 0.0, 1.3), (0.5, 0.5, 0.5, 0.5))
+"""Level view along -x from 2.1 m in front of the base: the arm's whole reach fits the frame."""
+STATE_KEYS = ("robot0_joint_pos_cos", "robot0_joint_pos_sin", "robot0_joint_vel", "robot0_eef_pos", "robot0_gripper_qpos")
+"""Proprioceptive observation s_t: 6 + 6 + 6 + 3 + 6 = 27 values."""
+
+
+def _make_stage(**kwargs: Any):
+    """Build robosuite's UR5e in an empty arena; robosuite is imported here because it is slow to import."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    from robosuite.controllers import load_part_controller_config
+    from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
+    from robosuite.models.arenas import EmptyArena
+    from robosuite.models.tasks import ManipulationTask
+
+    class DanceStage(ManipulationEnv):
+        """A robot and nothing else: no table, no objects, no task reward."""
+
+        def reward(self, action=None) -> float:
+            return 0.0
+
+        def _load_model(self) -> None:
+            super()._load_model()
+            robot_model = self.robots[0].robot_model
+            robot_model.set_base_xpos(robot_model.base_xpos_offset["empty"])
+            arena = EmptyArena()
+            arena.set_origin([0, 0, 0])
+            arena.set_camera(CAMERA, *CAMERA_POSE)
+            self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot_model])
+
+    arm = dict(load_part_controller_config(default_controller="JOINT_POSITION"), gripper={"type": "GRIP"})
+    controller = {"type": "BASIC", "body_parts": {"right": arm}}
+    return DanceStage(robots="UR5e", controller_configs=controller, **kwargs)
+
+
+class DancingUR5eEnv(gym.Env):
+    """UR5e + Robotiq gripper, joint-position control at 60 Hz, frames in ``info["frame"]``.
+
+    Action ``(7,)`` in [-1, 1]: six joint-position deltas and the gripper. Observation ``(27,)``
+    float32 (`STATE_KEYS`). Info: ``frame`` ``(H, W, 3)`` uint8 RGB from the fixed front camera,
+    ``penalty`` (-1 while any link is below the base), ``reward_scale`` 1, ``speed`` (norm of the
+    six arm joint velocities, rad/s) and ``joint_velocities`` ``(6,)``. Never terminates by itself.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
+
+    def __init__(self, frame_size: int | tuple[int, int] = DEFAULT_FRAME_SIZE, render_mode: str | None = None):
+        self.frame_height, self.frame_width = (frame_size, frame_size) if isinstance(frame_size, int) else frame_size
+        self.render_mode = render_mode
+        self._stage = _make_stage(
+            has_renderer=False,
+            # Frames come from our own renderer (see `_make_renderer`), so robosuite needs none.
+            has_offscreen_renderer=False,
+            use_camera_obs=False,
+            control_freq=FPS,
+            horizon=10**9,
+            ignore_done=True,
+            hard_reset=False,
+            initialization_noise={"type": "uniform", "magnitude": INITIAL_JOINT_NOISE},
+        )
+        self._robot = self._stage.robots[0]
+        self._renderer = self._make_renderer()
+        low, high = self._stage.action_spec
+        self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(27,), dtype=np.float32)
+        model = self._stage.sim.model
+        self._base_body = model.body_name2id(self._robot.robot_model.root_body)
+        # The base and its fixed base link sit at base height by construction: check the others.
+        below_check = [b for b in self._robot.robot_model.bodies if "base" not in b]
+        below_check += list(self._robot.gripper["right"].bodies)
+        self._link_bodies = np.array([model.body_name2id(b) for b in below_check])
+        self._frame: np.ndarray | None = None
+
+    def _make_renderer(self):
+        import mujoco
+
+        # Software EGL spends most of a small frame on the 4096² shadow map and multisampling,
+        # which are sized when a rendering context is made: turn them off before making ours.
+        model = self._stage.sim.model._model
+        model.vis.quality.shadowsize = 0
+        model.vis.quality.offsamples = 0
+        model.light_castshadow[:] = 0
+        # Group 0 holds robosuite's collision meshes; show only the visual ones, as robosuite does.
+        self._scene_option = mujoco.MjvOption()
+        self._scene_option.geomgroup[0] = 0
+        return mujoco.Renderer(model, self.frame_height, self.frame_width)
+
+    def _clip_torques(self) -> None:
+        # robosuite rebuilds its controllers on every reset, so the clip is applied after each one.
+        arm = self._robot.composite_controller.part_controllers["right"]
+        low, high = self._robot.torque_limits
+        arm.actuator_min, arm.actuator_max = TORQUE_FRACTION * low, TORQUE_FRACTION * high
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._stage.rng = self.np_random
+        observation = self._stage.reset()
+        self._clip_torques()
+        return self._state(observation), self._info()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        action = np.clip(np.asarray(action, dtype=np.float64), self.action_space.low, self.action_space.high)
+        observation, _, _, _ = self._stage.step(action)
+        info = self._info()
+        return self._state(observation), info["penalty"], False, False, info
+
+    def render(self) -> np.ndarray:
+        """The last frame drawn, ``(H, W, 3)`` uint8 RGB."""
+        if self._frame is None:
+            raise RuntimeError("call reset() before render()")
+        return self._frame
+
+    def close(self) -> None:
+        self._renderer.close()
+        self._stage.close()
+
+    def lowest_link_height(self) -> float:
+        """Height in metres of the lowest arm/gripper link above the base (negative: below it)."""
+        z = self._stage.sim.data.body_xpos[:, 2]
+        return float(z[self._link_bodies].min() - z[self._base_body])
+
+    def _state(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate([observation[key] for key in STATE_KEYS]).astype(np.float32)
+
+    def _info(self) -> dict[str, Any]:
+        # mujoco.Renderer already flips OpenGL's bottom-up rows (robosuite's sim.render does not).
+        self._renderer.update_scene(self._stage.sim.data._data, camera=CAMERA, scene_option=self._scene_option)
+        self._frame = self._renderer.render().copy()
+        joint_velocities = np.array(self._robot._joint_velocities, dtype=np.float32)
+        return {
+            "frame": self._frame,
+            "penalty": BELOW_BASE_PENALTY if self.lowest_link_height() < 0 else 0.0,
+            "reward_scale": 1.0,
+            "speed": float(np.linalg.norm(joint_velocities)),
+            "joint_velocities": joint_velocities,
+        }

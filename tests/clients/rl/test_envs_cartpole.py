@@ -1,0 +1,93 @@
+import math
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils.env_checker import check_env
+
+import clients.rl.envs as envs
+from clients.rl.envs.cartpole import VIEW_HALF_WIDTH, DancingCartPoleEnv, centre_factor, draw_cartpole
+
+POLE_BLUE = np.array([202, 152, 101])
+
+
+def test_check_env_passes_on_the_registered_env():
+    env = gym.make(envs.CARTPOLE_ID)
+    check_env(env.unwrapped)
+    assert env.spec.max_episode_steps == 1000
+
+
+def test_steps_at_60_hz():
+    env = DancingCartPoleEnv()
+    env.reset(seed=0)
+    env._physics.state = np.array([0.0, 1.0, 0.0, 0.0])
+    obs, *_ = env.step(1)
+    # Euler step of gymnasium's physics: x moves by tau * x_dot = 1/60 m before velocity updates.
+    assert obs[0] == np.float32(1.0 / 60)
+
+
+def test_pole_swings_through_a_full_turn_without_terminating():
+    env = DancingCartPoleEnv()
+    env.reset(seed=0)
+    env._physics.state = np.array([0.0, 0.0, 0.0, 15.0])  # spin the pole: ~15 rad/s clears the top
+    turned, previous = 0.0, 0.0
+    for step in range(180):
+        obs, reward, terminated, truncated, info = env.step(step % 2)  # left/right keeps the cart home
+        angle = math.atan2(obs[3], obs[2])
+        turned += (angle - previous + math.pi) % (2 * math.pi) - math.pi
+        previous = angle
+        assert not terminated and not truncated and reward == 0.0
+    assert abs(turned) > 2 * math.pi
+
+
+def test_leaving_the_view_ends_the_episode_with_minus_one():
+    env = DancingCartPoleEnv()
+    obs, _ = env.reset(seed=3)
+    rewards = []
+    for _ in range(600):
+        obs, reward, terminated, truncated, info = env.step(1)
+        rewards.append(reward)
+        if terminated:
+            break
+    assert terminated and not truncated
+    assert obs[0] > VIEW_HALF_WIDTH
+    assert rewards[-1] == -1.0 and info["penalty"] == -1.0 and set(rewards[:-1]) == {0.0}
+    assert info["frame"].shape == (64, 64, 3)  # the terminal frame is still delivered
+    assert info["reward_scale"] == 0.0
+
+
+def test_reward_scale_falls_with_distance_from_centre():
+    assert centre_factor(0.0) == 1.0
+    assert centre_factor(1.2) == 0.5
+    assert centre_factor(-1.8) == 0.25
+    assert centre_factor(3.0) == 0.0
+
+
+def test_speed_is_cart_plus_pole_tip_speed():
+    env = DancingCartPoleEnv()
+    env.reset(seed=0)
+    # Cart at 1 m/s, pole rigidly upright: cart and tip both move at 1 m/s.
+    env._physics.state = np.array([0.0, 1.0, 0.0, 0.0])
+    assert env._info(0.0)["speed"] == 2.0
+    # Cart still, pole spinning at 2 rad/s: tip speed = 2 rad/s * 1 m pole.
+    env._physics.state = np.array([0.0, 0.0, 0.7, 2.0])
+    assert math.isclose(env._info(0.0)["speed"], 2.0)
+
+
+def test_frames_show_the_pole_up_down_and_sideways():
+    size = 96
+    centre = size // 2
+    up = draw_cartpole(0.0, 0.0, 1.0, size, size)
+    down = draw_cartpole(0.0, math.pi, 1.0, size, size)
+    right = draw_cartpole(0.0, math.pi / 2, 1.0, size, size)
+    # The pole is 1 m = 10 px at 96 px for 4.8 m; look 7 px from the pivot.
+    assert (up[centre - 7, centre] == POLE_BLUE).all() and not (up[centre + 7, centre] == POLE_BLUE).all()
+    assert (down[centre + 7, centre] == POLE_BLUE).all() and not (down[centre - 7, centre] == POLE_BLUE).all()
+    assert (right[centre, centre + 7] == POLE_BLUE).all()
+    moved = draw_cartpole(1.2, 0.0, 1.0, size, size)  # 1.2 m right = a quarter of the view
+    assert (moved[centre - 7, centre + size // 4] == POLE_BLUE).all()
+
+
+def test_frame_size_is_configurable():
+    env = envs.make_dance_env("cartpole", frame_size=(48, 80))
+    _, info = env.reset(seed=0)
+    assert info["frame"].shape == (48, 80, 3) and info["frame"].dtype == np.uint8
