@@ -1,0 +1,246 @@
+"""HTTP clients of the reward and flow services: keep-alive, timeouts, retries, protobuf by default.
+
+    with RewardClient("http://127.0.0.1:8000") as client:
+        client.wait_ready()
+        track = client.register_track("music/mBR0.wav")
+        music_obs = client.track_embeddings(track.track_id)          # (T, 512) h^m per frame
+        result = client.reward(frames=pairs, track_ids=[track.track_id] * n, track_frames=t)
+        result.similarity                                             # (n,) float32
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+from google.protobuf.message import Message
+
+from proto import common_pb2, flow_pb2, reward_pb2
+from services.common import codec
+
+PROTOCOLS = {"protobuf": codec.PROTOBUF, "json": codec.JSON}
+# Connection failures worth another try: the server restarting or a dropped keep-alive socket.
+RETRYABLE_ERRORS = (httpx.ConnectError, httpx.ConnectTimeout, httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError, httpx.PoolTimeout)
+BACKOFF_START_S = 0.1
+BACKOFF_MAX_S = 10.0
+READY_POLL_S = 0.25
+
+
+class ServiceError(RuntimeError):
+    """A service answered with an error; ``status`` is its HTTP status."""
+
+    def __init__(self, message: str, status: int | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+class ServiceUnavailable(ServiceError):
+    """The service is unreachable, not ready, or still busy after every retry."""
+
+
+@dataclass(frozen=True)
+class TrackInfo:
+    """A track registered with POST /tracks; beats and peaks are frame indices at ``fps``."""
+
+    track_id: str
+    frames: int
+    bpm: float
+    beats: np.ndarray
+    fps: float
+    peaks: np.ndarray
+    filename: str = ""
+
+
+@dataclass(frozen=True)
+class RewardResult:
+    """similarity (N,) float32; with return_embeddings also z_flow, z_music, h_flow, h_music (N, 512)."""
+
+    similarity: np.ndarray
+    z_flow: np.ndarray | None = None
+    z_music: np.ndarray | None = None
+    h_flow: np.ndarray | None = None
+    h_music: np.ndarray | None = None
+
+
+class _ServiceClient:
+    service = "service"
+    start_hint = ""
+
+    def __init__(self, url: str, api_key: str | None = None, timeout: float = 30.0, retries: int = 5, protocol: str = "protobuf") -> None:
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+        self.url = url.rstrip("/")
+        self.retries = retries
+        self.media = PROTOCOLS[protocol]
+        headers = {"Accept": self.media}
+        if api_key:
+            headers["Authorization"] = f"Bearer {api_key}"
+        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        """Blocks until GET /readyz answers 200; ServiceUnavailable after ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        last = "no answer yet"
+        while True:
+            try:
+                response = self._http.get("/readyz")
+            except httpx.TransportError as exc:
+                last = f"unreachable ({type(exc).__name__}: {exc})"
+            else:
+                if response.status_code == 200:
+                    return
+                if response.status_code == 401:
+                    raise ServiceError(f"{self.service} at {self.url}: {self._error_message(response)}", 401)
+                health = self._body(response, common_pb2.Health)
+                last = f"not ready (HTTP {response.status_code}: {health.get('status', '')} {health.get('detail', '')})"
+            if time.monotonic() >= deadline:
+                raise ServiceUnavailable(f"{self.service} at {self.url} is {last} after {timeout:g} s; {self.start_hint}")
+            time.sleep(READY_POLL_S)
+
+    @staticmethod
+    def _body(response: httpx.Response, message_cls: type[Message]) -> dict[str, Any]:
+        media = codec.media_type(response.headers.get("content-type")) or codec.JSON
+        try:
+            return codec.decode(response.content, message_cls, media)
+        except codec.WireFormatError:
+            # Not one of ours (e.g. a proxy's error page): keep its text.
+            return {"message": response.text[:200], "status": response.text[:200]}
+
+    def _error_message(self, response: httpx.Response) -> str:
+        return self._body(response, common_pb2.Error).get("message", "")
+
+    def _call(self, method: str, path: str, *, content: bytes | None = None, content_type: str | None = None, params: dict[str, Any] | None = None) -> httpx.Response:
+        headers = {"Content-Type": content_type} if content_type else None
+        delay = BACKOFF_START_S
+        for attempt in range(self.retries + 1):
+            last_try = attempt == self.retries
+            try:
+                response = self._http.request(method, path, content=content, headers=headers, params=params)
+            except RETRYABLE_ERRORS as exc:
+                if last_try:
+                    raise ServiceUnavailable(
+                        f"{self.service} at {self.url} unreachable after {self.retries + 1} tries ({type(exc).__name__}: {exc}); {self.start_hint}"
+                    ) from exc
+                time.sleep(delay)
+                delay = min(2 * delay, BACKOFF_MAX_S)
+                continue
+            if response.status_code == 503 and not last_try:
+                time.sleep(self._retry_after(response, delay))
+                delay = min(2 * delay, BACKOFF_MAX_S)
+                continue
+            if response.status_code != 200:
+                cls = ServiceUnavailable if response.status_code == 503 else ServiceError
+                raise cls(f"{self.service} {method} {path}: HTTP {response.status_code}: {self._error_message(response)}", response.status_code)
+            return response
+        raise AssertionError("unreachable: the last try returns or raises")
+
+    @staticmethod
+    def _retry_after(response: httpx.Response, fallback: float) -> float:
+        try:
+            return min(max(float(response.headers.get("retry-after", "")), 0.0), BACKOFF_MAX_S)
+        except ValueError:
+            return fallback
+
+    def _post(self, path: str, values: dict[str, Any], request_cls: type[Message], reply_cls: type[Message]) -> dict[str, Any]:
+        response = self._call("POST", path, content=codec.encode(values, request_cls, self.media), content_type=self.media)
+        return self._decode(response, reply_cls)
+
+    def _decode(self, response: httpx.Response, reply_cls: type[Message]) -> dict[str, Any]:
+        media = codec.media_type(response.headers.get("content-type")) or self.media
+        return codec.decode(response.content, reply_cls, media)
+
+
+def _track_info(values: dict[str, Any]) -> TrackInfo:
+    return TrackInfo(
+        track_id=values["track_id"],
+        frames=int(values.get("frames", 0)),
+        bpm=float(values.get("bpm", 0.0)),
+        beats=np.asarray(values.get("beats", []), dtype=np.int64),
+        fps=float(values.get("fps", 0.0)),
+        peaks=np.asarray(values.get("peaks", []), dtype=np.int64),
+        filename=values.get("filename", ""),
+    )
+
+
+class RewardClient(_ServiceClient):
+    """Client of ``python -m services.reward``; one ``reward`` call per vectorised env step."""
+
+    service = "reward service"
+    start_hint = "start it with: python -m services.reward --model-dir <folder with the .onnx files>"
+
+    def __init__(self, url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 30.0, retries: int = 5, protocol: str = "protobuf") -> None:
+        super().__init__(url, api_key, timeout, retries, protocol)
+
+    def register_track(self, path: str | Path) -> TrackInfo:
+        """Uploads an audio file; the server computes its features and music embeddings once."""
+        path = Path(path)
+        values = {"audio": path.read_bytes(), "filename": path.name}
+        return _track_info(self._post("/tracks", values, reward_pb2.TrackUpload, reward_pb2.TrackInfo))
+
+    def track_info(self, track_id: str) -> TrackInfo:
+        response = self._call("GET", f"/tracks/{track_id}")
+        return _track_info(self._decode(response, reward_pb2.TrackInfo))
+
+    def track_embeddings(self, track_id: str) -> np.ndarray:
+        """(T, 512) float32 h^m of every frame of a registered track (the policy's music observation)."""
+        response = self._call("GET", f"/tracks/{track_id}", params={"embeddings": "true"})
+        return self._decode(response, reward_pb2.TrackInfo)["embeddings"].astype(np.float32, copy=False)
+
+    def reward(
+        self,
+        *,
+        frames: np.ndarray | None = None,
+        flows: np.ndarray | None = None,
+        windows: np.ndarray | None = None,
+        track_ids: list[str] | None = None,
+        track_frames: np.ndarray | list[int] | None = None,
+        return_embeddings: bool = False,
+    ) -> RewardResult:
+        """Scores N steps. Motion: ``frames`` uint8 (N, 2, H, W, 3) (previous, current) or ``flows``
+        float32 (N, 2, H, W). Music: ``windows`` (N, 2w+1, 35) or ``track_ids`` (N) with
+        ``track_frames`` (N,)."""
+        values: dict[str, Any] = {"return_embeddings": return_embeddings}
+        if frames is not None:
+            frames = np.asarray(frames)
+            if frames.ndim != 5 or frames.shape[1] != 2:
+                raise ValueError(f"frames must be (N, 2, H, W, 3), got shape {frames.shape}")
+            values["frames_a"] = np.ascontiguousarray(frames[:, 0])
+            values["frames_b"] = np.ascontiguousarray(frames[:, 1])
+        if flows is not None:
+            values["flows"] = np.asarray(flows, dtype=np.float32)
+        if windows is not None:
+            values["windows"] = np.asarray(windows, dtype=np.float32)
+        if track_ids is not None:
+            values["track_ids"] = list(track_ids)
+        if track_frames is not None:
+            values["track_frames"] = np.asarray(track_frames, dtype=np.int64)
+        reply = self._post("/reward", values, reward_pb2.RewardRequest, reward_pb2.RewardResponse)
+        return RewardResult(**{name: reply.get(name) for name in ("similarity", "z_flow", "z_music", "h_flow", "h_music")})
+
+
+class FlowClient(_ServiceClient):
+    """Client of ``python -m services.flow``."""
+
+    service = "flow service"
+    start_hint = "start it with: python -m services.flow"
+
+    def __init__(self, url: str = "http://127.0.0.1:8001", api_key: str | None = None, timeout: float = 30.0, retries: int = 5, protocol: str = "protobuf") -> None:
+        super().__init__(url, api_key, timeout, retries, protocol)
+
+    def flow(self, frames_a: np.ndarray, frames_b: np.ndarray, dtype: str = "float32") -> np.ndarray:
+        """uint8 (N, H, W, 3) RGB pairs -> (N, 2, H, W) flow in pixels per frame, as ``dtype``."""
+        values = {"frames_a": np.asarray(frames_a), "frames_b": np.asarray(frames_b), "dtype": dtype}
+        return self._post("/flow", values, flow_pb2.FlowRequest, flow_pb2.FlowResponse)["flow"]

@@ -1,0 +1,1 @@
+"""Code both services share: wire codec, errors, auth, settings, micro-batcher, metrics, CLI."""

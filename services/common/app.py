@@ -1,0 +1,55 @@
+"""The FastAPI skeleton both services share: errors, auth, metrics, health, OpenAPI."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from contextlib import AbstractAsyncContextManager
+
+from fastapi import FastAPI, Request
+from fastapi.responses import Response
+from google.protobuf.message import Message
+
+from services.common import openapi
+from services.common.auth import BearerAuth
+from services.common.batcher import QueueFull
+from services.common.errors import ServiceError, error_response, install_error_handlers
+from services.common.health import Readiness, router as health_router
+from services.common.metrics import ServiceMetrics
+from services.common.settings import ServiceSettings
+
+
+def service_app(
+    *,
+    title: str,
+    description: str,
+    settings: ServiceSettings,
+    lifespan: Callable[[FastAPI], AbstractAsyncContextManager[None]],
+    messages: list[type[Message]],
+) -> FastAPI:
+    """A FastAPI app with state.settings, state.metrics, state.readiness and the health router."""
+    app = FastAPI(title=title, description=description, version="0.1.0", lifespan=lifespan)
+    app.state.settings = settings
+    app.state.metrics = ServiceMetrics()
+    app.state.readiness = Readiness()
+    install_error_handlers(app)
+
+    @app.exception_handler(QueueFull)
+    async def _queue_full(request: Request, exc: QueueFull) -> Response:
+        headers = {"Retry-After": str(settings.retry_after_s)}
+        return error_response(request, 503, f"busy, retry later: {exc}", headers)
+
+    if settings.api_key:
+        app.add_middleware(BearerAuth, api_key=settings.api_key)
+    # Added last, so outermost: it also counts the answers of the auth middleware.
+    app.state.metrics.install(app)
+    app.include_router(health_router)
+    openapi.install(app, messages)
+    return app
+
+
+def require_ready(request: Request) -> None:
+    """Dependency of the work endpoints: 503 with Retry-After until the service is warmed up."""
+    readiness: Readiness = request.app.state.readiness
+    if not readiness.ready:
+        retry = str(request.app.state.settings.retry_after_s)
+        raise ServiceError(503, f"service is not ready ({readiness.status}) {readiness.detail}".strip(), {"Retry-After": retry})

@@ -1,0 +1,142 @@
+"""Dynamic micro-batching: concurrent requests share one model execution on one worker thread."""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common.metrics import ServiceMetrics
+
+BatchFn = Callable[[np.ndarray], tuple[np.ndarray, ...]]
+
+
+class QueueFull(RuntimeError):
+    """The batcher's queue has no room for the job; the caller should answer 503."""
+
+
+@dataclass
+class _Job:
+    inputs: np.ndarray
+    future: Future = field(default_factory=Future)
+    enqueued: float = field(default_factory=time.monotonic)
+
+
+class MicroBatcher:
+    """Runs ``fn`` on one thread over rows gathered from concurrent callers.
+
+    ``fn`` maps an (n, ...) array to a tuple of arrays with n rows each. The worker takes the
+    oldest job, waits at most ``max_wait_ms`` from that job's arrival for more, then runs up to
+    ``max_batch`` rows of jobs whose rows have the same shape (so flows or frames of different
+    sizes are never stacked), and hands each caller its own rows back. At most ``queue_size``
+    rows wait at a time; beyond that ``run`` raises QueueFull instead of building a backlog.
+    """
+
+    def __init__(self, name: str, fn: BatchFn, *, max_batch: int, max_wait_ms: float, queue_size: int, metrics: ServiceMetrics) -> None:
+        self.name = name
+        self._fn = fn
+        self.max_batch = max_batch
+        self._max_wait = max_wait_ms / 1000.0
+        self.queue_size = queue_size
+        self._metrics = metrics
+        self._queue: collections.deque[_Job] = collections.deque()
+        self._pending = 0
+        self._cond = threading.Condition()
+        self._stopping = False
+        self._thread = threading.Thread(target=self._work, name=f"batcher-{name}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Finish the queued jobs, then end the worker."""
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        self._thread.join()
+
+    async def run(self, inputs: np.ndarray) -> tuple[np.ndarray, ...]:
+        """fn(inputs), computed in batches with other callers' rows; QueueFull when there is no room."""
+        jobs = self._enqueue(inputs)
+        parts = await asyncio.gather(*(asyncio.wrap_future(job.future) for job in jobs))
+        if len(parts) == 1:
+            return parts[0]
+        return tuple(np.concatenate(column) for column in zip(*parts))
+
+    def run_sync(self, inputs: np.ndarray) -> tuple[np.ndarray, ...]:
+        """run() for callers on a plain thread."""
+        parts = [job.future.result() for job in self._enqueue(inputs)]
+        return tuple(np.concatenate(column) for column in zip(*parts))
+
+    def _enqueue(self, inputs: np.ndarray) -> list[_Job]:
+        # A request bigger than max_batch becomes several jobs, queued together or not at all.
+        jobs = [_Job(inputs[i : i + self.max_batch]) for i in range(0, len(inputs), self.max_batch)]
+        with self._cond:
+            if self._stopping:
+                raise QueueFull(f"{self.name} is shutting down")
+            if self._pending + len(inputs) > self.queue_size:
+                self._metrics.rejected.labels(self.name).inc()
+                raise QueueFull(
+                    f"{self.name} queue is full ({self._pending} of {self.queue_size} rows waiting)"
+                )
+            self._queue.extend(jobs)
+            self._pending += len(inputs)
+            self._metrics.pending.labels(self.name).set(self._pending)
+            self._cond.notify_all()
+        return jobs
+
+    def _take_batch(self) -> list[_Job] | None:
+        with self._cond:
+            while not self._queue and not self._stopping:
+                self._cond.wait()
+            if not self._queue:
+                return None
+            deadline = self._queue[0].enqueued + self._max_wait
+            while self._pending < self.max_batch and not self._stopping:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._cond.wait(remaining)
+            row_shape = self._queue[0].inputs.shape[1:]
+            batch, rows, kept = [], 0, collections.deque()
+            while self._queue:
+                job = self._queue.popleft()
+                fits = rows + len(job.inputs) <= self.max_batch
+                if job.inputs.shape[1:] == row_shape and (fits or not batch):
+                    batch.append(job)
+                    rows += len(job.inputs)
+                else:
+                    kept.append(job)
+            self._queue = kept
+            self._pending -= rows
+            self._metrics.pending.labels(self.name).set(self._pending)
+            return batch
+
+    def _work(self) -> None:
+        while (batch := self._take_batch()) is not None:
+            started = time.monotonic()
+            for job in batch:
+                self._metrics.queue_seconds.labels(self.name).observe(started - job.enqueued)
+            try:
+                outputs = self._fn(np.concatenate([job.inputs for job in batch]))
+            except Exception as exc:  # handed to every caller of the batch; the worker lives on
+                for job in batch:
+                    job.future.set_exception(exc)
+                continue
+            finally:
+                self._metrics.compute_seconds.labels(self.name).observe(time.monotonic() - started)
+            rows = sum(len(job.inputs) for job in batch)
+            self._metrics.batches.labels(self.name).inc()
+            self._metrics.items.labels(self.name).inc(rows)
+            self._metrics.batch_size.labels(self.name).observe(rows)
+            offset = 0
+            for job in batch:
+                n = len(job.inputs)
+                job.future.set_result(tuple(out[offset : offset + n] for out in outputs))
+                offset += n

@@ -1,0 +1,72 @@
+"""``python -m services.<name>``: flags generated from a settings class, then uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import types
+import typing
+from collections.abc import Sequence
+
+import uvicorn
+from pydantic import ValidationError
+
+from services.common.settings import ENV_PREFIX, ServiceSettings
+
+
+def json_object(text: str) -> dict:
+    """A flag value that must be a JSON object."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({exc}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object like '{{\"preset\": \"fast\"}}', got {text!r}")
+    return value
+
+
+def _flag_type(annotation: object):
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and len(args) == 1:
+        annotation = args[0]
+    if annotation is bool:
+        return None
+    if typing.get_origin(annotation) is dict or annotation is dict:
+        return json_object
+    return annotation if annotation in (int, float, str) else str
+
+
+def parse_settings(settings_cls: type[ServiceSettings], prog: str, description: str, argv: Sequence[str] | None = None) -> ServiceSettings:
+    """Settings from env vars, overridden by the flags given; exits with a message when invalid."""
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description=description,
+        epilog=f"Every flag can also be set as an environment variable {ENV_PREFIX}<NAME> "
+        f"(e.g. --max-batch as {ENV_PREFIX}MAX_BATCH); flags win.",
+    )
+    for name, info in settings_cls.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        default = info.get_default(call_default_factory=True)
+        help_text = f"{info.description} [env {ENV_PREFIX}{name.upper()}; default {default!r}]"
+        kind = _flag_type(info.annotation)
+        if kind is None:
+            parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text)
+        else:
+            parser.add_argument(flag, dest=name, type=kind, default=argparse.SUPPRESS, help=help_text,
+                                metavar=name.upper())
+    overrides = vars(parser.parse_args(argv))
+    try:
+        return settings_cls(**overrides)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
+        parser.exit(2, f"{prog}: error: invalid settings: {problems}\n")
+
+
+def serve(app, settings: ServiceSettings) -> None:
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level)
+
+
+def fail(prog: str, message: str) -> typing.NoReturn:
+    sys.stderr.write(f"{prog}: error: {message}\n")
+    raise SystemExit(2)

@@ -1,0 +1,96 @@
+"""Client and server errors, answered as ``flowdance.Error`` in the request's media type."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import Response
+from google.protobuf.message import Message
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from proto import common_pb2
+from services.common import codec
+
+log = logging.getLogger("flowdance.services")
+
+
+class ServiceError(Exception):
+    """An answer other than 200: ``status`` and a message for the caller."""
+
+    def __init__(self, status: int, message: str, headers: dict[str, str] | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+        self.headers = headers or {}
+
+
+def reply_media(request: Request) -> str:
+    """PROTOBUF when the request body was protobuf or the client accepts only protobuf, else JSON."""
+    if codec.media_type(request.headers.get("content-type")) == codec.PROTOBUF:
+        return codec.PROTOBUF
+    accept = request.headers.get("accept", "")
+    if codec.PROTOBUF in accept and codec.JSON not in accept:
+        return codec.PROTOBUF
+    return codec.JSON
+
+
+def error_response(request: Request, status: int, message: str, headers: dict[str, str] | None = None) -> Response:
+    media = reply_media(request)
+    body = codec.encode({"status": status, "message": message}, common_pb2.Error, media)
+    return Response(body, status_code=status, media_type=media, headers=headers)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Every error leaves as a flowdance.Error; unexpected exceptions become a logged 500."""
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError) -> Response:
+        return error_response(request, exc.status, exc.message, exc.headers)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        return error_response(request, exc.status_code, str(exc.detail), getattr(exc, "headers", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> Response:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in exc.errors()
+        )
+        return error_response(request, 422, problems)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> Response:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return error_response(request, 500, f"internal error: {type(exc).__name__}: {exc}")
+
+
+async def read_body(request: Request, limit: int, accepted: tuple[str, ...] = codec.MEDIA_TYPES) -> tuple[bytes, str]:
+    """The request body and its media type: 415 for a type not in ``accepted``, 413 over ``limit`` bytes."""
+    media = codec.media_type(request.headers.get("content-type"))
+    if media not in accepted:
+        raise ServiceError(
+            415, f"unsupported Content-Type {media or '(none)'!r}; send one of {', '.join(accepted)}"
+        )
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise ServiceError(413, f"body of {declared} bytes is over the limit of {limit} bytes")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise ServiceError(413, f"body is over the limit of {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks), media
+
+
+def decode_body(body: bytes, message_cls: type[Message], media: str) -> dict[str, Any]:
+    """codec.decode: a malformed body is answered 400, a malformed field 422."""
+    try:
+        return codec.decode(body, message_cls, media)
+    except codec.MalformedBodyError as exc:
+        raise ServiceError(400, str(exc)) from None
+    except codec.WireFormatError as exc:
+        raise ServiceError(422, str(exc)) from None

@@ -1,0 +1,57 @@
+"""Prometheus metrics of one service instance (its own registry, so several apps can share a process)."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import FastAPI, Request
+from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from starlette.middleware.base import BaseHTTPMiddleware, RequestResponseEndpoint
+
+# Inference on 2 CPU cores takes milliseconds to seconds; a GPU goes below a millisecond.
+_SECONDS_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+_BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+class ServiceMetrics:
+    """Request counters (by route template, so /tracks/{track_id} is one series) and batcher figures."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("flowdance_requests", "HTTP requests answered.", ["endpoint", "method", "status"], registry=r)
+        self.failures = Counter("flowdance_request_failures", "HTTP requests answered with a 4xx or 5xx status.", ["endpoint", "status"], registry=r)
+        self.request_seconds = Histogram("flowdance_request_duration_seconds", "Time to answer an HTTP request.", ["endpoint"], buckets=_SECONDS_BUCKETS, registry=r)
+        self.items = Counter("flowdance_items", "Items (rows) run through a model.", ["model"], registry=r)
+        self.batches = Counter("flowdance_batch_executions", "Batched model executions.", ["model"], registry=r)
+        self.batch_size = Histogram("flowdance_batch_size", "Items per batched execution.", ["model"], buckets=_BATCH_BUCKETS, registry=r)
+        self.queue_seconds = Histogram("flowdance_queue_duration_seconds", "Time a job waited in the batcher's queue.", ["model"], buckets=_SECONDS_BUCKETS, registry=r)
+        self.compute_seconds = Histogram("flowdance_compute_duration_seconds", "Time of one batched execution.", ["model"], buckets=_SECONDS_BUCKETS, registry=r)
+        self.pending = Gauge("flowdance_pending_items", "Items waiting in the batcher's queue.", ["model"], registry=r)
+        self.rejected = Counter("flowdance_queue_rejections", "Jobs refused with 503 because the queue was full.", ["model"], registry=r)
+
+    def response(self) -> Response:
+        return Response(generate_latest(self.registry), media_type=CONTENT_TYPE_LATEST)
+
+    def install(self, app: FastAPI) -> None:
+        """Count every request by its route template and status."""
+        app.add_middleware(_RequestMetrics, metrics=self)
+
+
+class _RequestMetrics(BaseHTTPMiddleware):
+    def __init__(self, app, metrics: ServiceMetrics) -> None:
+        super().__init__(app)
+        self.metrics = metrics
+
+    async def dispatch(self, request: Request, call_next: RequestResponseEndpoint) -> Response:
+        start = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        endpoint = getattr(route, "path", "unmatched")
+        status = str(response.status_code)
+        self.metrics.requests.labels(endpoint, request.method, status).inc()
+        if response.status_code >= 400:
+            self.metrics.failures.labels(endpoint, status).inc()
+        self.metrics.request_seconds.labels(endpoint).observe(time.perf_counter() - start)
+        return response

@@ -1,0 +1,32 @@
+"""Settings every service has; each reads ``FLOWDANCE_<NAME>`` env vars and the same as flags."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "FLOWDANCE_"
+
+
+class ServiceSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore")
+
+    host: str = Field("127.0.0.1", description="Interface to bind; 0.0.0.0 to serve other machines.")
+    port: int = Field(0, ge=0, le=65535, description="TCP port.")
+    api_key: str | None = Field(None, description="When set, every endpoint but /healthz needs 'Authorization: Bearer <key>'.")
+    max_batch: int = Field(32, ge=1, description="Most rows in one batched model execution.")
+    max_wait_ms: float = Field(5.0, ge=0, description="Longest wait for more rows after the first one of a batch arrives.")
+    queue_size: int = Field(1024, ge=1, description="Most rows waiting per model; more get 503 with Retry-After. Also the most items of one request.")
+    max_body_bytes: int = Field(64 * 2**20, ge=1024, description="Largest request body; larger ones get 413.")
+    retry_after_s: int = Field(1, ge=0, description="Retry-After seconds sent with 503 answers.")
+    flow_backend: str = Field("dis", description="dance.flow backend for in-process flow: dis or raft.")
+    flow_options: dict[str, Any] = Field(default_factory=dict, description="Options of the flow backend as JSON, e.g. '{\"preset\": \"fast\"}'.")
+    log_level: str = Field("info", description="uvicorn log level: critical, error, warning, info, debug.")
+
+    @model_validator(mode="after")
+    def _queue_holds_a_batch(self) -> "ServiceSettings":
+        if self.queue_size < self.max_batch:
+            raise ValueError(f"queue_size ({self.queue_size}) must be at least max_batch ({self.max_batch})")
+        return self

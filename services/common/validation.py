@@ -1,0 +1,56 @@
+"""Checks of request arrays, done before anything is queued so a bad request disturbs no other."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common.errors import ServiceError
+
+FLOAT_DTYPES = ("float16", "float32", "float64")
+# DIS needs a few pixels of image pyramid; smaller frames carry no usable motion anyway.
+MIN_FRAME_SIDE = 8
+
+
+def unprocessable(message: str) -> ServiceError:
+    return ServiceError(422, message)
+
+
+def batch_count(n: int, name: str, max_items: int) -> int:
+    if n < 1:
+        raise unprocessable(f"{name} holds no items; send at least one")
+    if n > max_items:
+        raise ServiceError(413, f"{name} holds {n} items; at most {max_items} per request (split the batch)")
+    return n
+
+
+def frame_pairs(frames_a: np.ndarray | None, frames_b: np.ndarray | None, max_items: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two uint8 (N, H, W, 3) batches of the same size; 422 saying what is wrong otherwise."""
+    if frames_a is None or frames_b is None:
+        raise unprocessable("frames need both frames_a and frames_b (the earlier and the later frame of each pair)")
+    for name, frames in (("frames_a", frames_a), ("frames_b", frames_b)):
+        if frames.dtype != np.uint8:
+            raise unprocessable(f"{name} must be uint8 RGB, got dtype {frames.dtype}")
+        if frames.ndim != 4 or frames.shape[-1] != 3:
+            raise unprocessable(f"{name} must have shape (N, H, W, 3), got {list(frames.shape)}")
+    if len(frames_a) != len(frames_b):
+        raise unprocessable(f"frames_a has {len(frames_a)} frames but frames_b has {len(frames_b)}")
+    if frames_a.shape[1:3] != frames_b.shape[1:3]:
+        (ha, wa), (hb, wb) = frames_a.shape[1:3], frames_b.shape[1:3]
+        raise unprocessable(
+            f"the frames of a pair differ in size: frames_a is {ha}x{wa} but frames_b is {hb}x{wb} (H x W)"
+        )
+    height, width = frames_a.shape[1:3]
+    if min(height, width) < MIN_FRAME_SIDE:
+        raise unprocessable(f"frames of {height}x{width} are too small; each side needs at least {MIN_FRAME_SIDE} pixels")
+    batch_count(len(frames_a), "frames_a", max_items)
+    return frames_a, frames_b
+
+
+def finite_floats(array: np.ndarray, name: str) -> np.ndarray:
+    """``array`` as float32; 422 for a non-float dtype or any NaN/Inf."""
+    if array.dtype.name not in FLOAT_DTYPES:
+        raise unprocessable(f"{name} must be float16, float32 or float64, got dtype {array.dtype}")
+    if not np.isfinite(array).all():
+        bad = int(np.size(array) - np.count_nonzero(np.isfinite(array)))
+        raise unprocessable(f"{name} holds {bad} NaN or Inf value(s)")
+    return array.astype(np.float32, copy=False)

@@ -1,0 +1,1 @@
+"""The flow service: ``python -m services.flow`` serves POST /flow over a dance.flow backend."""

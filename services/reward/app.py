@@ -1,0 +1,63 @@
+"""The reward service's FastAPI app."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from proto import reward_pb2
+from services.common.app import service_app
+from services.reward.routers import reward as reward_router, tracks as tracks_router
+from services.reward.scorer import Scorer
+from services.reward.service import RewardService
+from services.reward.settings import RewardSettings
+
+log = logging.getLogger("flowdance.services.reward")
+
+
+def build_scorer(settings: RewardSettings) -> Scorer:
+    """The Scorer the settings describe; raises ModelError when the model folder cannot be served."""
+    return Scorer(settings.model_dir, intra_op_threads=settings.ort_intra_op_threads, inter_op_threads=settings.ort_inter_op_threads, device=settings.device)
+
+
+def create_app(settings: RewardSettings | None = None, scorer: Scorer | None = None) -> FastAPI:
+    """The app. The model is loaded at start-up (ModelError stops it) unless ``scorer`` is given;
+    warm-up runs in the background and /readyz answers 200 once it is done."""
+    settings = settings or RewardSettings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        service = RewardService(scorer or build_scorer(settings), settings, app.state.metrics)
+        app.state.service = service
+        service.start()
+
+        async def warm_up() -> None:
+            try:
+                await asyncio.to_thread(service.warm_up)
+            except Exception as exc:  # reported on /readyz; the process stays up for /healthz
+                log.exception("warm-up failed")
+                app.state.readiness.set_failed(f"warm-up failed: {exc}")
+            else:
+                app.state.readiness.set_ready(service.describe())
+
+        task = asyncio.create_task(warm_up())
+        try:
+            yield
+        finally:
+            task.cancel()
+            service.stop()
+
+    app = service_app(
+        title="flowdance reward service",
+        description="Dance reward cos(z_flow, z_music) from the exported ONNX encoders, micro-batched; "
+        "a cache of registered music tracks with their per-frame embeddings.",
+        settings=settings,
+        lifespan=lifespan,
+        messages=[reward_pb2.RewardRequest, reward_pb2.RewardResponse, reward_pb2.TrackUpload, reward_pb2.TrackInfo],
+    )
+    app.include_router(reward_router.router)
+    app.include_router(tracks_router.router)
+    return app

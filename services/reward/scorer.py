@@ -1,0 +1,145 @@
+"""The exported encoder pair in onnxruntime, with its metadata checked against this code."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from dance.music import FEATURE_VERSION, N_FEATURES
+from dance.reward.export import FLOW_FILE, MUSIC_FILE
+
+REQUIRED_METADATA = ("flowdance.config", "flowdance.config_name", "flowdance.feature_version", "flowdance.window", "flowdance.input_size", "flowdance.embed_dim")
+EXPORT_HINT = "make one with: python -m dance.reward.export --config small --untrained --out <model dir> (or --checkpoint <run>/last.pt)"
+
+
+class ModelError(RuntimeError):
+    """The model folder cannot be served; the message says which file and why."""
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the ONNX metadata says about the exported model."""
+
+    config_name: str
+    config: str
+    feature_version: str
+    window: int
+    input_size: int
+    embed_dim: int
+    trained: str
+
+    def describe(self) -> str:
+        return f"model {self.config_name} (window {self.window}, input {self.input_size}x{self.input_size}, trained: {self.trained})"
+
+
+def session_options(intra_op_threads: int, inter_op_threads: int) -> ort.SessionOptions:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = intra_op_threads
+    options.inter_op_num_threads = inter_op_threads
+    # The encoders are chains of convolutions/attention: nothing to gain from parallel branches.
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return options
+
+
+def providers(device: str) -> list[str]:
+    """Execution providers for ``device`` ("auto", "cpu", "cuda"); ModelError when CUDA is asked for but absent."""
+    available = ort.get_available_providers()
+    if device == "cuda" and "CUDAExecutionProvider" not in available:
+        raise ModelError(f"device cuda asked for, but this onnxruntime has only {', '.join(available)} (install onnxruntime-gpu)")
+    if device in ("cuda", "auto") and "CUDAExecutionProvider" in available:
+        return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    return ["CPUExecutionProvider"]
+
+
+def _metadata(session: ort.InferenceSession, path: Path) -> dict[str, str]:
+    props = session.get_modelmeta().custom_metadata_map
+    missing = [key for key in REQUIRED_METADATA if key not in props]
+    if missing:
+        raise ModelError(f"{path} lacks metadata {', '.join(missing)}: it was not written by dance.reward.export; {EXPORT_HINT}")
+    return props
+
+
+def _int_prop(props: dict[str, str], key: str, path: Path) -> int:
+    try:
+        return int(props[key])
+    except ValueError:
+        raise ModelError(f"{path}: metadata {key}={props[key]!r} is not an integer") from None
+
+
+def _check_io(session: ort.InferenceSession, path: Path, input_name: str, tail: tuple[int, ...]) -> None:
+    inputs = session.get_inputs()
+    if len(inputs) != 1 or inputs[0].name != input_name:
+        raise ModelError(f"{path} must have one input {input_name!r}, has {[i.name for i in inputs]}")
+    shape = inputs[0].shape
+    if len(shape) != 1 + len(tail) or tuple(shape[1:]) != tail:
+        raise ModelError(f"{path}: input {input_name} has shape {shape}, the metadata implies (N, {', '.join(map(str, tail))})")
+    outputs = sorted(o.name for o in session.get_outputs())
+    if outputs != ["h", "z"]:
+        raise ModelError(f"{path} must have outputs h and z, has {outputs}")
+
+
+class Scorer:
+    """flow_encoder.onnx and music_encoder.onnx of one model folder, checked to belong together.
+
+    encode_flow: float32 (N, 2, S, S) -> h, z (N, D); encode_music: float32 (N, 2w+1, 35) -> h, z.
+    """
+
+    def __init__(self, model_dir: str | Path, *, intra_op_threads: int = 0, inter_op_threads: int = 1, device: str = "auto") -> None:
+        model_dir = Path(model_dir)
+        paths = {"flow": model_dir / FLOW_FILE, "music": model_dir / MUSIC_FILE}
+        missing = [str(p) for p in paths.values() if not p.is_file()]
+        if missing:
+            raise ModelError(f"no model at {model_dir}: missing {', '.join(missing)}; {EXPORT_HINT}")
+        options = session_options(intra_op_threads, inter_op_threads)
+        self.providers = providers(device)
+        sessions, props = {}, {}
+        for name, path in paths.items():
+            try:
+                sessions[name] = ort.InferenceSession(str(path), sess_options=options, providers=self.providers)
+            except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types for a bad file
+                raise ModelError(f"{path} is not a loadable ONNX model: {exc}") from None
+            props[name] = _metadata(sessions[name], path)
+        flow_props, music_props = props["flow"], props["music"]
+        for key in ("flowdance.config", "flowdance.config_name", "flowdance.window", "flowdance.input_size", "flowdance.embed_dim", "flowdance.feature_version"):
+            if flow_props[key] != music_props[key]:
+                raise ModelError(
+                    f"{paths['flow']} and {paths['music']} come from different exports: {key} is "
+                    f"{flow_props[key]!r} vs {music_props[key]!r}; export both again into one folder"
+                )
+        if flow_props["flowdance.feature_version"] != FEATURE_VERSION:
+            raise ModelError(
+                f"{model_dir} was trained on music features {flow_props['flowdance.feature_version']!r}, "
+                f"but this dance.music computes {FEATURE_VERSION!r}; retrain or re-export the model"
+            )
+        self.info = ModelInfo(
+            config_name=flow_props["flowdance.config_name"],
+            config=flow_props["flowdance.config"],
+            feature_version=flow_props["flowdance.feature_version"],
+            window=_int_prop(flow_props, "flowdance.window", paths["flow"]),
+            input_size=_int_prop(flow_props, "flowdance.input_size", paths["flow"]),
+            embed_dim=_int_prop(flow_props, "flowdance.embed_dim", paths["flow"]),
+            trained=flow_props.get("flowdance.trained", "unknown"),
+        )
+        try:
+            json.loads(self.info.config)
+        except json.JSONDecodeError:
+            raise ModelError(f"{paths['flow']}: metadata flowdance.config is not JSON") from None
+        size, w = self.info.input_size, self.info.window
+        _check_io(sessions["flow"], paths["flow"], "flow", (2, size, size))
+        _check_io(sessions["music"], paths["music"], "music", (2 * w + 1, N_FEATURES))
+        self._flow, self._music = sessions["flow"], sessions["music"]
+
+    def encode_flow(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """float32 (N, 2, S, S) prepared flow -> h (N, D), z (N, D)."""
+        h, z = self._flow.run(["h", "z"], {"flow": flow})
+        return h, z
+
+    def encode_music(self, music: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """float32 (N, 2w+1, 35) raw feature windows -> h (N, D), z (N, D)."""
+        h, z = self._music.run(["h", "z"], {"music": music})
+        return h, z

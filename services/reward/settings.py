@@ -1,0 +1,23 @@
+"""Settings of the reward service (env prefix FLOWDANCE_)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from services.common.settings import ServiceSettings
+
+DEFAULT_PORT = 8000
+
+
+class RewardSettings(ServiceSettings):
+    port: int = Field(DEFAULT_PORT, ge=0, le=65535, description="TCP port.")
+    model_dir: Path = Field(Path("models"), description="Folder with flow_encoder.onnx and music_encoder.onnx (python -m dance.reward.export).")
+    flow_url: str | None = Field(None, description="URL of the flow service for frame pairs; unset: flow is computed in-process with flow_backend.")
+    flow_wait_s: float = Field(120.0, ge=0, description="How long warm-up waits for the flow service at flow_url to be ready.")
+    track_cache_size: int = Field(32, ge=1, description="Most tracks kept (least recently used ones are dropped).")
+    ort_intra_op_threads: int = Field(0, ge=0, description="onnxruntime threads inside one operator, per session; 0: onnxruntime's default (one per core).")
+    ort_inter_op_threads: int = Field(1, ge=0, description="onnxruntime threads across operators, per session (graphs run sequentially, so 1 is enough).")
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: CUDAExecutionProvider when onnxruntime has it, else CPU.")
