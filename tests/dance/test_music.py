@@ -1,0 +1,303 @@
+"""dance.music on real audio files: generated tracks with known beats, written as wav/flac/ogg/mp3."""
+
+import numpy as np
+import pytest
+import librosa
+import soundfile as sf
+
+import dance.music
+from dance.data.synth_music import synth_track
+from dance.music import (FEATURE_VERSION, FPS, HOP, N_FEATURES, SR, MusicError, MusicFeatures,
+                         music_features, tempo_prior)
+
+WARM_UP_S = 2.0  # librosa's beat tracker drops weak beats at the very start ("trim")
+BEAT_TOLERANCE = 2  # frames
+
+
+@pytest.fixture(scope="module")
+def house_track(tmp_path_factory):
+    """12 s of house at 120 BPM, named with the AIST id mHO2 (prior 110 + 5 * 2 = 120 BPM)."""
+    return synth_track(tmp_path_factory.mktemp("music") / "mHO2.wav", bpm=120, genre="HO",
+                       seconds=12, seed=7)
+
+
+@pytest.fixture(scope="module")
+def house_features(house_track, tmp_path_factory):
+    # Module-scoped, so it runs before conftest's per-test cache directory exists: pass one.
+    return music_features(house_track.path, cache_dir=tmp_path_factory.mktemp("cache"))
+
+
+# --- the feature itself ---------------------------------------------------------------------
+
+def test_columns_are_the_aist_recipe_in_order(house_track, house_features):
+    # The same librosa calls made here directly on the file, as DESIGN.md lists them.
+    y, sr = sf.read(house_track.path, dtype="float32")
+    assert sr == SR
+    n = len(y) // HOP + 1
+    envelope = librosa.onset.onset_strength(y=y, sr=SR, hop_length=HOP)
+    mfcc = librosa.feature.mfcc(y=y, sr=SR, n_mfcc=20, hop_length=HOP)
+    chroma = librosa.feature.chroma_cens(y=y, sr=SR, hop_length=HOP, n_chroma=12)
+    peaks = librosa.onset.onset_detect(onset_envelope=envelope, sr=SR, hop_length=HOP)
+    _, beats = librosa.beat.beat_track(onset_envelope=envelope, sr=SR, hop_length=HOP,
+                                       start_bpm=120.0, tightness=100)
+
+    f = house_features.features
+    assert f.shape == (n, N_FEATURES) and f.dtype == np.float32
+    assert n == 12 * FPS + 1
+    np.testing.assert_allclose(f[:, 0], envelope[:n], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(f[:, 1:21], mfcc[:, :n].T, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(f[:, 21:33], chroma[:, :n].T, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.flatnonzero(f[:, 33]), peaks)
+    np.testing.assert_array_equal(np.flatnonzero(f[:, 34]), beats)
+    assert set(np.unique(f[:, 33:35])) <= {0.0, 1.0}
+    np.testing.assert_array_equal(house_features.peaks, peaks)
+    np.testing.assert_array_equal(house_features.beats, beats)
+    assert house_features.bpm == 120.0 and house_features.fps == 60.0
+    assert house_features.source == str(house_track.path)
+
+
+def test_beats_are_int64_frames_and_features_finite(house_features):
+    assert house_features.beats.dtype == np.int64 and house_features.peaks.dtype == np.int64
+    assert np.isfinite(house_features.features).all()
+
+
+def test_length_follows_the_resampled_audio():
+    # 2.5 s at 44.1 kHz: resampled to 30720 Hz that is 76800 samples, so 76800 // 512 + 1 = 151.
+    rng = np.random.default_rng(0)
+    y = (0.1 * rng.standard_normal(int(2.5 * 44100))).astype(np.float32)
+    assert music_features(y, sr=44100).features.shape == (151, N_FEATURES)
+    # An odd length at the native rate: 40000 // 512 + 1 = 79.
+    assert music_features(y[:40000], sr=SR).features.shape == (79, N_FEATURES)
+
+
+def test_quiet_passages_give_finite_features():
+    # A tone then three seconds of digital silence: the log-spectral features must stay finite.
+    t = np.arange(2 * SR) / SR
+    y = np.concatenate([0.3 * np.sin(2 * np.pi * 220 * t), np.zeros(3 * SR)])
+    features = music_features(y, sr=SR).features
+    assert np.isfinite(features).all()
+
+
+@pytest.mark.parametrize("bpm, genre", [(90, "MH"), (120, "HO"), (140, "KR")])
+@pytest.mark.parametrize("told_tempo", [True, False], ids=["with-bpm", "estimated"])
+def test_beat_column_finds_the_true_beats(tmp_path, bpm, genre, told_tempo):
+    track = synth_track(tmp_path / "song.wav", bpm=bpm, genre=genre, seconds=20, seed=3)
+    mf = music_features(track.path, bpm=bpm if told_tempo else None)
+    detected = np.flatnonzero(mf.features[:, 34])
+    truth = track.beat_times * FPS
+    # Scored after the warm-up, in which librosa's tracker trims weak leading beats.
+    detected = detected[detected >= WARM_UP_S * FPS]
+    truth = truth[truth >= WARM_UP_S * FPS]
+    near_truth = np.array([np.abs(truth - d).min() <= BEAT_TOLERANCE for d in detected])
+    found = np.array([np.abs(detected - b).min() <= BEAT_TOLERANCE for b in truth])
+    assert near_truth.mean() >= 0.9, f"{1 - near_truth.mean():.0%} of detected beats are off"
+    assert found.mean() >= 0.9, f"only {found.mean():.0%} of the true beats were found"
+    if told_tempo:
+        assert mf.bpm == bpm
+    else:
+        assert mf.bpm == pytest.approx(bpm, rel=0.03)
+
+
+# --- tempo prior ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name, prior", [
+    ("mBR0.wav", 80.0), ("mBR5.wav", 130.0), ("mJB3.mp3", 110.0), ("mKR1", 90.0),
+    ("mHO0.wav", 110.0), ("mHO5.wav", 135.0),
+    ("/data/aist/music/mLH4.wav", 120.0),
+    ("gWA_sBM_c01_d26_mWA2_ch03.mp4", 100.0),
+    ("song.wav", None), ("mXX0.wav", None), ("mBR.wav", None), ("drumBR0.wav", None),
+    ("mBR12.wav", None),
+])
+def test_tempo_prior_from_aist_music_ids(name, prior):
+    assert tempo_prior(name) == prior
+
+
+def test_the_name_prior_and_an_explicit_bpm_reach_the_beat_tracker(tmp_path, monkeypatch):
+    seen = []
+    real_beat_track = librosa.beat.beat_track
+
+    def spy(**kwargs):
+        seen.append((kwargs["start_bpm"], kwargs["tightness"]))
+        return real_beat_track(**kwargs)
+
+    monkeypatch.setattr(dance.music.librosa.beat, "beat_track", spy)
+    track = synth_track(tmp_path / "mBR3.wav", bpm=110, genre="BR", seconds=4, seed=1)
+    assert music_features(track.path).bpm == 110.0  # prior 80 + 10 * 3
+    assert music_features(track.path, bpm=96).bpm == 96.0  # explicit wins
+    assert seen == [(110.0, 100), (96.0, 100)]
+
+
+# --- save / load ----------------------------------------------------------------------------
+
+def test_save_load_round_trip(tmp_path, house_features):
+    path = tmp_path / "sub" / "mHO2.npz"
+    house_features.save(path)
+    loaded = MusicFeatures.load(path)
+    np.testing.assert_array_equal(loaded.features, house_features.features)
+    np.testing.assert_array_equal(loaded.beats, house_features.beats)
+    np.testing.assert_array_equal(loaded.peaks, house_features.peaks)
+    assert (loaded.bpm, loaded.fps, loaded.source) == (120.0, 60.0, house_features.source)
+    assert [p.name for p in path.parent.iterdir()] == ["mHO2.npz"]  # no temporary left behind
+
+
+def test_load_rejects_other_versions_and_non_feature_files(tmp_path, house_features):
+    old = tmp_path / "old.npz"
+    np.savez(old, features=house_features.features, beats=house_features.beats,
+             peaks=house_features.peaks, bpm=120.0, fps=60.0, source="x",
+             feature_version="aist35-v0")
+    with pytest.raises(MusicError, match=r"old\.npz.*version 'aist35-v0'"):
+        MusicFeatures.load(old)
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(MusicError, match=r"junk\.npz.*not a readable music feature file"):
+        MusicFeatures.load(junk)
+
+
+# --- cache ----------------------------------------------------------------------------------
+
+def _fail_if_called(*args, **kwargs):
+    raise AssertionError("features were recomputed instead of read from the cache")
+
+
+def test_cache_hit_returns_identical_features_without_recomputing(tmp_path, monkeypatch):
+    track = synth_track(tmp_path / "a.wav", bpm=100, genre="PO", seconds=3, seed=2)
+    first = music_features(track.path, cache_dir=tmp_path / "cache")
+    assert len(list((tmp_path / "cache" / "music").glob("*.npz"))) == 1
+
+    monkeypatch.setattr(dance.music, "_compute_features", _fail_if_called)
+    copy = tmp_path / "renamed.wav"
+    copy.write_bytes(track.path.read_bytes())  # same content under another name
+    for audio in (track.path, copy):
+        again = music_features(audio, cache_dir=tmp_path / "cache")
+        np.testing.assert_array_equal(again.features, first.features)
+        np.testing.assert_array_equal(again.beats, first.beats)
+        assert again.bpm == first.bpm
+        assert again.source == str(audio)
+    # Another tempo is another analysis, so it misses the cache.
+    with pytest.raises(AssertionError, match="recomputed"):
+        music_features(track.path, bpm=150, cache_dir=tmp_path / "cache")
+
+
+def test_cache_defaults_to_the_environment_directory(tmp_path, monkeypatch):
+    monkeypatch.setenv("FLOWDANCE_CACHE_DIR", str(tmp_path / "env-cache"))
+    y = 0.1 * np.random.default_rng(1).standard_normal(SR * 2)
+    first = music_features(y, sr=SR)
+    assert len(list((tmp_path / "env-cache" / "music").glob("*.npz"))) == 1
+    monkeypatch.setattr(dance.music, "_compute_features", _fail_if_called)
+    np.testing.assert_array_equal(music_features(y, sr=SR).features, first.features)
+    with pytest.raises(AssertionError, match="recomputed"):
+        music_features(y, sr=SR // 2)  # the same samples at another rate are other audio
+
+
+def test_a_broken_cache_entry_is_recomputed(tmp_path):
+    y = 0.1 * np.random.default_rng(2).standard_normal(SR * 2)
+    first = music_features(y, sr=SR, cache_dir=tmp_path)
+    (entry,) = (tmp_path / "music").glob("*.npz")
+    entry.write_bytes(b"truncated")
+    with pytest.warns(UserWarning, match="broken cache entry"):
+        again = music_features(y, sr=SR, cache_dir=tmp_path)
+    np.testing.assert_array_equal(again.features, first.features)
+    assert MusicFeatures.load(entry).features.shape == first.features.shape  # rewritten
+
+
+# --- other formats --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("suffix, rate", [(".flac", SR), (".ogg", SR), (".mp3", 32000)])
+def test_flac_ogg_and_mp3_files_are_read(tmp_path, house_track, house_features, suffix, rate):
+    y, sr = sf.read(house_track.path, dtype="float32")
+    if rate != sr:  # MP3 has no 30720 Hz mode
+        y = librosa.resample(y, orig_sr=sr, target_sr=rate)
+    path = tmp_path / f"mHO2{suffix}"
+    sf.write(path, y, rate)
+    assert sf.info(path).format == {".flac": "FLAC", ".ogg": "OGG", ".mp3": "MP3"}[suffix]
+    mf = music_features(path)
+    # Lossy codecs and the resampling round trip change samples, not the music: same length
+    # (within the codec's padding) and the same beats within a frame.
+    assert abs(mf.features.shape[0] - house_features.features.shape[0]) <= 2
+    assert mf.bpm == 120.0
+    for beat in house_features.beats:
+        assert np.abs(mf.beats - beat).min() <= 1
+
+
+# --- bad input ------------------------------------------------------------------------------
+
+def _write(path, samples, rate=SR):
+    sf.write(path, np.asarray(samples, dtype=np.float32), rate)
+    return path
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(MusicError, match=r"nothere\.wav: no such audio file"):
+        music_features(tmp_path / "nothere.wav")
+
+
+def test_unreadable_file(tmp_path):
+    path = tmp_path / "noise.mp3"
+    path.write_bytes(np.random.default_rng(0).bytes(5000))
+    with pytest.raises(MusicError, match=r"noise\.mp3: cannot decode audio"):
+        music_features(path)
+
+
+def test_corrupt_file_with_a_broken_header(tmp_path, house_track):
+    path = tmp_path / "cut.wav"
+    path.write_bytes(house_track.path.read_bytes()[:20])  # the RIFF header, cut mid-way
+    with pytest.raises(MusicError, match=r"cut\.wav: cannot decode audio"):
+        music_features(path)
+
+
+def test_directory_instead_of_a_file(tmp_path):
+    (tmp_path / "album.wav").mkdir()
+    with pytest.raises(MusicError, match=r"album\.wav: no such audio file"):
+        music_features(tmp_path / "album.wav")
+
+
+def test_empty_audio(tmp_path):
+    with pytest.raises(MusicError, match=r"empty\.wav: empty audio"):
+        music_features(_write(tmp_path / "empty.wav", []))
+    with pytest.raises(MusicError, match=r"audio array: empty audio"):
+        music_features(np.zeros(0), sr=SR)
+
+
+def test_silent_audio(tmp_path):
+    with pytest.raises(MusicError, match=r"quiet\.wav: audio is silent"):
+        music_features(_write(tmp_path / "quiet.wav", np.zeros(2 * SR)))
+    with pytest.raises(MusicError, match=r"audio array: audio is silent"):
+        music_features(np.full(2 * SR, 1e-6), sr=SR)
+
+
+def test_audio_shorter_than_a_second(tmp_path):
+    blip = 0.5 * np.sin(np.arange(SR // 2) * 0.05)
+    with pytest.raises(MusicError, match=r"blip\.wav: audio is too short \(0\.50 s"):
+        music_features(_write(tmp_path / "blip.wav", blip))
+    with pytest.raises(MusicError, match=r"audio array: audio is too short"):
+        music_features(np.ones(22049), sr=22050)
+
+
+def test_array_that_is_not_mono():
+    with pytest.raises(MusicError, match=r"audio array: must be 1-D mono samples, got shape "
+                                         r"\(2, 40000\)"):
+        music_features(0.1 * np.ones((2, 40000)), sr=SR)
+
+
+def test_array_without_sample_rate():
+    with pytest.raises(MusicError, match="audio array: the sample rate is missing"):
+        music_features(0.1 * np.ones(40000))
+    with pytest.raises(MusicError, match="sr must be a positive whole number"):
+        music_features(0.1 * np.ones(40000), sr=-5)
+
+
+def test_array_with_nan():
+    y = 0.1 * np.ones(40000)
+    y[100] = np.nan
+    with pytest.raises(MusicError, match="audio array: audio contains NaN or Inf"):
+        music_features(y, sr=SR)
+
+
+def test_bad_bpm():
+    with pytest.raises(MusicError, match="bpm must be a positive number"):
+        music_features(0.1 * np.ones(40000), sr=SR, bpm=0)
+
+
+def test_music_error_is_a_value_error():
+    assert issubclass(MusicError, ValueError)
+    assert FEATURE_VERSION == "aist35-v1"
