@@ -16,6 +16,7 @@ import os
 import re
 import tempfile
 import warnings
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,7 +102,7 @@ class MusicFeatures:
                            bpm=float(z["bpm"]), fps=float(z["fps"]), source=str(z["source"]))
         except MusicError:
             raise
-        except (OSError, KeyError, ValueError, EOFError) as e:
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
             raise MusicError(f"{path}: not a readable music feature file ({e})") from e
 
 

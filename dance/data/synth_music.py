@@ -9,15 +9,15 @@ bar and per phrase so that the onset envelope and the loudness have structure to
 
 from __future__ import annotations
 
-import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import soundfile as sf
 from scipy.signal import lfilter
+
+from dance.data.store import atomic_write, save_json
 
 SR = 30720
 GENRES = ("BR", "PO", "LO", "MH", "LH", "HO", "WA", "KR", "JS", "JB")
@@ -137,7 +137,7 @@ def synth_track(path: str | os.PathLike, bpm: float, genre: str, seconds: float,
 
     Also writes ``path`` with suffix ``.json``: the SynthMusicConfig, beat times and accents.
     Deterministic for given arguments. Raises ValueError for an unknown genre, a BPM outside
-    40..240, a non-positive length or sample rate.
+    40..240, a non-positive length or sample rate, a negative seed.
     """
     config = _checked_config(bpm, genre, seconds, seed, sr)
     rng = np.random.default_rng([config.seed, int(round(config.bpm * 1000)), GENRES.index(genre)])
@@ -147,25 +147,26 @@ def synth_track(path: str | os.PathLike, bpm: float, genre: str, seconds: float,
     n_beats = int(np.ceil(config.seconds / beat_s - 1e-9))
     n_bars = int(np.ceil(n_beats / BEATS_PER_BAR))
     accents = _beat_accents(n_bars, rng)[:n_beats]
+    beat_times = np.arange(n_beats) * beat_s
 
-    mix = np.zeros(n + sr, dtype=np.float64)  # one second of tail room, cut at the end
+    mix = np.zeros(n, dtype=np.float64)
     _add_drums(mix, style, config, accents, rng)
     root_midi = int(rng.integers(40, 48))
     chords = np.array(_LOOPS[int(rng.integers(len(_LOOPS)))])
     _add_bass(mix, style, config, chords, root_midi, accents)
     _add_melody(mix, style, config, chords, root_midi, accents, rng)
 
-    mix = mix[:n]
     mix *= 0.89 / max(np.abs(mix).max(), 1e-9)  # -1 dBFS peak
     out = Path(path)
-    _write_atomically(out, mix, sr)
-    _write_json_atomically(out.with_suffix(".json"), {
+    atomic_write(out, lambda tmp: sf.write(tmp, mix.astype(np.float32), sr, subtype="PCM_16",
+                                           format="WAV"))
+    save_json(out.with_suffix(".json"), {
         "config": asdict(config),
-        "beat_times": (np.arange(n_beats) * beat_s).tolist(),
+        "beat_times": beat_times.tolist(),
         "accents": accents.tolist(),
     })
     return SynthTrack(path=out, bpm=config.bpm, genre=genre, seconds=config.seconds,
-                      seed=config.seed, sr=sr, beat_times=np.arange(n_beats) * beat_s,
+                      seed=config.seed, sr=sr, beat_times=beat_times,
                       accents=accents, envelope=_loudness_envelope(mix))
 
 
@@ -178,6 +179,8 @@ def _checked_config(bpm: float, genre: str, seconds: float, seed: int, sr: int) 
         raise ValueError(f"seconds must be positive, got {seconds}")
     if int(sr) <= 0:
         raise ValueError(f"sr must be positive, got {sr}")
+    if int(seed) < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed}")
     return SynthMusicConfig(float(bpm), genre, float(seconds), int(seed), int(sr))
 
 
@@ -362,26 +365,3 @@ def _loudness_envelope(mix: np.ndarray) -> np.ndarray:
     kernel = np.hanning(9)
     smooth = np.convolve(rms, kernel / kernel.sum(), mode="same")
     return np.clip(smooth / max(smooth.max(), 1e-12), 0.0, 1.0)
-
-
-def _write_atomically(path: Path, mix: np.ndarray, sr: int) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".wav")
-    os.close(fd)
-    try:
-        sf.write(tmp, mix.astype(np.float32), sr, subtype="PCM_16", format="WAV")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _write_json_atomically(path: Path, payload: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)

@@ -151,6 +151,11 @@ def test_load_rejects_other_versions_and_non_feature_files(tmp_path, house_featu
     junk.write_bytes(b"not a zip")
     with pytest.raises(MusicError, match=r"junk\.npz.*not a readable music feature file"):
         MusicFeatures.load(junk)
+    half = tmp_path / "half.npz"
+    house_features.save(half)
+    half.write_bytes(half.read_bytes()[: half.stat().st_size // 2])  # an interrupted copy
+    with pytest.raises(MusicError, match=r"half\.npz.*not a readable music feature file"):
+        MusicFeatures.load(half)
 
 
 # --- cache ----------------------------------------------------------------------------------

@@ -141,6 +141,7 @@ def test_energy_follows_the_loudness_of_the_file(tmp_path):
     ({"bpm": 10}, "bpm must be within 40..240"),
     ({"seconds": 0}, "seconds must be positive"),
     ({"sr": 0}, "sr must be positive"),
+    ({"seed": -1}, "seed must be a non-negative integer"),
 ])
 def test_bad_arguments(tmp_path, kwargs, message):
     args = {"bpm": 120, "genre": "HO", "seconds": 2, "seed": 0} | kwargs
