@@ -1,0 +1,99 @@
+"""The dance reward for a whole VecEnv, from one batched reward-service request per step.
+
+Workers only simulate and render; the reward client and the music library live here, in the main
+process (DESIGN.md: no model in forked workers). Each env reports its frame, its ``(track_id,
+music_frame)`` and its ``penalty`` / ``reward_scale`` in ``info``; this wrapper
+
+- sends the frame pairs (previous, current) of all envs with their track references in **one**
+  ``/reward`` request (or, with a flow client, their flows computed by the flow service),
+- turns the cosine similarity ``s`` into the reward ``reward_scale * (s + 1) / 2 + penalty``,
+- and builds the observations ``[h^m_t ; s_t]``.
+
+Why ``(s + 1) / 2``: a step in the episode is then never worth less than no step, so ending an
+episode early (CartPole leaving the view) can only lose reward, and the centre scale can only
+lower it; with raw similarities, scaling a negative ``s`` towards 0 would pay for leaving the
+centre and ending the episode would pay whenever the similarities are negative.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+
+from clients.rl.music_library import MusicLibrary
+from clients.rl.reward_client import FlowClient, RewardClient
+
+
+def dance_reward(similarity: np.ndarray, reward_scale: np.ndarray, penalty: np.ndarray) -> np.ndarray:
+    """``reward_scale * (similarity + 1) / 2 + penalty``, all ``(N,)``; float32 ``(N,)``."""
+    return (np.asarray(reward_scale) * (np.asarray(similarity) + 1.0) / 2.0 + np.asarray(penalty)).astype(np.float32)
+
+
+class DanceRewardVecEnv(VecEnvWrapper):
+    """Replaces the envs' rewards with the dance reward and prepends h^m to their observations.
+
+    ``venv``: envs made by `clients.rl.envs.make_dance_env` with the library's tracks, whose
+    observation space is a 1-D Box. Observations become ``(n_envs, embedding_dim + state_dim)``
+    float32. Each step's info gains ``dance``: ``{"similarity", "penalty", "reward_scale"}``.
+    """
+
+    def __init__(self, venv: VecEnv, client: RewardClient, library: MusicLibrary, flow_client: FlowClient | None = None):
+        state_space = venv.observation_space
+        if not isinstance(state_space, gym.spaces.Box) or len(state_space.shape) != 1:
+            raise ValueError(f"dancers need a flat Box observation (the agent state s_t), got {state_space}")
+        dim = library.embedding_dim
+        low = np.concatenate([np.full(dim, -np.inf), state_space.low]).astype(np.float32)
+        high = np.concatenate([np.full(dim, np.inf), state_space.high]).astype(np.float32)
+        super().__init__(venv, observation_space=gym.spaces.Box(low, high, dtype=np.float32))
+        self.client = client
+        self.flow_client = flow_client
+        self.library = library
+        self._previous_frames: np.ndarray | None = None
+
+    def reset(self) -> np.ndarray:
+        states = self.venv.reset()
+        infos = list(self.venv.reset_infos)
+        self._previous_frames = np.stack([info["frame"] for info in infos])
+        return self._observe(states, infos)
+
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        if self._previous_frames is None:
+            raise RuntimeError("call reset() before step()")
+        states, _, dones, infos = self.venv.step_wait()
+        frames = np.stack([info["frame"] for info in infos])
+        similarity = self.similarity(
+            np.stack([self._previous_frames, frames], axis=1),
+            [info["track_id"] for info in infos],
+            [info["music_frame"] for info in infos],
+        )
+        scale = np.array([info["reward_scale"] for info in infos], dtype=np.float64)
+        penalty = np.array([info["penalty"] for info in infos], dtype=np.float64)
+        rewards = dance_reward(similarity, scale, penalty)
+
+        next_infos = list(infos)
+        for i, done in enumerate(dones):
+            infos[i]["dance"] = {"similarity": float(similarity[i]), "penalty": float(penalty[i]), "reward_scale": float(scale[i])}
+            if done:
+                # The VecEnv already reset env i: its next frame and music position are the new episode's.
+                next_infos[i] = self.venv.reset_infos[i]
+                if "terminal_observation" in infos[i]:
+                    terminal_state = infos[i]["terminal_observation"][None]
+                    infos[i]["terminal_observation"] = self._observe(terminal_state, [infos[i]])[0]
+        self._previous_frames = np.stack([info["frame"] for info in next_infos])
+        return self._observe(states, next_infos), rewards, dones, infos
+
+    def similarity(self, frame_pairs: np.ndarray, track_ids: list[str], music_frames: list[int]) -> np.ndarray:
+        """One reward request: ``frame_pairs`` uint8 ``(N, 2, H, W, 3)`` → cosine similarity ``(N,)``."""
+        if self.flow_client is not None:
+            flows = self.flow_client.flow(frame_pairs[:, 0], frame_pairs[:, 1])
+            result = self.client.reward(flows=flows, track_ids=track_ids, track_frames=music_frames)
+        else:
+            result = self.client.reward(frames=frame_pairs, track_ids=track_ids, track_frames=music_frames)
+        return np.asarray(result.similarity, dtype=np.float64)
+
+    def _observe(self, states: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
+        music = self.library.music_observation([info["track_id"] for info in infos], [info["music_frame"] for info in infos])
+        return np.concatenate([music, np.asarray(states, dtype=np.float32).reshape(len(infos), -1)], axis=1)
