@@ -132,15 +132,17 @@ def music_features(audio: str | os.PathLike | np.ndarray, sr: int | None = None,
                    cache_dir: str | os.PathLike | None = None) -> MusicFeatures:
     """The 35-d feature of ``audio`` at 60 FPS, cached on disk by content.
 
-    audio: a path (wav, flac, ogg, mp3) or a 1-D array of samples at ``sr`` Hz (resampled to
-        30720 Hz). For a path, an AIST music id in its name sets the tempo prior.
+    audio: a path (wav, flac, ogg, mp3; its own sample rate is used) or a 1-D array of samples
+        at ``sr`` Hz. Either is resampled to 30720 Hz and mixed to mono. For a path, an AIST
+        music id in its name sets the tempo prior.
     bpm: a known tempo; overrides the prior. With neither, the tempo is estimated.
     Returns features (T, 35) with T = len(y) // 512 + 1, y the audio at 30720 Hz.
     Raises MusicError (missing, unreadable or corrupt file; empty, silent, non-finite or
     shorter-than-1-s audio; an array that is not 1-D or comes without ``sr``).
     """
-    if bpm is not None and not (np.isfinite(bpm) and bpm > 0):
-        raise MusicError(f"bpm must be a positive number, got {bpm}")
+    if bpm is not None and not (isinstance(bpm, (int, float, np.number)) and np.isfinite(bpm)
+                                and bpm > 0):
+        raise MusicError(f"bpm must be a positive number, got {bpm!r}")
     if isinstance(audio, (str, os.PathLike)):
         path = Path(audio)
         if not path.is_file():
@@ -173,6 +175,9 @@ def music_features(audio: str | os.PathLike | np.ndarray, sr: int | None = None,
     # A cache hit above skips decoding, so a long song is read and analysed only once.
     result = _compute_features(decoded(), start_bpm)
     result.source = source
+    if not np.isfinite(result.features).all():
+        # librosa gives none for finite, non-silent input; if it ever does, fail before caching.
+        raise MusicError(f"{source}: the music features came out with NaN or Inf")
     try:
         result.save(cache_file)
     except OSError as e:
@@ -185,7 +190,11 @@ def _compute_features(y: np.ndarray, start_bpm: float | None) -> MusicFeatures:
     n_frames = y.size // HOP + 1
     envelope = librosa.onset.onset_strength(y=y, sr=SR, hop_length=HOP)
     mfcc = librosa.feature.mfcc(y=y, sr=SR, n_mfcc=N_MFCC, hop_length=HOP)
-    chroma = librosa.feature.chroma_cens(y=y, sr=SR, hop_length=HOP, n_chroma=N_CHROMA)
+    with warnings.catch_warnings():
+        # On clips under ~2 s the CQT's lowest octaves, downsampled, are shorter than their FFT;
+        # librosa pads them and says so. The chroma is still defined, so this is only noise.
+        warnings.filterwarnings("ignore", message=r"n_fft=\d+ is too large", category=UserWarning)
+        chroma = librosa.feature.chroma_cens(y=y, sr=SR, hop_length=HOP, n_chroma=N_CHROMA)
     peaks = librosa.onset.onset_detect(onset_envelope=envelope, sr=SR, hop_length=HOP)
     # librosa's default start_bpm (120) is where its tempo estimate starts without a prior.
     tempo, beats = librosa.beat.beat_track(onset_envelope=envelope, sr=SR, hop_length=HOP,
@@ -199,9 +208,6 @@ def _compute_features(y: np.ndarray, start_bpm: float | None) -> MusicFeatures:
     features[:, 1 + N_MFCC:1 + N_MFCC + N_CHROMA] = _fit_length(chroma, n_frames).T
     features[peaks, 33] = 1.0
     features[beats, 34] = 1.0
-    if not np.isfinite(features).all():
-        # librosa should never produce these for finite, non-silent input; fail loudly if it does.
-        raise MusicError("music features came out with NaN or Inf")
 
     estimated = float(np.atleast_1d(tempo)[0])
     used_bpm = start_bpm if start_bpm is not None else (estimated if np.isfinite(estimated) else 0.0)

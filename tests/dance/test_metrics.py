@@ -61,9 +61,11 @@ def test_beats_on_a_speed_curve_need_order_frames_of_higher_speed_each_side():
 def test_a_still_agent_and_a_constant_speed_have_no_beats():
     assert kinematic_beats(np.zeros((300, 4, 2))).size == 0
     assert kinematic_beats(np.full(300, 2.5)).size == 0
-    # Uniform motion at a large offset: positions carry float rounding, the speed must not.
-    t = np.arange(300)[:, None, None]
-    uniform = 1e4 + 0.1 * t * np.ones((1, 3, 2))
+    # Uniform motion far from the origin: the positions carry float rounding, so the raw speed
+    # wobbles by ~1e-10 and has dozens of strict local minima; none of them is a beat.
+    t = np.arange(600)[:, None, None]
+    directions = np.random.default_rng(0).standard_normal((1, 5, 2))
+    uniform = 1e4 + 0.1 * t * directions
     assert kinematic_beats(uniform).size == 0
     assert kinematic_beats(np.zeros(0)).size == 0
 

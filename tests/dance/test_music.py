@@ -67,7 +67,8 @@ def test_length_follows_the_resampled_audio():
     y = (0.1 * rng.standard_normal(int(2.5 * 44100))).astype(np.float32)
     assert music_features(y, sr=44100).features.shape == (151, N_FEATURES)
     # An odd length at the native rate: 40000 // 512 + 1 = 79.
-    assert music_features(y[:40000], sr=SR).features.shape == (79, N_FEATURES)
+    short = music_features(y[:40000], sr=SR).features
+    assert short.shape == (79, N_FEATURES) and np.isfinite(short).all()
 
 
 def test_quiet_passages_give_finite_features():
@@ -301,6 +302,8 @@ def test_array_with_nan():
 def test_bad_bpm():
     with pytest.raises(MusicError, match="bpm must be a positive number"):
         music_features(0.1 * np.ones(40000), sr=SR, bpm=0)
+    with pytest.raises(MusicError, match="bpm must be a positive number, got 'fast'"):
+        music_features(0.1 * np.ones(40000), sr=SR, bpm="fast")
 
 
 def test_music_error_is_a_value_error():
