@@ -101,7 +101,8 @@ def build_index(
     if not video_dir.is_dir():
         raise AistError(f"{root} is not an AIST-layout folder: {video_dir} does not exist")
     entries = []
-    for video in sorted(p for p in video_dir.iterdir() if p.suffix in VIDEO_SUFFIXES):
+    # Hidden files are other tools' temporaries and metadata (e.g. "._x.mp4"), not videos.
+    for video in sorted(p for p in video_dir.iterdir() if p.suffix in VIDEO_SUFFIXES and not p.name.startswith(".")):
         try:
             name = parse_name(video.name)
         except ValueError as exc:

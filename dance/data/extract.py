@@ -27,7 +27,7 @@ from dance.flow import FlowBackend, FlowError, get_backend
 from dance.music import FEATURE_VERSION, FPS, MusicError, MusicFeatures, music_features
 
 CONFIG_FILE = "extract_config.json"
-# Off by more than this, a video is resampled to 60 FPS by picking the nearest source frame.
+# Off by more than this, a video is resampled to 60 FPS: each instant takes the frame on screen then.
 FPS_TOLERANCE = 0.5
 
 
@@ -97,9 +97,9 @@ def read_frames(path: Path, fps: float = FPS) -> Iterator[np.ndarray]:
             if abs(source_fps - fps) <= FPS_TOLERANCE:
                 yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
             else:
-                # Emit this frame for every output instant nearest to it (dropping or repeating).
+                # Emit this frame for every output instant at which it is on screen (dropping or repeating).
                 rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
-                while np.floor(next_out + 0.5) == index:
+                while np.floor(next_out + 1e-6) == index:
                     yield rgb
                     next_out += step
             index += 1

@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dance.data import synth_dancer
-from dance.data.store import atomic_write, save_json, save_npy
+from dance.data.store import atomic_write, remove_partial_files, save_json, save_npy
 from dance.data.synth_music import GENRES, synth_track
 from dance.music import tempo_prior
 
@@ -109,6 +109,7 @@ def build_corpus(out: Path, config: SynthConfig, progress: bool = True) -> list[
     """Write the corpus of ``config`` under ``out``; videos already there are kept (resumable)."""
     plans = plan_corpus(config)
     _claim(out, config)
+    remove_partial_files(out)
     pool_rng = np.random.default_rng([config.seed, 1])
     pool = [
         synth_dancer.random_dancer(pool_rng, config.width, config.height)
