@@ -59,6 +59,10 @@ class ExtractConfig:
         }  # fmt: skip
 
 
+# Settings that change how a run goes, not what it writes: a rerun may change them.
+RUN_ONLY_FIELDS = ("chunk", "device", "strict")
+
+
 class VideoError(ValueError):
     """A video that cannot be decoded."""
 
@@ -242,8 +246,8 @@ def _claim(out: Path, config: ExtractConfig) -> None:
     wanted = json.loads(json.dumps(asdict(config)))
     if path.is_file():
         existing = json.loads(path.read_text())
-        if existing != wanted:
-            changed = sorted(k for k in wanted if existing.get(k) != wanted[k])
+        changed = sorted(k for k in wanted if k not in RUN_ONLY_FIELDS and existing.get(k) != wanted[k])
+        if changed:
             raise StoreError(
                 f"{out} was extracted with other settings ({', '.join(changed)} differ); "
                 "choose another --out or delete that store"
@@ -276,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--strict", action="store_true", help="fail on malformed names or missing music instead of skipping them")
     args = parser.parse_args(argv)
     config = ExtractConfig(
-        corpus=str(args.corpus), backend=args.backend, dis_preset=args.preset, raft_model=args.raft_model,
+        corpus=str(args.corpus.resolve()), backend=args.backend, dis_preset=args.preset, raft_model=args.raft_model,
         raft_weights=args.raft_weights, raft_updates=args.raft_updates, device=args.device,
         short_side=args.short_side, chunk=args.chunk, test_fraction=args.test_fraction, seed=args.seed,
         situation=args.situation, camera=args.camera, strict=args.strict,
