@@ -66,3 +66,18 @@ def test_atomic_writes_leave_no_temp_files(tmp_path):
     (tmp_path / "sub" / ".y.npy.abc.tmp.npy").write_bytes(b"half")
     assert remove_partial_files(tmp_path) == 1
     assert not list(tmp_path.rglob(".*"))
+
+
+def test_music_round_trips_through_the_store(store_dir):
+    from dance.music import MusicFeatures
+
+    features = np.random.default_rng(0).normal(size=(5, 35)).astype(np.float32)
+    MusicFeatures(features, beats=np.array([1, 3]), peaks=np.array([2]), bpm=120.0, source="x").save(
+        store_dir / "music" / "mBR0.npz"
+    )
+    manifest = json.loads((store_dir / "manifest.json").read_text())
+    manifest["music"]["mBR0"] = {"path": "music/mBR0.npz", "split": "train"}
+    (store_dir / "manifest.json").write_text(json.dumps(manifest))
+    music = Store(store_dir).music("mBR0")
+    np.testing.assert_array_equal(music.features, features)
+    assert music.beats.tolist() == [1, 3] and music.bpm == 120.0

@@ -46,3 +46,16 @@ def test_bad_input_and_unknown_names():
         get_backend("dis", preset="slowest")
     with pytest.raises(FlowError, match="unknown flow backend"):
         get_backend("farneback")
+
+
+def test_dis_recovers_a_subpixel_shift():
+    import cv2
+
+    a = _textured(128, 128, seed=5)
+    dx, dy = 1.5, -0.75
+    # b(x) = a(x - d): warpAffine maps output x to input x - d with this inverse map.
+    shift = np.float32([[1, 0, dx], [0, 1, dy]])
+    b = cv2.warpAffine(a, shift, (128, 128), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    flow = get_backend("dis", preset="medium").estimate(a[None], b[None])[0, :, 16:-16, 16:-16]
+    assert abs(np.median(flow[0]) - dx) < 0.5 and abs(np.median(flow[1]) - dy) < 0.5
+    assert np.mean(np.hypot(flow[0] - dx, flow[1] - dy) < 0.5) > 0.9
