@@ -85,7 +85,7 @@ def test_beat_column_finds_the_true_beats(tmp_path, bpm, genre, told_tempo):
     track = synth_track(tmp_path / "song.wav", bpm=bpm, genre=genre, seconds=20, seed=3)
     mf = music_features(track.path, bpm=bpm if told_tempo else None)
     detected = np.flatnonzero(mf.features[:, 34])
-    truth = track.beat_times * FPS
+    truth = np.round(track.beat_times * FPS)  # the frame each true beat falls in
     # Scored after the warm-up, in which librosa's tracker trims weak leading beats.
     detected = detected[detected >= WARM_UP_S * FPS]
     truth = truth[truth >= WARM_UP_S * FPS]

@@ -82,12 +82,11 @@ def test_librosa_tracks_the_true_beats_in_every_genre(tmp_path, genre):
     track = synth_track(tmp_path / "a.wav", bpm=120, genre=genre, seconds=12, seed=4)
     y, sr = sf.read(track.path, dtype="float32")
     _, beats = librosa.beat.beat_track(y=y, sr=sr, hop_length=HOP, start_bpm=120)
-    beat_s = librosa.frames_to_time(beats, sr=sr, hop_length=HOP)
-    truth = track.beat_times[track.beat_times >= 2.0]  # librosa trims weak beats at the start
-    beat_s = beat_s[beat_s >= 2.0]
-    # Within 2 frames at 60 FPS.
-    hit = [np.abs(truth - b).min() <= 2 / 60 for b in beat_s]
-    found = [np.abs(beat_s - t).min() <= 2 / 60 for t in truth]
+    truth = np.round(track.beat_times * sr / HOP)  # the 60 FPS frame each true beat falls in
+    # librosa trims weak beats at the start: score from 2 s (120 frames) on.
+    truth, beats = truth[truth >= 120], beats[beats >= 120]
+    hit = [np.abs(truth - b).min() <= 2 for b in beats]
+    found = [np.abs(beats - t).min() <= 2 for t in truth]
     assert np.mean(hit) >= 0.9 and np.mean(found) >= 0.9
 
 
