@@ -6,6 +6,7 @@ that the VecEnv wrapper can build observations ``[h^m_t ; s_t]`` without a reque
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,9 +15,9 @@ import numpy as np
 from tqdm import tqdm
 
 from clients.rl.reward_client import RewardClient, TrackInfo
+from dance.data.store import MANIFEST
 
 AUDIO_SUFFIXES = (".wav", ".mp3", ".flac", ".ogg", ".m4a")
-DEFAULT_MUSIC_DIR = Path("demo-out/corpus/music")
 
 
 class MusicLibraryError(ValueError):
@@ -32,6 +33,22 @@ def audio_files(folder: str | Path) -> list[Path]:
     if not files:
         raise MusicLibraryError(f"no audio files ({', '.join(AUDIO_SUFFIXES)}) in {folder}")
     return files
+
+
+def keep_split(files: Sequence[Path], store: str | Path, split: str) -> list[Path]:
+    """``files`` less the songs that the extracted ``store``'s manifest puts in another split.
+
+    Songs are matched by file stem (the music id); songs the manifest does not list are kept,
+    so a folder of one's own music is used whole. Without a complete store, all files are kept.
+    """
+    manifest = Path(store) / MANIFEST
+    if not manifest.is_file():
+        return list(files)
+    splits = {music_id: entry.get("split") for music_id, entry in json.loads(manifest.read_text()).get("music", {}).items()}
+    kept = [path for path in files if splits.get(path.stem, split) == split]
+    if not kept:
+        raise MusicLibraryError(f"none of the {len(files)} songs is in the {split!r} split of {manifest}")
+    return kept
 
 
 @dataclass(frozen=True)

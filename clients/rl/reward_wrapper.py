@@ -32,6 +32,12 @@ def dance_reward(similarity: np.ndarray, reward_scale: np.ndarray, penalty: np.n
     return (np.asarray(reward_scale) * (np.asarray(similarity) + 1.0) / 2.0 + np.asarray(penalty)).astype(np.float32)
 
 
+def dancer_observation(music: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """The policy's input ``[h^m_t ; s_t]``: music ``(N, D)`` and states ``(N, S)`` → ``(N, D + S)`` float32."""
+    states = np.asarray(states, dtype=np.float32).reshape(len(music), -1)
+    return np.concatenate([np.asarray(music, dtype=np.float32), states], axis=1)
+
+
 class DanceRewardVecEnv(VecEnvWrapper):
     """Replaces the envs' rewards with the dance reward and prepends h^m to their observations.
 
@@ -96,4 +102,4 @@ class DanceRewardVecEnv(VecEnvWrapper):
 
     def _observe(self, states: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
         music = self.library.music_observation([info["track_id"] for info in infos], [info["music_frame"] for info in infos])
-        return np.concatenate([music, np.asarray(states, dtype=np.float32).reshape(len(infos), -1)], axis=1)
+        return dancer_observation(music, states)

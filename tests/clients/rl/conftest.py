@@ -54,6 +54,12 @@ def _stop(process: subprocess.Popen) -> None:
         process.wait()
 
 
+@pytest.fixture
+def unused_port() -> int:
+    """A loopback port nothing listens on."""
+    return free_port()
+
+
 @pytest.fixture(scope="session")
 def model_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("model")

@@ -1,0 +1,139 @@
+"""Training configuration of `python -m clients.rl.train`: one dataclass, YAML in and out.
+
+Defaults are the paper's (supplement: batch 2048, learning rate 1e-4, SAC buffer 3,000,000,
+30,000 steps before learning, a gradient step per env step, episodes of at most 1,000 steps; the
+rest SB3's defaults) and a policy MLP with two hidden layers and GELU. Every field is a command
+line flag (``--batch-size``) and a YAML key (``batch_size``); the command line wins.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from dance.data.store import SPLITS
+
+ALGORITHMS = ("auto", "ppo", "sac")
+VEC_ENVS = ("subproc", "dummy")
+CONFIG_FILE = "config.yaml"
+
+
+class ConfigError(ValueError):
+    """A bad configuration value or file; the message names the field or file."""
+
+
+def _help(text: str) -> dict[str, str]:
+    return {"help": text}
+
+
+@dataclass
+class TrainConfig:
+    """Everything one training run depends on; saved as ``config.yaml`` in its output folder."""
+
+    env: str = field(default="cartpole", metadata=_help("agent: cartpole, ur5, or any gymnasium env id that renders rgb_array frames"))
+    algo: str = field(default="auto", metadata=_help("ppo, sac, or auto: PPO for discrete actions, SAC for continuous ones"))
+    music: str = field(default="demo-out/corpus/music", metadata=_help("folder of audio files to dance to"))
+    store: str = field(default="demo-out/store", metadata=_help("extracted store whose manifest says which songs are train/test (used when it exists)"))
+    music_split: str | None = field(default="train", metadata=_help("dance only to songs of this split in --store's manifest (songs it does not list are kept); 'none' for all"))
+    reward_url: str = field(default="http://127.0.0.1:8000", metadata=_help("reward service URL"))
+    flow_url: str | None = field(default=None, metadata=_help("flow service URL; when set, flows are computed there and sent to the reward service instead of frames"))
+    api_key: str | None = field(default=None, metadata=_help("API key of the services (also FLOWDANCE_API_KEY)"))
+    ready_timeout: float = field(default=60.0, metadata=_help("seconds to wait for the services to be ready before giving up"))
+    out: str | None = field(default=None, metadata=_help("output folder: config, checkpoints, TensorBoard logs, final model (default: runs/<env>)"))
+    n_envs: int = field(default=4, metadata=_help("parallel envs"))
+    vec_env: str = field(default="subproc", metadata=_help("subproc (one process per env) or dummy (all in this process)"))
+    total_steps: int = field(default=1_000_000, metadata=_help("env steps to train for in total (a resumed run counts its earlier steps)"))
+    seed: int = field(default=0, metadata=_help("random seed of envs and policy"))
+    frame_size: int = field(default=64, metadata=_help("side in pixels of the square frames the agent is seen in"))
+    max_episode_steps: int = field(default=1000, metadata=_help("longest episode"))
+    checkpoint_every: int = field(default=50_000, metadata=_help("env steps between checkpoints"))
+    net_arch: list[int] = field(default_factory=lambda: [256, 256], metadata=_help("hidden layer sizes of the policy and value MLPs, e.g. 256,256"))
+    activation: str = field(default="gelu", metadata=_help("hidden activation: gelu, relu or tanh"))
+    learning_rate: float = field(default=1e-4, metadata=_help("learning rate"))
+    batch_size: int = field(default=2048, metadata=_help("minibatch size"))
+    gamma: float = field(default=0.99, metadata=_help("discount factor"))
+    ppo_n_steps: int = field(default=2048, metadata=_help("PPO: steps per env per rollout"))
+    ppo_n_epochs: int = field(default=10, metadata=_help("PPO: epochs per rollout"))
+    sac_buffer_size: int = field(default=3_000_000, metadata=_help("SAC: replay buffer size"))
+    sac_learning_starts: int = field(default=30_000, metadata=_help("SAC: env steps before learning starts"))
+    sac_train_freq: int = field(default=1, metadata=_help("SAC: env steps between updates"))
+    sac_gradient_steps: int = field(default=1, metadata=_help("SAC: gradient steps per update"))
+    save_replay_buffer: bool = field(default=True, metadata=_help("SAC: save the replay buffer with each checkpoint so that --resume continues exactly"))
+    torch_threads: int = field(default=1, metadata=_help("torch CPU threads of the learner"))
+    device: str = field(default="auto", metadata=_help("torch device of the learner: auto, cpu or cuda"))
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise `ConfigError` naming the first bad field."""
+        if self.algo not in ALGORITHMS:
+            raise ConfigError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
+        if self.vec_env not in VEC_ENVS:
+            raise ConfigError(f"vec_env must be one of {', '.join(VEC_ENVS)}, got {self.vec_env!r}")
+        if self.activation not in ("gelu", "relu", "tanh"):
+            raise ConfigError(f"activation must be gelu, relu or tanh, got {self.activation!r}")
+        positive = ("n_envs", "total_steps", "frame_size", "max_episode_steps", "checkpoint_every", "batch_size",
+                    "ppo_n_steps", "ppo_n_epochs", "sac_buffer_size", "sac_train_freq", "sac_gradient_steps", "torch_threads")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.frame_size < 16:
+            raise ConfigError(f"frame_size must be >= 16, got {self.frame_size}")
+        if self.sac_learning_starts < 0:
+            raise ConfigError(f"sac_learning_starts must be >= 0, got {self.sac_learning_starts}")
+        if not self.net_arch or any(size < 1 for size in self.net_arch):
+            raise ConfigError(f"net_arch needs positive layer sizes, got {self.net_arch}")
+        if not (self.learning_rate > 0 and 0 < self.gamma <= 1):
+            raise ConfigError(f"learning_rate must be > 0 and gamma in (0, 1], got {self.learning_rate} and {self.gamma}")
+        if self.music_split is not None and self.music_split not in SPLITS:
+            raise ConfigError(f"music_split must be one of {', '.join(SPLITS)} or none, got {self.music_split!r}")
+
+    @property
+    def out_dir(self) -> Path:
+        """``out``, or ``runs/<env>`` (the env id made a folder name) when unset."""
+        return Path(self.out) if self.out else Path("runs") / self.env.replace("/", "-").lower()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def save(self, folder: str | Path) -> Path:
+        """Write ``folder/config.yaml``; returns its path."""
+        path = Path(folder) / CONFIG_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+        return path
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"unknown config keys: {', '.join(unknown)}")
+        try:
+            return cls(**values)
+        except TypeError as exc:
+            raise ConfigError(str(exc)) from exc
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainConfig:
+        """Read a YAML file of config keys (a subset is fine: the rest keep their defaults)."""
+        return cls.from_dict(load_yaml(path))
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """A YAML mapping from ``path``; `ConfigError` when it is missing or not a mapping."""
+    path = Path(path)
+    try:
+        values = yaml.safe_load(path.read_text()) or {}
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {path}: {exc.strerror}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config {path} is not valid YAML: {exc}") from exc
+    if not isinstance(values, dict):
+        raise ConfigError(f"config {path} must be a mapping of keys to values")
+    return values

@@ -1,0 +1,277 @@
+"""Teach an agent to dance: ``python -m clients.rl.train cartpole|ur5|--env <gym id>``.
+
+The reward comes from the reward service alone (paper §3.2): envs run in worker processes, one
+`DanceRewardVecEnv` in this process asks the service for all envs' similarities once per step.
+PPO for discrete actions, SAC for continuous ones. Writes into ``--out``: ``config.yaml``,
+``checkpoints/model_<steps>_steps.zip`` (+ SAC replay buffer), TensorBoard logs in ``tb/`` and
+the final ``model.zip``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import os
+import re
+import sys
+import time
+import types
+import typing
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
+from tqdm import tqdm
+
+from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig, load_yaml
+from clients.rl.envs import SHORT_NAMES, make_dance_env
+from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
+from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
+from clients.rl.reward_wrapper import DanceRewardVecEnv
+
+ACTIVATIONS = {"gelu": torch.nn.GELU, "relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
+ALGORITHM_CLASSES = {"ppo": PPO, "sac": SAC}
+CHECKPOINT = re.compile(r"^model_(\d+)_steps\.zip$")
+RECENT = 1000
+"""Steps the logged similarity and penalty are averaged over."""
+
+
+class TrainError(RuntimeError):
+    """A problem the user can fix (bad env, nothing to resume); reported without a traceback."""
+
+
+def algorithm_for(config: TrainConfig, action_space: gym.Space) -> str:
+    """``config.algo``, or for ``auto`` PPO with discrete actions and SAC with continuous ones."""
+    if config.algo != "auto":
+        return config.algo
+    return "sac" if isinstance(action_space, gym.spaces.Box) else "ppo"
+
+
+def connect(config: TrainConfig) -> tuple[RewardClient, FlowClient | None]:
+    """Clients of the services, once they answer ready (`ServiceUnavailable` otherwise)."""
+    api_key = config.api_key or os.environ.get("FLOWDANCE_API_KEY")
+    reward = RewardClient(config.reward_url, api_key=api_key)
+    reward.wait_ready(timeout=config.ready_timeout)
+    flow = None
+    if config.flow_url:
+        flow = FlowClient(config.flow_url, api_key=api_key)
+        flow.wait_ready(timeout=config.ready_timeout)
+    return reward, flow
+
+
+def load_library(config: TrainConfig, client: RewardClient) -> MusicLibrary:
+    """Register the configured songs (the train split when the store says which those are)."""
+    files = audio_files(config.music)
+    if config.music_split is not None:
+        files = keep_split(files, config.store, config.music_split)
+    return MusicLibrary.register(client, files)
+
+
+def make_vec_env(config: TrainConfig, library: MusicLibrary, client: RewardClient, flow: FlowClient | None) -> VecEnv:
+    """``n_envs`` dancers (in subprocesses unless ``vec_env`` is dummy) under the reward wrapper."""
+    make = functools.partial(
+        make_dance_env, config.env, tracks=library.episodes(), frame_size=config.frame_size, max_steps=config.max_episode_steps
+    )
+    try:
+        make().close()  # fail here, with a clear message, rather than inside a worker
+    except (gym.error.Error, ValueError) as exc:
+        raise TrainError(f"cannot make env {config.env!r}: {exc}") from exc
+    vec_cls = SubprocVecEnv if config.vec_env == "subproc" and config.n_envs > 1 else DummyVecEnv
+    venv = vec_cls([make] * config.n_envs)
+    venv.seed(config.seed)
+    return VecMonitor(DanceRewardVecEnv(venv, client, library, flow_client=flow))
+
+
+def make_model(config: TrainConfig, venv: VecEnv, algo: str) -> BaseAlgorithm:
+    """A fresh PPO or SAC with the config's hyperparameters and a GELU MLP policy."""
+    common = dict(
+        policy="MlpPolicy",
+        env=venv,
+        learning_rate=config.learning_rate,
+        batch_size=config.batch_size,
+        gamma=config.gamma,
+        policy_kwargs=dict(net_arch=list(config.net_arch), activation_fn=ACTIVATIONS[config.activation]),
+        tensorboard_log=str(config.out_dir / "tb"),
+        seed=config.seed,
+        device=config.device,
+        verbose=0,
+    )
+    if algo == "ppo":
+        return PPO(n_steps=config.ppo_n_steps, n_epochs=config.ppo_n_epochs, **common)
+    return SAC(
+        buffer_size=config.sac_buffer_size,
+        learning_starts=config.sac_learning_starts,
+        train_freq=config.sac_train_freq,
+        gradient_steps=config.sac_gradient_steps,
+        **common,
+    )
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    """The checkpoint with the most steps in ``out/checkpoints``, or None."""
+    found = [(int(m.group(1)), p) for p in (out / "checkpoints").glob("model_*_steps.zip") if (m := CHECKPOINT.match(p.name))]
+    return max(found)[1] if found else None
+
+
+class DanceProgress(BaseCallback):
+    """tqdm bar over env steps, and TensorBoard scalars of the dance reward's parts.
+
+    Logs ``dance/similarity``, ``dance/penalty`` and ``dance/reward_scale`` (means over the last
+    `RECENT` env steps); SB3 itself logs the episode reward (``rollout/ep_rew_mean``) and
+    steps/s (``time/fps``).
+    """
+
+    def __init__(self, total_steps: int):
+        super().__init__()
+        self.total_steps = total_steps
+        self.recent = {key: deque(maxlen=RECENT) for key in ("similarity", "penalty", "reward_scale")}
+        self._bar: tqdm | None = None
+        self._start = 0.0
+
+    def _on_training_start(self) -> None:
+        self._bar = tqdm(total=self.total_steps, initial=self.num_timesteps, unit="step", desc="training", dynamic_ncols=True)
+        self._start = time.monotonic()
+
+    def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            for key, value in info.get("dance", {}).items():
+                self.recent[key].append(value)
+        self._bar.update(self.training_env.num_envs)
+        if self.n_calls % 50 == 0 and self.recent["similarity"]:
+            self._bar.set_postfix(similarity=f"{np.mean(self.recent['similarity']):.3f}", refresh=False)
+        return True
+
+    def _on_rollout_end(self) -> None:
+        for key, values in self.recent.items():
+            if values:
+                self.logger.record(f"dance/{key}", float(np.mean(values)))
+
+    def _on_training_end(self) -> None:
+        self._bar.close()
+
+
+def train(config: TrainConfig, resume: bool = False) -> Path:
+    """Train (or continue) the run in ``config.out_dir``; returns the final model's path."""
+    out = config.out_dir
+    checkpoint = latest_checkpoint(out) if resume else None
+    if resume and checkpoint is None:
+        raise TrainError(f"nothing to resume: no checkpoints in {out / 'checkpoints'}")
+    torch.set_num_threads(config.torch_threads)
+    client, flow = connect(config)
+    library = load_library(config, client)
+    venv = make_vec_env(config, library, client, flow)
+    try:
+        algo = algorithm_for(config, venv.action_space)
+        if checkpoint is not None:
+            model = ALGORITHM_CLASSES[algo].load(checkpoint, env=venv, device=config.device, tensorboard_log=str(out / "tb"))
+            buffer = checkpoint.with_name(checkpoint.name.replace("model_", "model_replay_buffer_").replace(".zip", ".pkl"))
+            if algo == "sac" and buffer.is_file():
+                model.load_replay_buffer(buffer)
+            tqdm.write(f"resuming {checkpoint} at step {model.num_timesteps}")
+        else:
+            model = make_model(config, venv, algo)
+        config.save(out)
+        remaining = config.total_steps - model.num_timesteps
+        if remaining > 0:
+            checkpoints = CheckpointCallback(
+                save_freq=max(config.checkpoint_every // config.n_envs, 1),
+                save_path=str(out / "checkpoints"),
+                name_prefix="model",
+                save_replay_buffer=algo == "sac" and config.save_replay_buffer,
+            )
+            model.learn(
+                total_timesteps=remaining,
+                callback=CallbackList([checkpoints, DanceProgress(config.total_steps)]),
+                reset_num_timesteps=checkpoint is None,
+                tb_log_name=algo,
+            )
+        final = out / "model.zip"
+        model.save(final)
+        return final
+    finally:
+        venv.close()
+        client.close()
+        if flow is not None:
+            flow.close()
+
+
+def _flag_type(annotation: Any):
+    """argparse ``type`` for a config field annotation (``list[int]`` takes ``256,256``)."""
+    if typing.get_origin(annotation) is list:
+        return lambda text: [int(part) for part in text.split(",") if part.strip()]
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):  # ``str | None``: "none" clears it
+        return lambda text: None if text.lower() == "none" else text
+    return {"int": int, "float": float, "str": str}[annotation if isinstance(annotation, str) else annotation.__name__]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m clients.rl.train",
+        description=__doc__.split("\n\n")[0] + " Services must be running: python -m services.reward (and services.flow with --flow-url).",
+        epilog="Every option can also be set in the YAML file given with --config (keys with underscores, "
+        "e.g. batch_size: 256); options on the command line win. Defaults are the paper's.",
+    )
+    parser.add_argument("agent", nargs="?", choices=sorted(SHORT_NAMES), help="the agent to train (or use --env)")
+    parser.add_argument("--config", type=Path, help="YAML file of config keys")
+    parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out, with the config saved there")
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        shown = ",".join(map(str, default)) if isinstance(default, list) else default
+        if hints[f.name] is bool:
+            kind = dict(type=lambda t: t.lower() in ("1", "true", "yes"), metavar="BOOL")
+        else:
+            kind = dict(type=_flag_type(hints[f.name]))
+        # SUPPRESS: only flags actually given reach the namespace, so "--flow-url none" can clear a YAML value.
+        parser.add_argument(flag, default=argparse.SUPPRESS, help=f"{f.metadata['help']} (default: {shown})", **kind)
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """Defaults < the run's saved config (with --resume) < --config YAML < command line."""
+    values: dict[str, Any] = {}
+    given = vars(args)
+    cli = {f.name: given[f.name] for f in dataclasses.fields(TrainConfig) if f.name in given}
+    if args.agent:
+        if "env" in cli:
+            raise ConfigError("give the agent either as a name or with --env, not both")
+        cli["env"] = args.agent
+    if args.resume:
+        out = Path(cli.get("out") or TrainConfig(**{k: v for k, v in cli.items() if k == "env"}).out_dir)
+        saved = out / CONFIG_FILE
+        if not saved.is_file():
+            raise ConfigError(f"nothing to resume: {saved} does not exist")
+        values.update(load_yaml(saved))
+    if args.config:
+        values.update(load_yaml(args.config))
+    values.update(cli)
+    return TrainConfig.from_dict(values)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_args(args)
+        final = train(config, resume=args.resume)
+    except (ConfigError, MusicLibraryError, ServiceError, TrainError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; continue with --resume from the last checkpoint", file=sys.stderr)
+        return 130
+    print(f"wrote {final}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,126 @@
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import yaml
+from stable_baselines3 import PPO, SAC
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from clients.rl import train
+from clients.rl.config import ConfigError, TrainConfig
+
+
+SHORT_PPO = ["--n-envs", "4", "--vec-env", "dummy", "--frame-size", "32", "--ppo-n-steps", "128", "--batch-size", "256",
+             "--ppo-n-epochs", "1", "--net-arch", "32,32", "--checkpoint-every", "512"]
+
+
+def tensorboard_tags(folder):
+    tags = set()
+    for events in folder.rglob("events.out.tfevents.*"):
+        accumulator = EventAccumulator(str(events))
+        accumulator.Reload()
+        tags |= set(accumulator.Tags()["scalars"])
+    return tags
+
+
+def test_help_documents_every_config_field(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        train.main(["--help"])
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    for f in dataclasses.fields(TrainConfig):
+        assert "--" + f.name.replace("_", "-") in text
+    for flag in ("--config", "--resume", "cartpole", "ur5"):
+        assert flag in text
+
+
+def test_paper_defaults():
+    config = TrainConfig()
+    assert (config.batch_size, config.learning_rate, config.net_arch, config.activation) == (2048, 1e-4, [256, 256], "gelu")
+    assert (config.sac_buffer_size, config.sac_learning_starts, config.sac_train_freq, config.sac_gradient_steps) == (3_000_000, 30_000, 1, 1)
+    assert config.max_episode_steps == 1000
+
+
+def test_yaml_overrides_defaults_and_the_command_line_overrides_yaml(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump({"batch_size": 256, "learning_rate": 3e-4, "net_arch": [64, 64], "env": "ur5"}))
+    args = train.build_parser().parse_args(["--config", str(path), "--batch-size", "128", "--music-split", "none"])
+    config = train.config_from_args(args)
+    assert (config.batch_size, config.learning_rate, config.net_arch, config.env) == (128, 3e-4, [64, 64], "ur5")
+    assert config.music_split is None and config.out_dir.name == "ur5"
+    path.write_text("bach_size: 3\n")
+    with pytest.raises(ConfigError, match="bach_size"):
+        train.config_from_args(train.build_parser().parse_args(["--config", str(path)]))
+
+
+def test_bad_values_are_reported_without_a_traceback(capsys, tmp_path):
+    assert train.main(["cartpole", "--n-envs", "0"]) == 2
+    assert "n_envs must be >= 1" in capsys.readouterr().err
+    assert train.main(["cartpole", "--resume", "--out", str(tmp_path / "nothing")]) == 2
+    assert "nothing to resume" in capsys.readouterr().err
+
+
+def test_unreachable_reward_service_gives_a_clear_message(capsys, music_dir, tmp_path, unused_port):
+    url = f"http://127.0.0.1:{unused_port}"
+    code = train.main(["cartpole", "--reward-url", url, "--ready-timeout", "0.5", "--music", str(music_dir), "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "reward service" in err and url in err and "unreachable" in err and "python -m services.reward" in err
+    assert "Traceback" not in err
+
+
+def test_algorithm_follows_the_action_space():
+    auto = TrainConfig()
+    assert train.algorithm_for(auto, gym.spaces.Discrete(2)) == "ppo"
+    assert train.algorithm_for(auto, gym.spaces.Box(-1, 1, (7,))) == "sac"
+    assert train.algorithm_for(TrainConfig(algo="ppo"), gym.spaces.Box(-1, 1, (7,))) == "ppo"
+
+
+def test_short_ppo_run_checkpoints_logs_and_resumes(reward_url, music_dir, tmp_path):
+    out = tmp_path / "run"
+    common = ["--reward-url", reward_url, "--music", str(music_dir), "--out", str(out)]
+    assert train.main(["cartpole", *common, *SHORT_PPO, "--total-steps", "1536"]) == 0
+    checkpoints = sorted(p.name for p in (out / "checkpoints").glob("*.zip"))
+    assert checkpoints == ["model_1024_steps.zip", "model_1536_steps.zip", "model_512_steps.zip"]
+    saved = TrainConfig.load(out / "config.yaml")
+    assert (saved.total_steps, saved.n_envs, saved.net_arch, saved.reward_url) == (1536, 4, [32, 32], reward_url)
+    model = PPO.load(out / "model.zip")
+    assert model.num_timesteps == 1536 and model.observation_space.shape == (512 + 5,)
+    assert isinstance(model.policy.mlp_extractor.policy_net[1], torch.nn.GELU)
+    tags = tensorboard_tags(out / "tb")
+    assert {"dance/similarity", "dance/penalty", "rollout/ep_rew_mean", "time/fps"} <= tags
+
+    # Resume: the saved config is the base, the command line raises the step budget.
+    assert train.main(["--resume", "--out", str(out), "--reward-url", reward_url, "--total-steps", "2048"]) == 0
+    assert (out / "checkpoints" / "model_2048_steps.zip").is_file()
+    resumed = PPO.load(out / "model.zip")
+    assert resumed.num_timesteps == 2048
+    first = PPO.load(out / "checkpoints" / "model_1536_steps.zip")
+    assert not np.allclose(
+        first.policy.action_net.weight.detach().numpy(), resumed.policy.action_net.weight.detach().numpy()
+    )  # it kept learning from where it stopped
+
+
+def test_any_gym_env_trains_with_sac_through_the_services(reward_url, music_dir, tmp_path):
+    out = tmp_path / "pendulum"
+    args = ["--env", "Pendulum-v1", "--reward-url", reward_url, "--music", str(music_dir), "--out", str(out), "--n-envs", "2",
+            "--vec-env", "dummy", "--frame-size", "32", "--total-steps", "200", "--sac-learning-starts", "100",
+            "--batch-size", "32", "--sac-buffer-size", "1000", "--net-arch", "32,32", "--checkpoint-every", "100"]
+    assert train.main(args) == 0
+    model = SAC.load(out / "model.zip")
+    assert model.num_timesteps == 200 and model.observation_space.shape == (512 + 3,)
+    assert (out / "checkpoints" / "model_replay_buffer_200_steps.pkl").is_file()
+
+
+@pytest.mark.robosuite
+def test_ur5_trains_end_to_end_with_sac(reward_url, music_dir, tmp_path):
+    out = tmp_path / "ur5"
+    args = ["ur5", "--reward-url", reward_url, "--music", str(music_dir), "--out", str(out), "--n-envs", "2",
+            "--frame-size", "32", "--total-steps", "120", "--sac-learning-starts", "60", "--batch-size", "32",
+            "--sac-buffer-size", "1000", "--net-arch", "32,32", "--checkpoint-every", "60"]
+    assert train.main(args) == 0
+    model = SAC.load(out / "model.zip")
+    assert model.num_timesteps == 120 and model.action_space.shape == (7,)
+    assert model.observation_space.shape == (512 + 27,)
