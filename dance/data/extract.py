@@ -10,10 +10,9 @@ and a rerun skips the videos that are already done.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -22,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dance.data.aist import AistEntry, AistError, AistWarning, build_index, split_by_music
-from dance.data.store import MANIFEST, StoreError, remove_partial_files, save_json, save_npy
+from dance.data.store import MANIFEST, StoreError, claim_config, remove_partial_files, save_json, save_npy
 from dance.flow import FlowBackend, FlowError, get_backend
 from dance.music import FEATURE_VERSION, FPS, MusicError, MusicFeatures, music_features
 
@@ -160,7 +159,7 @@ def extract(config: ExtractConfig, out: Path, progress: bool = True) -> dict:
     train, test = split_by_music(entries, config.test_fraction, config.seed)
     split = {e.music_id: "train" for e in train} | {e.music_id: "test" for e in test}
     backend = get_backend(config.backend, **config.backend_options())
-    _claim(out, config)
+    claim_config(out / CONFIG_FILE, config, RUN_ONLY_FIELDS)
     remove_partial_files(out)
 
     videos, skipped = [], []
@@ -238,23 +237,6 @@ def _music_record(entry: AistEntry, out: Path, split: str) -> dict:
         features = music_features(entry.music)
         features.save(path)
     return {"path": rel, "split": split, "frames": int(len(features.features)), "bpm": features.bpm}
-
-
-def _claim(out: Path, config: ExtractConfig) -> None:
-    """Record the config in the store; refuse to mix into a store made with other settings."""
-    path = out / CONFIG_FILE
-    wanted = json.loads(json.dumps(asdict(config)))
-    if path.is_file():
-        existing = json.loads(path.read_text())
-        changed = sorted(k for k in wanted if k not in RUN_ONLY_FIELDS and existing.get(k) != wanted[k])
-        if changed:
-            raise StoreError(
-                f"{out} was extracted with other settings ({', '.join(changed)} differ); "
-                "choose another --out or delete that store"
-            )
-        return
-    out.mkdir(parents=True, exist_ok=True)
-    save_json(path, wanted)
 
 
 def main(argv: list[str] | None = None) -> int:

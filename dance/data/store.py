@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import tempfile
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -113,3 +114,24 @@ def remove_partial_files(root: Path) -> int:
     for p in stale:
         p.unlink()
     return len(stale)
+
+
+class ConfigMismatch(ValueError):
+    """A folder that was made with other settings than the ones asked for now."""
+
+
+def claim_config(path: Path, config: Any, run_only: tuple[str, ...] = ()) -> None:
+    """Save the dataclass ``config`` as JSON at ``path``, or, when a config is already there,
+    raise ConfigMismatch unless it agrees on every field outside ``run_only``: a rerun may finish
+    a folder but never mix two settings in it."""
+    wanted = json.loads(json.dumps(asdict(config)))
+    if path.is_file():
+        existing = json.loads(path.read_text())
+        changed = sorted(k for k in wanted.keys() | existing.keys() if k not in run_only and existing.get(k) != wanted.get(k))
+        if changed:
+            raise ConfigMismatch(
+                f"{path.parent} was made with other settings ({', '.join(changed)} differ, see {path}); "
+                "choose another output folder or delete that one"
+            )
+        return
+    save_json(path, wanted)

@@ -12,16 +12,15 @@ several rendered dancers (dance.data.synth_dancer)::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from dance.data import synth_dancer
-from dance.data.store import atomic_write, remove_partial_files, save_json, save_npy
+from dance.data.store import ConfigMismatch, atomic_write, claim_config, remove_partial_files, save_npy
 from dance.data.synth_music import GENRES, synth_track
 from dance.music import tempo_prior
 
@@ -108,7 +107,7 @@ def plan_corpus(config: SynthConfig) -> list[VideoPlan]:
 def build_corpus(out: Path, config: SynthConfig, progress: bool = True) -> list[VideoPlan]:
     """Write the corpus of ``config`` under ``out``; videos already there are kept (resumable)."""
     plans = plan_corpus(config)
-    _claim(out, config)
+    claim_config(out / CONFIG_FILE, config)
     remove_partial_files(out)
     pool_rng = np.random.default_rng([config.seed, 1])
     pool = [
@@ -130,31 +129,12 @@ def build_corpus(out: Path, config: SynthConfig, progress: bool = True) -> list[
             continue
         track = tracks[song.music_id]
         # A per-video seed: the same dancer dances each song differently.
-        dancer = _with_seed(pool[plan.dancer_index], plan.seed)
+        dancer = replace(pool[plan.dancer_index], seed=plan.seed)
         joints = synth_dancer.dance(track.beat_times, track.accents, track.energy, song.genre, dancer, n_frames)
         save_npy(joints_file, joints)
         frames = synth_dancer.render(joints, dancer, config.width, config.height)
         atomic_write(video, lambda tmp: synth_dancer.write_video(tmp, frames, config.width, config.height))
     return plans
-
-
-def _with_seed(dancer: synth_dancer.Dancer, seed: int) -> synth_dancer.Dancer:
-    return synth_dancer.Dancer(**{**asdict(dancer), "seed": seed})
-
-
-def _claim(out: Path, config: SynthConfig) -> None:
-    """Record the config in ``out``; refuse a folder that another config built."""
-    path = out / CONFIG_FILE
-    wanted = json.loads(json.dumps(asdict(config)))
-    if path.is_file():
-        existing = json.loads(path.read_text())
-        if existing != wanted:
-            raise SynthError(
-                f"{out} holds a corpus built with other settings ({path}); "
-                "choose another --out or delete that folder"
-            )
-        return
-    save_json(path, wanted)
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -190,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     try:
         plans = build_corpus(args.out, config)
-    except (SynthError, OSError) as exc:
+    except (SynthError, ConfigMismatch, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {len(plans)} videos of {config.songs} songs to {args.out}")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dance.data import synth_dancer
-from dance.data.extract import ExtractConfig, extract, main, read_frames, resize_flow, stored_size
+from dance.data.extract import main, read_frames, resize_flow, stored_size
 from dance.data.store import Store, StoreError
 from dance.metrics import beat_align_score, kinematic_beats
 from dance.music import FEATURE_VERSION

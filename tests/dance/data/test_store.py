@@ -81,3 +81,24 @@ def test_music_round_trips_through_the_store(store_dir):
     music = Store(store_dir).music("mBR0")
     np.testing.assert_array_equal(music.features, features)
     assert music.beats.tolist() == [1, 3] and music.bpm == 120.0
+
+
+def test_claim_config_refuses_other_settings_but_not_run_only_ones(tmp_path):
+    from dataclasses import dataclass
+
+    from dance.data.store import ConfigMismatch, claim_config
+
+    @dataclass
+    class Config:
+        size: int = 64
+        workers: int = 1
+
+    path = tmp_path / "config.json"
+    claim_config(path, Config())
+    assert json.loads(path.read_text()) == {"size": 64, "workers": 1}
+    claim_config(path, Config())
+    claim_config(path, Config(workers=4), run_only=("workers",))
+    with pytest.raises(ConfigMismatch, match="size differ"):
+        claim_config(path, Config(size=32), run_only=("workers",))
+    with pytest.raises(ConfigMismatch, match="workers differ"):
+        claim_config(path, Config(workers=4))
