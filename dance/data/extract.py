@@ -42,6 +42,7 @@ class ExtractConfig:
     raft_updates: int = 12
     device: str | None = None
     short_side: int = 64
+    flow_side: int | None = None  # shrink frames to this short side before the flow (None: as decoded)
     chunk: int = 64  # frame pairs per backend call
     test_fraction: float = 0.2
     seed: int = 0
@@ -112,13 +113,16 @@ def read_frames(path: Path, fps: float = FPS) -> Iterator[np.ndarray]:
         raise VideoError(f"{path}: no decodable frames")
 
 
-def video_flow(path: Path, backend: FlowBackend, short_side: int, chunk: int) -> tuple[np.ndarray, tuple[int, int]]:
+def video_flow(
+    path: Path, backend: FlowBackend, short_side: int, chunk: int, flow_side: int | None = None
+) -> tuple[np.ndarray, tuple[int, int]]:
     """Float16 (T, 2, h, w) flow of a video at the stored size (row 0 zeros) and the source
-    (width, height)."""
+    (width, height). With ``flow_side``, frames with a longer short side are first shrunk to it,
+    so the backend works on (e.g.) 256 px rather than full HD."""
     rows: list[np.ndarray] = []
     previous = None
     batch: list[np.ndarray] = []
-    size = source = None
+    size = source = work = None
 
     def flush() -> None:
         nonlocal previous
@@ -134,9 +138,11 @@ def video_flow(path: Path, backend: FlowBackend, short_side: int, chunk: int) ->
         if source is None:
             source = (frame.shape[1], frame.shape[0])
             size = stored_size(*source, short_side)
+            if flow_side is not None and min(source) > flow_side:
+                work = stored_size(*source, flow_side)
         elif (frame.shape[1], frame.shape[0]) != source:
             raise VideoError(f"{path}: frame size changes mid-video")
-        batch.append(frame)
+        batch.append(frame if work is None else cv2.resize(frame, work, interpolation=cv2.INTER_AREA))
         if len(batch) == chunk:
             flush()
     if batch:
@@ -151,6 +157,8 @@ def extract(config: ExtractConfig, out: Path, progress: bool = True) -> dict:
     """Build (or finish) the store at ``out`` from ``config.corpus``; returns the manifest."""
     if config.short_side < 8:
         raise StoreError("--short-side must be at least 8 pixels")
+    if config.flow_side is not None and config.flow_side < config.short_side:
+        raise StoreError("--flow-side must be at least --short-side")
     if config.chunk < 1:
         raise StoreError("--chunk must be >= 1")
     entries = build_index(config.corpus, config.situation, config.camera, config.strict)
@@ -202,7 +210,7 @@ def _video_record(entry: AistEntry, out: Path, backend: FlowBackend, config: Ext
     flow_file = out / flow_rel
     flow = _existing(flow_file)
     if flow is None:
-        flow, (width, height) = video_flow(entry.video, backend, config.short_side, config.chunk)
+        flow, (width, height) = video_flow(entry.video, backend, config.short_side, config.chunk, config.flow_side)
         if entry.joints is not None:
             joints = np.load(entry.joints).astype(np.float32)
             h, w = flow.shape[2:]
@@ -254,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--raft-updates", type=int, default=d.raft_updates, help="RAFT refinement iterations (default: %(default)s)")
     parser.add_argument("--device", default=None, help="torch device for RAFT (default: cuda if available, else cpu)")
     parser.add_argument("--short-side", type=int, default=d.short_side, help="stored flow's shorter side in pixels (default: %(default)s)")
+    parser.add_argument("--flow-side", type=int, default=None, help="compute flow on frames shrunk to this short side (default: the video's own size; e.g. 256 for full-HD AIST videos)")
     parser.add_argument("--chunk", type=int, default=d.chunk, help="frame pairs per flow call (default: %(default)s)")
     parser.add_argument("--test-fraction", type=float, default=d.test_fraction, help="fraction of music ids held out as test songs (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of the train/test split (default: %(default)s)")
@@ -264,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     config = ExtractConfig(
         corpus=str(args.corpus.resolve()), backend=args.backend, dis_preset=args.preset, raft_model=args.raft_model,
         raft_weights=args.raft_weights, raft_updates=args.raft_updates, device=args.device,
-        short_side=args.short_side, chunk=args.chunk, test_fraction=args.test_fraction, seed=args.seed,
+        short_side=args.short_side, flow_side=args.flow_side, chunk=args.chunk, test_fraction=args.test_fraction, seed=args.seed,
         situation=args.situation, camera=args.camera, strict=args.strict,
     )  # fmt: skip
     try:

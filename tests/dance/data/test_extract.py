@@ -12,6 +12,7 @@ import pytest
 from dance.data import synth_dancer
 from dance.data.extract import main, read_frames, resize_flow, stored_size
 from dance.data.store import Store, StoreError
+from dance.data.synth_music import synth_track
 from dance.metrics import beat_align_score, kinematic_beats
 from dance.music import FEATURE_VERSION
 
@@ -115,12 +116,20 @@ def test_corrupt_video_is_reported_and_skipped(tiny_corpus, tmp_path, capsys):
     _small_corpus(tiny_corpus, tmp_path / "c", 1)
     (tmp_path / "c" / "videos" / "gLO_sBM_c01_d09_mLO0_ch01.mp4").write_bytes(b"not a video" * 100)
     (tmp_path / "c" / "music" / "mLO0.wav").write_bytes(b"")  # the music of the broken video
+    # A good video whose music is broken: skipped too, for want of music features.
+    good = next((tmp_path / "c" / "videos").glob("gBR*.mp4"))
+    shutil.copy(good, tmp_path / "c" / "videos" / "gKR_sBM_c01_d09_mKR0_ch01.mp4")
+    (tmp_path / "c" / "music" / "mKR0.wav").write_bytes(b"RIFF not really")
     code = main(["--corpus", str(tmp_path / "c"), "--out", str(tmp_path / "s"), "--short-side", "24"])
     captured = capsys.readouterr()
     assert code == 0
-    assert "gLO_sBM_c01_d09_mLO0_ch01" in captured.err and "skipped" in captured.out
+    assert "gLO_sBM_c01_d09_mLO0_ch01" in captured.err and "mKR0" in captured.err and "2 skipped" in captured.out
     store = Store(tmp_path / "s")
-    assert len(store.videos()) == 1 and store.manifest["skipped"][0]["video_id"] == "gLO_sBM_c01_d09_mLO0_ch01"
+    assert [v["video_id"] for v in store.videos()] == [good.stem]
+    skipped = {s["video_id"]: s["reason"] for s in store.manifest["skipped"]}
+    assert set(skipped) == {"gLO_sBM_c01_d09_mLO0_ch01", "gKR_sBM_c01_d09_mKR0_ch01"}
+    assert "mKR0.wav" in skipped["gKR_sBM_c01_d09_mKR0_ch01"]
+    assert set(store.manifest["music"]) == {store.videos()[0]["music_id"]}
 
 
 def test_killed_extraction_resumes_to_a_complete_store(tiny_corpus, tmp_path):
@@ -168,3 +177,20 @@ def test_cli_help_and_errors(tiny_corpus, tiny_store, tmp_path, capsys):
     ]:
         code = main(["--out", str(tmp_path / "s"), *args])
         assert code == 2 and message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flow_side", [None, 64])
+def test_a_translating_texture_is_stored_at_the_rescaled_speed(tmp_path, flow_side):
+    # Content moving 2 px/frame at 128 px is 0.5 px/frame when stored at 32 px, whatever size the
+    # flow was computed at.
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (128, 400)).astype(np.float32), (0, 0), 2.5)
+    texture = ((texture - texture.min()) / np.ptp(texture) * 255).astype(np.uint8)
+    frames = [np.repeat(texture[:, 200 - 2 * t : 328 - 2 * t, None], 3, axis=2) for t in range(40)]
+    corpus = tmp_path / "c"
+    synth_dancer.write_video(corpus / "videos" / "gBR_sBM_c01_d01_mBR0_ch01.mp4", iter(frames), 128, 128)
+    synth_track(corpus / "music" / "mBR0.wav", 80, "BR", 2.0, seed=0)
+    args = ["--corpus", str(corpus), "--out", str(tmp_path / "s"), "--short-side", "32", "--test-fraction", "0"]
+    assert main(args + ([] if flow_side is None else ["--flow-side", str(flow_side)])) == 0
+    flow = Store(tmp_path / "s").flows("gBR_sBM_c01_d01_mBR0_ch01")[1:, :, 4:-4, 4:-4].astype(np.float32)
+    assert abs(np.median(flow[:, 0]) - 0.5) < 0.08 and abs(np.median(flow[:, 1])) < 0.08
