@@ -161,14 +161,18 @@ def _trimmed(music: MusicFeatures, frames: int) -> MusicFeatures:
 
 
 def write_video(performance: Performance, path: str | Path) -> Path:
-    """H.264 MP4 of the frames at 60 FPS with the song muxed in as AAC (imageio-ffmpeg's binary)."""
+    """H.264 MP4 of the frames at 60 FPS with the song muxed in as AAC (imageio-ffmpeg's binary).
+
+    The file lasts exactly as long as the frames: a longer song is cut, and a song shorter by
+    the last partial music frame does not cost the last video frame (as ``-shortest`` would).
+    """
     import imageio_ffmpeg
 
     path = Path(path)
     height, width = performance.frames.shape[1:3]
     writer = imageio_ffmpeg.write_frames(
         str(path), (width, height), fps=performance.fps, audio_path=str(performance.audio), audio_codec="aac",
-        macro_block_size=1, output_params=["-shortest"], ffmpeg_log_level="error",
+        macro_block_size=1, output_params=["-t", f"{len(performance.frames) / performance.fps:.4f}"], ffmpeg_log_level="error",
     )
     writer.send(None)
     for frame in performance.frames:

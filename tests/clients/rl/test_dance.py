@@ -1,0 +1,103 @@
+import json
+import re
+import subprocess
+
+import imageio_ffmpeg
+import matplotlib.image
+import numpy as np
+import pytest
+
+from clients.rl import dance, train
+from clients.rl.dance import Performance, flow_speed, media_streams, plot_speed, write_video
+from dance.music import MusicFeatures
+
+
+@pytest.fixture(scope="module")
+def policy(reward_url, music_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("policy")
+    args = ["cartpole", "--reward-url", reward_url, "--music", str(music_dir), "--out", str(out), "--n-envs", "2",
+            "--vec-env", "dummy", "--frame-size", "32", "--total-steps", "256", "--ppo-n-steps", "128",
+            "--batch-size", "128", "--ppo-n-epochs", "1", "--net-arch", "16,16"]
+    assert train.main(args) == 0
+    return out / "model.zip"
+
+
+def duration_s(path) -> float:
+    report = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)], capture_output=True, text=True).stderr
+    h, m, s = re.search(r"Duration: (\d+):(\d+):([\d.]+)", report).groups()
+    return 3600 * int(h) + 60 * int(m) + float(s)
+
+
+def test_dance_writes_a_playable_mp4_with_sound_a_plot_and_metrics(policy, reward_url, music_dir, tmp_path):
+    out = tmp_path / "dance"
+    song = music_dir / "mBR0.wav"
+    assert dance.main(["--policy", str(policy), "--audio", str(song), "--out", str(out), "--reward-url", reward_url, "--video-size", "96"]) == 0
+    video = out / "dance.mp4"
+    assert media_streams(video) == ["Video", "Audio"]
+    assert duration_s(video) == pytest.approx(361 / 60, abs=0.05)  # the whole 6 s song is performed
+    # Playable: decode every frame back with ffmpeg.
+    reader = imageio_ffmpeg.read_frames(str(video))
+    meta = next(reader)
+    assert meta["size"] == (96, 96) and meta["fps"] == 60
+    assert sum(1 for _ in reader) == 361
+    plot = matplotlib.image.imread(out / "speed.png")
+    assert plot.shape[0] > 100 and plot.shape[1] > 300
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == 361 and metrics["bpm"] == 80.0 and metrics["env"] == "cartpole"
+    assert set(metrics["beat"]) == {"f1_16", "f1_32", "f1_64", "align"} and set(metrics["peak"]) == set(metrics["beat"])
+    assert all(0.0 <= v <= 1.0 for v in metrics["beat"].values())
+    assert (out / "dance_config.yaml").is_file()
+
+
+def test_bad_inputs_are_reported_without_a_traceback(policy, reward_url, tmp_path, capsys):
+    assert dance.main(["--policy", str(tmp_path / "none.zip"), "--audio", "x.wav", "--out", str(tmp_path), "--env", "cartpole",
+                       "--reward-url", reward_url]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    not_audio = tmp_path / "song.wav"
+    not_audio.write_text("not a wav")
+    assert dance.main(["--policy", str(policy), "--audio", str(not_audio), "--out", str(tmp_path), "--reward-url", reward_url]) == 2
+    err = capsys.readouterr().err
+    assert "song.wav" in err and "Traceback" not in err
+
+
+def _performance(speeds, beats, audio, bpm=120.0):
+    n = len(speeds)
+    music = MusicFeatures(np.zeros((n, 35), np.float32), np.asarray(beats, np.int64), np.asarray(beats, np.int64), bpm, 60.0, "test")
+    return Performance(np.zeros((n, 16, 16, 3), np.uint8), np.asarray(speeds, float), "test", music, np.zeros(n - 1), [], audio)
+
+
+def test_scores_see_kinematic_beats_on_the_music_beats(music_dir):
+    # Speed |sin|: minima every 30 frames (at 0, 30, 60, ...); 120 BPM beats fall every 30 frames.
+    t = np.arange(300)
+    speeds = np.abs(np.sin(np.pi * t / 30)) + 0.1
+    on_beat = _performance(speeds, np.arange(30, 300, 30), music_dir / "mBR0.wav").scores()
+    assert on_beat["kinematic_beats"] == 9  # 30..270; the curve's ends are never beats
+    assert on_beat["beat"]["align"] == pytest.approx(1.0) and on_beat["beat"]["f1_64"] == pytest.approx(1.0)
+    # Beats shifted by half a beat period (15 frames): d = 15, exp(-15² / 18) ≈ 0.
+    off_beat = _performance(speeds, np.arange(15, 300, 30), music_dir / "mBR0.wav").scores()
+    assert off_beat["beat"]["align"] < 1e-5 and off_beat["beat"]["f1_16"] == 0.0
+
+
+def test_flow_speed_grows_with_motion():
+    def moving_square(step):
+        frames = np.zeros((6, 48, 48, 3), np.uint8)
+        for i in range(6):
+            frames[i, 16:32, 8 + i * step : 24 + i * step] = 255
+        return frames
+
+    still, slow, fast = (flow_speed(moving_square(step)) for step in (0, 1, 3))
+    assert still.shape == (6,) and np.allclose(still, 0, atol=1e-3)
+    assert slow[1:].mean() > 0.02 and fast[1:].mean() > 2 * slow[1:].mean()
+
+
+def test_video_and_plot_writers_on_a_known_performance(music_dir, tmp_path):
+    speeds = np.abs(np.sin(np.pi * np.arange(120) / 30))
+    performance = _performance(speeds, [30, 60, 90], music_dir / "mPO1.wav")
+    performance.frames[:, 4:12, 4:12] = 200
+    video = write_video(performance, tmp_path / "v.mp4")
+    assert media_streams(video) == ["Video", "Audio"]
+    assert duration_s(video) == pytest.approx(2.0, abs=0.1)  # the 6 s song is cut to the 2 s of video
+    first = next(f for i, f in enumerate(imageio_ffmpeg.read_frames(str(video))) if i == 1)
+    decoded = np.frombuffer(first, np.uint8).reshape(16, 16, 3)
+    assert abs(int(decoded[8, 8, 0]) - 200) < 20 and decoded[0, 0, 0] < 20
+    assert plot_speed(performance, tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
