@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from dance.flow import FlowError
 from services.common.cli import fail, parse_settings, serve
-from services.flow.app import build_estimator, create_app
 from services.flow.settings import FlowSettings
 
 PROG = "python -m services.flow"
@@ -20,6 +18,10 @@ def main(argv: list[str] | None = None) -> None:
         "with a dance.flow backend (DIS by default), micro-batched; /healthz, /readyz, /metrics.",
         argv,
     )
+    # Imported after the flags are parsed, so that --help and flag errors answer at once.
+    from dance.flow import FlowError
+    from services.flow.app import build_estimator, create_app
+
     try:
         estimator = build_estimator(settings)
     except (FlowError, TypeError) as exc:

@@ -5,8 +5,6 @@ from __future__ import annotations
 import sys
 
 from services.common.cli import fail, parse_settings, serve
-from services.reward.app import build_scorer, create_app
-from services.reward.scorer import ModelError
 from services.reward.settings import RewardSettings
 
 PROG = "python -m services.reward"
@@ -21,6 +19,10 @@ def main(argv: list[str] | None = None) -> None:
         "POST /tracks and GET /tracks/{id} manage the track cache; /healthz, /readyz, /metrics.",
         argv,
     )
+    # Imported after the flags are parsed, so that --help and flag errors answer at once.
+    from services.reward.app import build_scorer, create_app
+    from services.reward.scorer import ModelError
+
     try:
         scorer = build_scorer(settings)
     except ModelError as exc:
