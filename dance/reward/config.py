@@ -37,6 +37,10 @@ class ModelConfig:
     flow_gain: float = 100.0
     cnn_channels: tuple[int, ...] = (32, 64, 128, 256)
     window: int = 60
+    # Frames per music token: the window's 2w+1 frames are cut into patches of this many frames,
+    # each embedded by one linear map (which sees every frame of its patch, so no timing is lost);
+    # the patch holding frame t is the centre token. 1 = a token per frame, as in the paper.
+    music_patch: int = 1
     n_features: int = 35
     d_model: int = 512
     n_layers: int = 4
@@ -55,6 +59,10 @@ class ModelConfig:
             raise ConfigError(f"model.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if self.window < 0 or self.input_size < 16:
             raise ConfigError("model.window must be >= 0 and model.input_size >= 16")
+        if self.music_patch < 1 or self.music_patch % 2 == 0 or (2 * self.window + 1) % self.music_patch:
+            raise ConfigError(
+                f"model.music_patch ({self.music_patch}) must be odd and divide the window length 2w+1 = {2 * self.window + 1}"
+            )
         object.__setattr__(self, "cnn_channels", tuple(int(c) for c in self.cnn_channels))
 
 
@@ -72,18 +80,28 @@ class TrainConfig:
     # Random crop keeps this fraction range of each side before the resize back to S x S.
     crop_min: float = 0.7
     crop_max: float = 1.0
+    # Each batch holds batch_size / times_per_clip clips at this many frames each, so negatives
+    # come from other clips and from other times of the same clip.
+    times_per_clip: int = 4
+    # Per sample, each timbre group of the music features (MFCC, chroma) is replaced by its
+    # training mean with this probability: with few songs the timbre alone names the song, and the
+    # model would learn song identity instead of the rhythm that carries over to new music.
+    timbre_dropout: float = 0.0
     # Two samples of the same music closer than this many frames show the same music moment, so
     # neither is used as a negative for the other.
     same_moment_frames: int = 3
     seed: int = 0
     log_every: int = 10
     checkpoint_every: int = 500
-    # Held-out timing AUC logged to TensorBoard every this many steps (0: never).
+    # Held-out metrics logged to TensorBoard every this many steps (0: never), on this many anchors.
     eval_every: int = 500
+    eval_anchors: int = 300
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 2:
             raise ConfigError("train.steps must be >= 1 and train.batch_size >= 2")
+        if not 1 <= self.times_per_clip <= self.batch_size:
+            raise ConfigError("train.times_per_clip must be between 1 and train.batch_size")
         if not 0.0 < self.crop_min <= self.crop_max <= 1.0:
             raise ConfigError("train.crop_min/crop_max must satisfy 0 < crop_min <= crop_max <= 1")
 

@@ -76,18 +76,22 @@ class FlowEncoder(nn.Module):
 class MusicEncoder(nn.Module):
     """E_m: raw windows ``(N, 2w+1, n_features)`` -> centre output ``h^m`` ``(N, embed_dim)``.
 
+    The window is cut into ``(2w+1) / music_patch`` tokens of consecutive frames; the centre token
+    (the one holding frame t) gives ``h^m``.
+
     ``feature_mean`` / ``feature_std`` ``(n_features,)`` are buffers set from the training set
     with :meth:`set_feature_stats`, so they travel with checkpoints and ONNX files.
     """
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        frames = 2 * config.window + 1
-        self.centre = config.window
+        self.patch = config.music_patch
+        tokens = (2 * config.window + 1) // config.music_patch
+        self.centre = tokens // 2
         self.register_buffer("feature_mean", torch.zeros(config.n_features))
         self.register_buffer("feature_std", torch.ones(config.n_features))
-        self.embed = nn.Linear(config.n_features, config.d_model)
-        self.position = nn.Parameter(torch.randn(frames, config.d_model) * 0.02)
+        self.embed = nn.Linear(config.n_features * config.music_patch, config.d_model)
+        self.position = nn.Parameter(torch.randn(tokens, config.d_model) * 0.02)
         layer = nn.TransformerEncoderLayer(
             config.d_model,
             config.n_heads,
@@ -111,6 +115,7 @@ class MusicEncoder(nn.Module):
 
     def forward(self, music: torch.Tensor) -> torch.Tensor:
         x = (music - self.feature_mean) / self.feature_std
+        x = x.reshape(x.shape[0], self.position.shape[0], -1)  # (N, tokens, patch * n_features)
         x = self.transformer(self.embed(x) + self.position)
         return self.to_embedding(x[:, self.centre])
 

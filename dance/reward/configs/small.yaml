@@ -1,12 +1,14 @@
 # A CPU-sized reward model: a compact CNN on 64x64 flows and a 2-layer, 128-wide Transformer over
-# the same +-60-frame music window, projected to the same 512-d h and z as the paper config (the
+# the same +-60-frame music window cut into 11 tokens of 11 frames (per-frame tokens make the music
+# side ~45x slower to train on a CPU), projected to the same 512-d h and z as the paper config (the
 # RL observation is h^m). Trained in minutes on two CPU cores.
 model:
   flow_encoder: cnn
   input_size: 64
   flow_gain: 100.0
-  cnn_channels: [32, 64, 128, 256]
+  cnn_channels: [24, 48, 96, 192]
   window: 60
+  music_patch: 11
   d_model: 128
   n_layers: 2
   n_heads: 4

@@ -1,0 +1,123 @@
+"""Training and evaluation pairs (flow O_t, music window m[t-w : t+w]) drawn from an extracted store.
+
+Flows stay memory-mapped (only the sampled rows are read); music features are small and kept in
+memory, and windows are cut per batch, so no window array is ever materialised for a whole track.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dance.data.store import Store, StoreError
+from dance.reward.windows import music_windows
+
+
+class DataError(ValueError):
+    """A store that cannot be used for the reward model; the message says why."""
+
+
+@dataclass(frozen=True)
+class Clip:
+    """One video of a split: its id, its music's index into ``PairSource.music_ids`` and the number
+    of usable frames (music and motion trimmed to the shorter)."""
+
+    video_id: str
+    music_index: int
+    frames: int
+
+
+@dataclass
+class PairBatch:
+    """``flow (N, 2, H, W)`` float32 at the stored size, ``music (N, 2w+1, F)`` float32,
+    ``music_index (N,)`` and ``frames (N,)`` int64."""
+
+    flow: np.ndarray
+    music: np.ndarray
+    music_index: np.ndarray
+    frames: np.ndarray
+
+
+def open_store(path: str | Path, feature_version: str) -> Store:
+    """Opens a store for the reward model, refusing a missing folder, an incomplete or empty
+    manifest and features of another version than ``feature_version``."""
+    path = Path(path)
+    if not path.is_dir():
+        raise DataError(f"data folder {path} does not exist (make one with python -m dance.data.extract)")
+    try:
+        store = Store(path)
+    except StoreError as error:
+        raise DataError(str(error)) from None
+    found = store.manifest.get("feature_version")
+    if found != feature_version:
+        raise DataError(
+            f"store {path} has music features of version {found!r}, but this code computes {feature_version!r}; "
+            "re-extract the store with python -m dance.data.extract"
+        )
+    if not store.manifest.get("videos"):
+        raise DataError(f"store {path} has an empty manifest (no videos)")
+    return store
+
+
+class PairSource:
+    """The clips of one split of a store and the music they dance to."""
+
+    def __init__(self, store: Store, split: str) -> None:
+        entries = store.videos(split)
+        if not entries:
+            raise DataError(f"store {store.path} has no {split!r} videos")
+        self.store = store
+        self.music_ids = sorted({entry["music_id"] for entry in entries})
+        self.music = [store.music(music_id) for music_id in self.music_ids]
+        index = {music_id: i for i, music_id in enumerate(self.music_ids)}
+        self.clips = []
+        for entry in entries:
+            music_index = index[entry["music_id"]]
+            frames = min(int(entry["frames"]), len(self.music[music_index].features))
+            if frames >= 2:  # row 0 is the empty flow of the first frame
+                self.clips.append(Clip(entry["video_id"], music_index, frames))
+        if not self.clips:
+            raise DataError(f"store {store.path} has no {split!r} video longer than one frame")
+        self._flows = {clip.video_id: store.flows(clip.video_id) for clip in self.clips}
+        self.flow_shape = tuple(self._flows[self.clips[0].video_id].shape[1:])
+
+    def features(self, music_index: int) -> np.ndarray:
+        """The ``(T, F)`` features of one song."""
+        return self.music[music_index].features
+
+    def window_batch(self, music_index: np.ndarray, frames: np.ndarray, w: int) -> np.ndarray:
+        """Windows ``(N, 2w+1, F)`` for songs ``music_index (N,)`` at ``frames (N,)``."""
+        windows = np.empty((len(frames), 2 * w + 1, self.features(0).shape[1]), np.float32)
+        for song in np.unique(music_index):
+            rows = music_index == song
+            windows[rows] = music_windows(self.features(int(song)), frames[rows], w)
+        return windows
+
+    def flow_batch(self, clip_index: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """Flows ``(N, 2, H, W)`` float32 of clips ``clip_index (N,)`` at ``frames (N,)``."""
+        return np.stack(
+            [np.asarray(self._flows[self.clips[c].video_id][t], dtype=np.float32) for c, t in zip(clip_index, frames)]
+        )
+
+    def pairs(self, clip_index: np.ndarray, frames: np.ndarray, w: int) -> PairBatch:
+        """Aligned pairs for clips ``clip_index (N,)`` at ``frames (N,)``."""
+        music_index = np.array([self.clips[c].music_index for c in clip_index], dtype=np.int64)
+        return PairBatch(
+            flow=self.flow_batch(clip_index, frames),
+            music=self.window_batch(music_index, frames, w),
+            music_index=music_index,
+            frames=np.asarray(frames, dtype=np.int64),
+        )
+
+    def sample(self, rng: np.random.Generator, batch_size: int, times_per_clip: int, w: int) -> PairBatch:
+        """A training batch: ``batch_size / times_per_clip`` clips drawn in proportion to their
+        length, each at ``times_per_clip`` random frames, so the negatives of a pair are other
+        clips and other times of the same clip."""
+        lengths = np.array([clip.frames - 1 for clip in self.clips], dtype=np.float64)
+        n_clips = -(-batch_size // times_per_clip)
+        clip_index = np.repeat(rng.choice(len(self.clips), size=n_clips, p=lengths / lengths.sum()), times_per_clip)
+        clip_index = clip_index[:batch_size]
+        frames = np.array([rng.integers(1, self.clips[c].frames) for c in clip_index], dtype=np.int64)
+        return self.pairs(clip_index, frames, w)

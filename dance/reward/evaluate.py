@@ -1,0 +1,258 @@
+"""Held-out evaluation of a reward model: retrieval, timing AUC, aligned vs mismatched similarity.
+
+    python -m dance.reward.evaluate --data STORE --checkpoint runs/small/last.pt --out eval/
+    python -m dance.reward.evaluate --data STORE --model-dir models/small --out eval/
+
+On the test songs (the store's split is by music id, so none was seen in training), for anchors
+(clip, frame t) drawn at random:
+  (a) retrieval: the flow O_t ranks its true window m_t among K = 16 candidates (1 true + 15 windows
+      of other test songs at random times); top-1 and top-5 accuracy, with chance 1/K and 5/K;
+  (b) timing: the fraction of (anchor, shift) pairs with sim(O_t, m_t) > sim(O_t, m_{t+d}) (ties
+      count half; this is the AUC of the paired comparison), for d = +-k half beats, k = 1..4, of
+      the same song (beat length from the song's tempo), overall and per k;
+  (c) mean cosine similarity of aligned, time-shifted and other-song pairs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from tqdm import tqdm
+
+from dance.reward.checkpoint import CheckpointError, load_checkpoint
+from dance.reward.dataset import DataError, PairSource, open_store
+from dance.reward.export import FLOW_FILE, MUSIC_FILE
+from dance.reward.model import RewardModel
+from dance.reward.preprocess import prepare_flow
+
+CHUNK = 256
+
+
+class Encoders(Protocol):
+    """Anything that maps prepared flows and raw windows to their ``z`` embeddings."""
+
+    window: int
+    input_size: int
+    feature_version: str
+
+    def flow_z(self, flow: np.ndarray) -> np.ndarray:
+        """``(N, 2, S, S)`` prepared flow -> ``(N, D)``."""
+
+    def music_z(self, music: np.ndarray) -> np.ndarray:
+        """``(N, 2w+1, F)`` raw windows -> ``(N, D)``."""
+
+
+class TorchEncoders:
+    """A reward model in torch (a checkpoint, or the model being trained)."""
+
+    def __init__(self, model: RewardModel, feature_version: str, device: str | torch.device = "cpu") -> None:
+        self.model, self.device, self.feature_version = model, torch.device(device), feature_version
+        self.window, self.input_size = model.config.window, model.config.input_size
+
+    @torch.no_grad()
+    def flow_z(self, flow: np.ndarray) -> np.ndarray:
+        return self.model.encode_flow(torch.from_numpy(flow).to(self.device))[1].float().cpu().numpy()
+
+    @torch.no_grad()
+    def music_z(self, music: np.ndarray) -> np.ndarray:
+        return self.model.encode_music(torch.from_numpy(music).to(self.device))[1].float().cpu().numpy()
+
+
+class OnnxEncoders:
+    """The exported model folder, run with onnxruntime on the CPU."""
+
+    def __init__(self, model_dir: str | Path) -> None:
+        model_dir = Path(model_dir)
+        paths = [model_dir / FLOW_FILE, model_dir / MUSIC_FILE]
+        missing = [str(p) for p in paths if not p.is_file()]
+        if missing:
+            raise DataError(f"model folder {model_dir} lacks {', '.join(missing)} (make it with python -m dance.reward.export)")
+        props = {p.key: p.value for p in onnx.load(str(paths[0]), load_external_data=False).metadata_props}
+        self.window, self.input_size = int(props["flowdance.window"]), int(props["flowdance.input_size"])
+        self.feature_version = props["flowdance.feature_version"]
+        self._flow, self._music = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in paths)
+
+    def flow_z(self, flow: np.ndarray) -> np.ndarray:
+        return self._flow.run(["z"], {"flow": flow})[0]
+
+    def music_z(self, music: np.ndarray) -> np.ndarray:
+        return self._music.run(["z"], {"music": music})[0]
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What ``evaluate`` samples; saved beside its results."""
+
+    anchors: int = 1000
+    candidates: int = 16
+    max_half_beats: int = 4
+    seed: int = 0
+
+
+def _unit(z: np.ndarray) -> np.ndarray:
+    return z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
+
+
+def _embed(function, inputs: np.ndarray) -> np.ndarray:
+    return _unit(np.concatenate([function(inputs[i : i + CHUNK]) for i in range(0, len(inputs), CHUNK)]))
+
+
+def paired_auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """Fraction of pairs with ``positive[i] > negative[i]`` (ties count half); inputs ``(N,)``."""
+    return float(np.mean((positive > negative) + 0.5 * (positive == negative)))
+
+
+def _shifts(source: PairSource, clips: np.ndarray, frames: np.ndarray, k: int, rng: np.random.Generator):
+    """Frames t +- k half beats that stay inside each clip; returns (shifted frames, usable mask)."""
+    songs = [source.music[source.clips[c].music_index] for c in clips]
+    half_beat = np.array([30.0 * song.fps / song.bpm for song in songs])
+    offset = np.maximum(1, np.round(k * half_beat)).astype(np.int64)
+    length = np.array([source.clips[c].frames for c in clips])
+    sign = np.where(rng.random(len(frames)) < 0.5, -1, 1)
+    shifted = frames + sign * offset
+    flipped = frames - sign * offset
+    outside = (shifted < 1) | (shifted >= length)
+    shifted = np.where(outside, flipped, shifted)
+    return shifted, (shifted >= 1) & (shifted < length)
+
+
+def evaluate(encoders: Encoders, source: PairSource, config: EvalConfig, progress: bool = False) -> dict:
+    """The metrics of the module docstring on ``source`` (a held-out split), as a JSON-able dict."""
+    rng = np.random.default_rng(config.seed)
+    w = encoders.window
+    lengths = np.array([clip.frames - 1 for clip in source.clips], dtype=np.float64)
+    clips = rng.choice(len(source.clips), size=config.anchors, p=lengths / lengths.sum())
+    frames = np.array([rng.integers(1, source.clips[c].frames) for c in clips], dtype=np.int64)
+    batch = source.pairs(clips, frames, w)
+    bar = tqdm(total=3 + config.max_half_beats, desc="evaluate", disable=not progress, leave=False)
+    z_flow = _embed(encoders.flow_z, prepare_flow(batch.flow, encoders.input_size))
+    z_true = _embed(encoders.music_z, batch.music)
+    aligned = np.sum(z_flow * z_true, axis=1)
+    bar.update(2)
+
+    results: dict = {"anchors": int(config.anchors), "songs": len(source.music_ids), "clips": len(source.clips)}
+    timing_pos, timing_neg, per_k = [], [], {}
+    for k in range(1, config.max_half_beats + 1):
+        shifted, usable = _shifts(source, clips, frames, k, rng)
+        z_shift = _embed(encoders.music_z, source.window_batch(batch.music_index[usable], shifted[usable], w))
+        negative = np.sum(z_flow[usable] * z_shift, axis=1)
+        per_k[f"{k / 2:g} beat"] = {"auc": paired_auc(aligned[usable], negative), "pairs": int(usable.sum())}
+        timing_pos.append(aligned[usable])
+        timing_neg.append(negative)
+        bar.update(1)
+    positive, negative = np.concatenate(timing_pos), np.concatenate(timing_neg)
+    results["timing"] = {"auc": paired_auc(positive, negative), "pairs": int(len(positive)), "by_shift": per_k}
+    results["similarity"] = {"aligned": float(aligned.mean()), "shifted": float(negative.mean())}
+
+    if len(source.music_ids) >= 2:
+        others = config.candidates - 1
+        other_song = np.empty((len(clips), others), dtype=np.int64)
+        for i, song in enumerate(batch.music_index):
+            choices = np.delete(np.arange(len(source.music_ids)), song)
+            other_song[i] = rng.choice(choices, size=others)
+        song_lengths = np.array([len(m.features) for m in source.music])
+        other_frames = rng.integers(1, song_lengths[other_song])
+        z_other = _embed(encoders.music_z, source.window_batch(other_song.ravel(), other_frames.ravel(), w))
+        other = np.einsum("nd,nkd->nk", z_flow, z_other.reshape(len(clips), others, -1))
+        rank = np.sum(other >= aligned[:, None], axis=1)  # ties rank against the true window
+        results["retrieval"] = {
+            "candidates": config.candidates,
+            "top1": float(np.mean(rank < 1)),
+            "top5": float(np.mean(rank < 5)),
+            "chance_top1": 1.0 / config.candidates,
+            "chance_top5": min(5, config.candidates) / config.candidates,
+        }
+        results["similarity"]["other_song"] = float(other.mean())
+    else:
+        results["retrieval"] = None  # one held-out song: no other songs to rank against
+    bar.update(1)
+    bar.close()
+    return results
+
+
+def markdown(results: dict) -> str:
+    """A short markdown table of ``evaluate``'s results."""
+    lines = ["| metric | value |", "| --- | --- |"]
+    retrieval = results["retrieval"]
+    if retrieval:
+        lines += [
+            f"| top-1 among {retrieval['candidates']} | {retrieval['top1']:.3f} (chance {retrieval['chance_top1']:.3f}, "
+            f"{retrieval['top1'] / retrieval['chance_top1']:.1f}x) |",
+            f"| top-5 among {retrieval['candidates']} | {retrieval['top5']:.3f} (chance {retrieval['chance_top5']:.3f}) |",
+        ]
+    else:
+        lines.append("| retrieval | n/a (a single held-out song) |")
+    lines.append(f"| timing AUC, shifts 0.5-{results['config']['max_half_beats'] / 2:g} beats | {results['timing']['auc']:.3f} |")
+    for shift, entry in results["timing"]["by_shift"].items():
+        lines.append(f"| timing AUC, shift {shift} | {entry['auc']:.3f} |")
+    similarity = results["similarity"]
+    lines.append(f"| mean cos, aligned | {similarity['aligned']:.3f} |")
+    lines.append(f"| mean cos, same song shifted | {similarity['shifted']:.3f} |")
+    if "other_song" in similarity:
+        lines.append(f"| mean cos, other song | {similarity['other_song']:.3f} |")
+    header = (
+        f"Evaluation on the {results['split']} split: {results['songs']} songs, {results['clips']} clips, {results['anchors']} anchors "
+        f"(model: {results['model']})\n\n"
+    )
+    return header + "\n".join(lines) + "\n"
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m dance.reward.evaluate",
+        description="Evaluate a reward model on the held-out songs of a store: retrieval among K candidates, "
+        "timing AUC against shifts of half a beat and more, and mean similarities. Writes metrics.json and metrics.md.",
+    )
+    parser.add_argument("--data", type=Path, required=True, help="extracted store (python -m dance.data.extract)")
+    model = parser.add_mutually_exclusive_group(required=True)
+    model.add_argument("--checkpoint", type=Path, help="a training checkpoint (runs the torch model)")
+    model.add_argument("--model-dir", type=Path, help="an exported model folder (runs the ONNX files with onnxruntime)")
+    parser.add_argument("--out", type=Path, required=True, help="folder for metrics.json, metrics.md and eval_config.json")
+    parser.add_argument("--split", default="test", choices=["test", "train"], help="split to evaluate (default: test)")
+    parser.add_argument("--anchors", type=int, default=EvalConfig.anchors, help=f"random (clip, frame) anchors (default {EvalConfig.anchors})")
+    parser.add_argument("--candidates", type=int, default=EvalConfig.candidates, help=f"K for retrieval (default {EvalConfig.candidates})")
+    parser.add_argument("--max-half-beats", type=int, default=EvalConfig.max_half_beats, help=f"timing shifts are 1..this many half beats (default {EvalConfig.max_half_beats})")
+    parser.add_argument("--seed", type=int, default=EvalConfig.seed, help=f"sampling seed (default {EvalConfig.seed})")
+    args = parser.parse_args(argv)
+    if args.anchors < 1 or args.candidates < 2 or args.max_half_beats < 1:
+        parser.error("--anchors and --max-half-beats must be >= 1 and --candidates >= 2")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse_args(argv)
+    config = EvalConfig(anchors=args.anchors, candidates=args.candidates, max_half_beats=args.max_half_beats, seed=args.seed)
+    try:
+        if args.checkpoint:
+            checkpoint = load_checkpoint(args.checkpoint)
+            encoders: Encoders = TorchEncoders(checkpoint.model, checkpoint.feature_version)
+            name = str(args.checkpoint)
+        else:
+            encoders = OnnxEncoders(args.model_dir)
+            name = str(args.model_dir)
+        source = PairSource(open_store(args.data, encoders.feature_version), args.split)
+        results = evaluate(encoders, source, config, progress=True)
+    except (CheckpointError, DataError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    results.update(model=name, data=str(args.data), split=args.split, config=asdict(config))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "metrics.json").write_text(json.dumps(results, indent=2))
+    (args.out / "eval_config.json").write_text(json.dumps(asdict(config), indent=2))
+    table = markdown(results)
+    (args.out / "metrics.md").write_text(table)
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
