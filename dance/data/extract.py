@@ -37,6 +37,7 @@ class ExtractConfig:
     corpus: str
     backend: str = "dis"
     dis_preset: str = "medium"
+    dis_finest_scale: int | None = None
     raft_model: str = "raft_small"
     raft_weights: str | None = None
     raft_updates: int = 12
@@ -52,7 +53,9 @@ class ExtractConfig:
 
     def backend_options(self) -> dict:
         if self.backend == "dis":
-            return {"preset": self.dis_preset}
+            if self.dis_finest_scale is None:
+                return {"preset": self.dis_preset}
+            return {"preset": self.dis_preset, "finest_scale": self.dis_finest_scale}
         return {
             "model": self.raft_model, "weights": self.raft_weights, "device": self.device,
             "num_flow_updates": self.raft_updates,
@@ -257,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("demo-out/store"), help="store folder to write or finish (default: %(default)s)")
     parser.add_argument("--backend", choices=("dis", "raft"), default=d.backend, help="flow backend (default: %(default)s)")
     parser.add_argument("--preset", choices=("ultrafast", "fast", "medium"), default=d.dis_preset, help="DIS preset (default: %(default)s)")
+    parser.add_argument("--dis-finest-scale", type=int, default=None, help="DIS pyramid level to stop at, 0 = full resolution (default: the preset's; 0 follows thin limbs better, ~3x slower)")
     parser.add_argument("--raft-model", choices=("raft_small", "raft_large"), default=d.raft_model, help="RAFT variant (default: %(default)s)")
     parser.add_argument("--raft-weights", default=None, help="RAFT state-dict file, or 'download' for torchvision's pretrained weights (needs internet)")
     parser.add_argument("--raft-updates", type=int, default=d.raft_updates, help="RAFT refinement iterations (default: %(default)s)")
@@ -271,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--strict", action="store_true", help="fail on malformed names or missing music instead of skipping them")
     args = parser.parse_args(argv)
     config = ExtractConfig(
-        corpus=str(args.corpus.resolve()), backend=args.backend, dis_preset=args.preset, raft_model=args.raft_model,
+        corpus=str(args.corpus.resolve()), backend=args.backend, dis_preset=args.preset, dis_finest_scale=args.dis_finest_scale, raft_model=args.raft_model,
         raft_weights=args.raft_weights, raft_updates=args.raft_updates, device=args.device,
         short_side=args.short_side, flow_side=args.flow_side, chunk=args.chunk, test_fraction=args.test_fraction, seed=args.seed,
         situation=args.situation, camera=args.camera, strict=args.strict,

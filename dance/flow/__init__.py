@@ -29,7 +29,7 @@ BACKENDS = ("dis", "raft")
 def get_backend(name: str, **options: Any) -> FlowBackend:
     """Build the flow backend called ``name`` ("dis" or "raft") with backend-specific options.
 
-    dis: ``preset`` ("ultrafast" | "fast" | "medium").
+    dis: ``preset`` ("ultrafast" | "fast" | "medium"), ``finest_scale``.
     raft: ``model`` ("raft_small" | "raft_large"), ``weights`` (state-dict path or "download"),
     ``device``, ``batch_size``, ``num_flow_updates``.
     """

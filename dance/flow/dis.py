@@ -19,11 +19,18 @@ class DISBackend:
 
     name = "dis"
 
-    def __init__(self, preset: str = "medium") -> None:
+    def __init__(self, preset: str = "medium", finest_scale: int | None = None) -> None:
+        """``finest_scale``: the pyramid level DIS stops at (None: the preset's; medium stops at 1,
+        half resolution). 0 follows thin limbs in small frames far better, at ~3x the time."""
         if preset not in PRESETS:
             raise FlowError(f"unknown DIS preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        if finest_scale is not None and not 0 <= finest_scale <= 4:
+            raise FlowError(f"DIS finest_scale must be 0..4, got {finest_scale}")
         self.preset = preset
         self._dis = cv2.DISOpticalFlow_create(PRESETS[preset])
+        if finest_scale is not None:
+            self._dis.setFinestScale(finest_scale)
+        self.finest_scale = self._dis.getFinestScale()
 
     def estimate(self, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
         """uint8 (N, H, W, 3) RGB pairs -> float32 (N, 2, H, W) flow (x, y) in px/frame."""

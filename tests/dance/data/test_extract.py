@@ -165,7 +165,7 @@ def test_killed_extraction_resumes_to_a_complete_store(tiny_corpus, tmp_path):
 def test_cli_help_and_errors(tiny_corpus, tiny_store, tmp_path, capsys):
     helped = subprocess.run([sys.executable, "-m", "dance.data.extract", "--help"], capture_output=True, text=True)
     assert helped.returncode == 0
-    for flag in ("--corpus", "--out", "--backend", "--preset", "--raft-model", "--raft-weights", "--raft-updates",
+    for flag in ("--corpus", "--out", "--backend", "--preset", "--dis-finest-scale", "--raft-model", "--raft-weights", "--raft-updates",
                  "--device", "--short-side", "--chunk", "--test-fraction", "--seed", "--situation", "--camera",
                  "--strict"):  # fmt: skip
         assert flag in helped.stdout

@@ -59,3 +59,23 @@ def test_dis_recovers_a_subpixel_shift():
     flow = get_backend("dis", preset="medium").estimate(a[None], b[None])[0, :, 16:-16, 16:-16]
     assert abs(np.median(flow[0]) - dx) < 0.5 and abs(np.median(flow[1]) - dy) < 0.5
     assert np.mean(np.hypot(flow[0] - dx, flow[1] - dy) < 0.5) > 0.9
+
+
+def test_finest_scale_zero_follows_a_thin_bar_more_closely():
+    import cv2
+
+    background = (_textured(128, 128, seed=9)[..., 0] * 0.5 + 60).astype(np.uint8)
+
+    def bar_at(x):
+        frame = background.copy()
+        cv2.line(frame, (x * 16, 20 * 16), (x * 16, 100 * 16), 250, 3, cv2.LINE_AA, 4)
+        return np.repeat(frame[..., None], 3, axis=2)
+
+    a, b = bar_at(60)[None], bar_at(62)[None]  # a 3 px bar moving 2 px right
+    error = {}
+    for scale in (None, 0):
+        backend = get_backend("dis", preset="medium", finest_scale=scale)
+        error[scale] = abs(np.median(backend.estimate(a, b)[0, 0, 30:90, 61]) - 2.0)
+    assert error[0] < 0.05 and error[0] < error[None]
+    with pytest.raises(FlowError, match="finest_scale"):
+        get_backend("dis", finest_scale=7)
