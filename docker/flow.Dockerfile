@@ -1,0 +1,19 @@
+# syntax=docker/dockerfile:1
+# The flow service (python -m services.flow), built from the repository root:
+#   docker build -f docker/flow.Dockerfile .        (docker compose does this)
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /app
+
+COPY pyproject.toml README.md ./
+COPY proto ./proto
+COPY dance ./dance
+COPY services ./services
+COPY clients ./clients
+COPY docker ./docker
+RUN pip install .
+
+ENV FLOWDANCE_CACHE_DIR=/cache
+EXPOSE 8001
+CMD ["python", "-m", "services.flow", "--host", "0.0.0.0", "--port", "8001"]

@@ -1,0 +1,28 @@
+# syntax=docker/dockerfile:1
+# The reward service (python -m services.reward), built from the repository root:
+#   docker build -f docker/reward.Dockerfile .        (docker compose does this)
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /app
+
+COPY pyproject.toml README.md ./
+COPY proto ./proto
+COPY dance ./dance
+COPY services ./services
+COPY clients ./clients
+COPY docker ./docker
+RUN pip install .
+
+# The reward service runs its encoders on the GPU through onnxruntime's CUDA provider
+# (falling back to the CPU without one); build with --build-arg ONNXRUNTIME=onnxruntime for a
+# CPU-only image.
+ARG ONNXRUNTIME=onnxruntime-gpu
+RUN if [ "$ONNXRUNTIME" != "onnxruntime" ]; then pip uninstall -y onnxruntime && pip install "$ONNXRUNTIME>=1.18"; fi
+
+ENV FLOWDANCE_MODEL_DIR=/models FLOWDANCE_CACHE_DIR=/cache
+VOLUME ["/models"]
+EXPOSE 8000
+# Puts a model into an empty /models first (see docker/entrypoint.sh).
+ENTRYPOINT ["/app/docker/entrypoint.sh"]
+CMD ["python", "-m", "services.reward", "--host", "0.0.0.0", "--port", "8000"]

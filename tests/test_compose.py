@@ -1,0 +1,117 @@
+"""docker-compose.yml and docker/ checked against the code (Docker cannot run here)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+from urllib.parse import urlparse
+
+import pytest
+import yaml
+
+from services.flow.settings import FlowSettings
+from services.reward.settings import RewardSettings
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+SERVICES = {"reward": (RewardSettings, 8000), "flow": (FlowSettings, 8001)}
+ENTRYPOINT_VARS = {"FLOWDANCE_BOOTSTRAP", "FLOWDANCE_BOOTSTRAP_STEPS", "FLOWDANCE_BOOTSTRAP_WORK"}
+
+
+def dockerfile(name: str) -> list[tuple[str, str]]:
+    """(instruction, arguments) of a Dockerfile, continuation lines joined, comments dropped."""
+    text = (ROOT / COMPOSE["services"][name]["build"]["dockerfile"]).read_text()
+    text = re.sub(r"\\\n", " ", text)
+    rows = [line.strip() for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    return [(row.split(None, 1)[0].upper(), row.split(None, 1)[1] if " " in row else "") for row in rows]
+
+
+def flag(command: list[str], name: str) -> str:
+    return command[command.index(name) + 1]
+
+
+def test_compose_has_exactly_the_two_services():
+    assert set(COMPOSE["services"]) == set(SERVICES)
+
+
+@pytest.mark.parametrize("name", list(SERVICES))
+def test_command_runs_the_service_module_on_its_default_port_and_every_interface(name):
+    settings_cls, port = SERVICES[name]
+    command = COMPOSE["services"][name]["command"]
+    assert command[:3] == ["python", "-m", f"services.{name}"]
+    assert importlib.util.find_spec(f"services.{name}.__main__") is not None
+    assert int(flag(command, "--port")) == port == settings_cls.model_fields["port"].default
+    assert flag(command, "--host") == "0.0.0.0"  # inside the container; published on 127.0.0.1 only
+    assert COMPOSE["services"][name]["ports"] == [f"127.0.0.1:{port}:{port}"]
+    instructions = dockerfile(name)
+    assert ("EXPOSE", str(port)) in instructions
+    cmd = [args for op, args in instructions if op == "CMD"]
+    assert cmd and yaml.safe_load(cmd[-1]) == command
+
+
+@pytest.mark.parametrize("name", list(SERVICES))
+def test_healthcheck_calls_readyz_on_the_service_port_with_an_existing_script(name):
+    check = COMPOSE["services"][name]["healthcheck"]["test"]
+    assert check[0] == "CMD" and check[1] == "python"
+    script = check[2]
+    assert script.startswith("/app/") and (ROOT / script.removeprefix("/app/")).is_file()
+    url = urlparse(check[3])
+    assert url.path == "/readyz" and url.port == SERVICES[name][1]
+
+
+@pytest.mark.parametrize("name", list(SERVICES))
+def test_environment_names_are_settings_of_that_service(name):
+    settings_cls, _ = SERVICES[name]
+    known = {f"FLOWDANCE_{field.upper()}" for field in settings_cls.model_fields} | (ENTRYPOINT_VARS if name == "reward" else set())
+    assert set(COMPOSE["services"][name]["environment"]) <= known
+
+
+def test_reward_waits_for_a_healthy_flow_service_and_reaches_it_by_name():
+    reward = COMPOSE["services"]["reward"]
+    assert reward["depends_on"] == {"flow": {"condition": "service_healthy"}}
+    url = urlparse(reward["environment"]["FLOWDANCE_FLOW_URL"])
+    assert url.hostname == "flow" and url.port == SERVICES["flow"][1]
+
+
+def test_reward_reserves_an_nvidia_gpu():
+    devices = COMPOSE["services"]["reward"]["deploy"]["resources"]["reservations"]["devices"]
+    assert devices == [{"driver": "nvidia", "count": 1, "capabilities": ["gpu"]}]
+
+
+def test_models_volume_is_declared_and_mounted_at_the_model_dir():
+    reward = COMPOSE["services"]["reward"]
+    assert "models" in COMPOSE["volumes"]
+    assert f"models:{reward['environment']['FLOWDANCE_MODEL_DIR']}" in reward["volumes"]
+
+
+@pytest.mark.parametrize("name", list(SERVICES))
+def test_every_path_the_dockerfile_copies_or_runs_exists(name):
+    assert (ROOT / COMPOSE["services"][name]["build"]["context"]).resolve() == ROOT
+    for op, args in dockerfile(name):
+        if op == "COPY":
+            *sources, _ = shlex.split(args)
+            for source in sources:
+                assert (ROOT / source).exists(), source
+        if op == "ENTRYPOINT":
+            script = yaml.safe_load(args)[0]
+            path = ROOT / script.removeprefix("/app/")
+            assert path.is_file() and os.access(path, os.X_OK), script
+    assert (ROOT / f"{COMPOSE['services'][name]['build']['dockerfile']}.dockerignore").is_file()
+
+
+def test_entrypoint_exports_a_servable_model_into_an_empty_folder_then_runs_the_command(tmp_path):
+    models = tmp_path / "models"
+    env = {**os.environ, "FLOWDANCE_MODEL_DIR": str(models), "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    probe = [sys.executable, "-c", "import sys; from services.reward.scorer import Scorer; print('served', Scorer(sys.argv[1]).info.config_name)", str(models)]
+    first = subprocess.run([str(ROOT / "docker/entrypoint.sh"), *probe], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    assert "exporting an UNTRAINED small model" in first.stdout and first.stdout.strip().endswith("served small")
+    again = subprocess.run([str(ROOT / "docker/entrypoint.sh"), "true"], env=env, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 0 and "serving the model in" in again.stdout
+    bad = subprocess.run([str(ROOT / "docker/entrypoint.sh"), "true"], env={**env, "FLOWDANCE_MODEL_DIR": str(tmp_path / "other"), "FLOWDANCE_BOOTSTRAP": "magic"}, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "must be untrained, train or none" in bad.stderr
