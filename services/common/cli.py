@@ -8,6 +8,7 @@ import sys
 import types
 import typing
 from collections.abc import Sequence
+from pathlib import Path
 
 import uvicorn
 from pydantic import ValidationError
@@ -27,14 +28,13 @@ def json_object(text: str) -> dict:
 
 
 def _flag_type(annotation: object):
+    """The argparse ``type`` of a settings field (pydantic converts and checks the string further)."""
     args = [a for a in typing.get_args(annotation) if a is not type(None)]
     if typing.get_origin(annotation) in (typing.Union, types.UnionType) and len(args) == 1:
         annotation = args[0]
-    if annotation is bool:
-        return None
-    if typing.get_origin(annotation) is dict or annotation is dict:
+    if typing.get_origin(annotation) is dict:
         return json_object
-    return annotation if annotation in (int, float, str) else str
+    return annotation if annotation in (int, float) else str
 
 
 def parse_settings(settings_cls: type[ServiceSettings], prog: str, description: str, argv: Sequence[str] | None = None) -> ServiceSettings:
@@ -48,13 +48,12 @@ def parse_settings(settings_cls: type[ServiceSettings], prog: str, description: 
     for name, info in settings_cls.model_fields.items():
         flag = "--" + name.replace("_", "-")
         default = info.get_default(call_default_factory=True)
-        help_text = f"{info.description} [env {ENV_PREFIX}{name.upper()}; default {default!r}]"
-        kind = _flag_type(info.annotation)
-        if kind is None:
-            parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text)
+        shown = str(default) if isinstance(default, Path) else repr(default)
+        help_text = f"{info.description} [env {ENV_PREFIX}{name.upper()}; default {shown}]"
+        if typing.get_origin(info.annotation) is typing.Literal:
+            parser.add_argument(flag, dest=name, choices=typing.get_args(info.annotation), default=argparse.SUPPRESS, help=help_text)
         else:
-            parser.add_argument(flag, dest=name, type=kind, default=argparse.SUPPRESS, help=help_text,
-                                metavar=name.upper())
+            parser.add_argument(flag, dest=name, type=_flag_type(info.annotation), default=argparse.SUPPRESS, help=help_text, metavar=name.upper())
     overrides = vars(parser.parse_args(argv))
     try:
         return settings_cls(**overrides)

@@ -11,6 +11,8 @@ ENV_PREFIX = "FLOWDANCE_"
 
 
 class ServiceSettings(BaseSettings):
+    """Binding, auth, batching and limits; a service's own settings class adds to these."""
+
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore")
 
     host: str = Field("127.0.0.1", description="Interface to bind; 0.0.0.0 to serve other machines.")

@@ -10,4 +10,6 @@ DEFAULT_PORT = 8001
 
 
 class FlowSettings(ServiceSettings):
+    """The shared settings; the backend is flow_backend / flow_options."""
+
     port: int = Field(DEFAULT_PORT, ge=0, le=65535, description="TCP port.")

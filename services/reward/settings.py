@@ -13,6 +13,8 @@ DEFAULT_PORT = 8000
 
 
 class RewardSettings(ServiceSettings):
+    """The model folder, where frame pairs get their flow, the track cache and onnxruntime."""
+
     port: int = Field(DEFAULT_PORT, ge=0, le=65535, description="TCP port.")
     model_dir: Path = Field(Path("models"), description="Folder with flow_encoder.onnx and music_encoder.onnx (python -m dance.reward.export).")
     flow_url: str | None = Field(None, description="URL of the flow service for frame pairs; unset: flow is computed in-process with flow_backend.")
