@@ -1,0 +1,561 @@
+"""The paper's Table 1 for our agents on held-out music: ``python -m clients.rl.evaluate``.
+
+For one agent and each method — trained policies (``--policy rm=CKPT``: Proposed w/ RM,
+``--policy no-rm=CKPT``: Proposed w/o RM), BPM-based control and a random policy — each held-out
+song is performed (``clients.rl.dance.perform``) once per seed, and the kinematic beats of the
+dance are scored against the song's beats and onset peaks (F1@1/16, F1@1/32, F1@1/64 and
+AlignScore, `dance.metrics.motion_music_scores`), reported as mean ± standard error over songs
+and seeds. Reference rows: the paper's own numbers, the dataset's own dancers (kinematic beats of
+their joints, as the paper's AIST++ row), and for every method a control that scores the same
+dance against a different song's beats: a dance that follows *its* music should score higher
+there than against another song.
+
+Writes into ``--out``: ``table.md``, ``table.json``, ``evaluate_config.json``, one cached result
+per (method, song, seed) in ``results/`` (a rerun skips those), the songs as danced (cut to
+``--max-seconds``) in ``songs/``, and with ``--videos`` side-by-side dance videos per song with
+the music (``videos/<song>.mp4``) for a listener to compare.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import subprocess
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import soundfile as sf
+from tqdm import tqdm
+
+from clients.rl.baselines import BPMPolicy, RandomPolicy
+from clients.rl.dance import DanceError, Performance, find_run_config, load_policy, perform, write_video
+from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
+from clients.rl.envs.frames import resize_frame
+from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance
+from clients.rl.music_library import AUDIO_SUFFIXES, MusicLibraryError, audio_files, keep_split
+from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
+from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
+from dance.metrics import kinematic_beats, motion_music_scores
+from dance.music import FPS, N_FEATURES, MusicError, MusicFeatures, music_features
+from dance.reward.preprocess import prepare_flow
+
+CONFIG_FILE = "evaluate_config.json"
+SCORE_KEYS = ("f1_16", "f1_32", "f1_64", "align")
+KINDS = ("beat", "peak")
+BUILTIN_METHODS = ("bpm", "random")
+METHOD_LABELS = {"rm": "Proposed w/ RM", "no-rm": "Proposed w/o RM", "bpm": "BPM-based control", "random": "Random policy"}
+METHOD_ORDER = ("rm", "no-rm", "bpm", "random")
+VIDEO_LABEL_SCALE = 0.4
+FLOW_CHUNK = 64
+"""Frame pairs per flow request when measuring a finished dance's L1 distance to a human video."""
+
+PAPER_TABLE = {
+    "aist": ("AIST++ dancers", {"beat": (0.269, 0.164, 0.087, 0.259), "peak": (0.290, 0.173, 0.087, 0.588)}),
+    "ur5": {
+        "bpm": {"beat": (0.612, 0.353, 0.175, 0.247), "peak": (0.766, 0.463, 0.233, 0.545)},
+        "no-rm": {"beat": (0.586, 0.311, 0.142, 0.210), "peak": (0.807, 0.499, 0.247, 0.539)},
+        "rm": {"beat": (0.571, 0.304, 0.152, 0.208), "peak": (0.806, 0.499, 0.248, 0.542)},
+    },
+    "cartpole": {
+        "no-rm": {"beat": (0.400, 0.181, 0.073, 0.184), "peak": (0.505, 0.271, 0.122, 0.517)},
+        "rm": {"beat": (0.395, 0.209, 0.100, 0.206), "peak": (0.503, 0.290, 0.137, 0.536)},
+    },
+}
+"""The paper's Table 1 (F1@1/16, F1@1/32, F1@1/64, AlignScore), reported next to ours."""
+
+
+class EvaluateError(RuntimeError):
+    """A problem the user can fix (no songs, bad flag); reported without a traceback."""
+
+
+@dataclass
+class EvaluateConfig:
+    """What `python -m clients.rl.evaluate` was asked to do; saved as ``evaluate_config.json`` in ``out``."""
+
+    agent: str = "cartpole"
+    policies: list[str] = field(default_factory=list)
+    data: str = "demo-out/store"
+    music: str | None = None
+    reward_url: str = "http://127.0.0.1:8000"
+    flow_url: str | None = None
+    api_key: str | None = None
+    seeds: list[int] = field(default_factory=lambda: [0])
+    max_seconds: float = 30.0
+    frame_size: int = 64
+    video_size: int = 128
+    out: str | None = None
+    videos: bool = True
+    ready_timeout: float = 60.0
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.out) if self.out else Path("demo-out") / "evaluate" / self.agent
+
+
+# A rerun may add methods, seeds or songs, or point at the services elsewhere; what a cached result
+# depends on (agent, song length, frame sizes) must stay the same.
+RUN_ONLY_FIELDS = ("policies", "data", "music", "reward_url", "flow_url", "api_key", "seeds", "out", "videos", "ready_timeout")
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of the table: a built-in baseline, or a checkpoint (``checkpoint`` set)."""
+
+    name: str
+    checkpoint: Path | None = None
+
+    @property
+    def label(self) -> str:
+        return METHOD_LABELS.get(self.name, self.name)
+
+    @property
+    def tag(self) -> str:
+        """Cache folder name: the method, plus which checkpoint (several may be pooled in one row)."""
+        if self.checkpoint is None:
+            return self.name
+        digest = hashlib.sha1(str(self.checkpoint.resolve()).encode()).hexdigest()[:8]
+        return f"{self.name}-{self.checkpoint.stem}-{digest}"
+
+
+@dataclass(frozen=True)
+class Song:
+    """A held-out song as danced: ``audio`` cut to ``--max-seconds``, its features and its name."""
+
+    name: str
+    audio: Path
+    music: MusicFeatures
+
+
+def parse_policies(specs: Sequence[str]) -> list[Method]:
+    """``METHOD=CKPT`` strings → checkpoint methods; a bare built-in name (``bpm``) is refused as redundant."""
+    methods = []
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not sep or not name.strip() or not path.strip():
+            raise EvaluateError(f"--policy takes METHOD=CKPT (e.g. rm=runs/cartpole/model.zip), got {spec!r}")
+        if name.strip() in BUILTIN_METHODS:
+            raise EvaluateError(f"--policy {spec!r}: {name!r} is a built-in baseline and needs no checkpoint")
+        methods.append(Method(name.strip(), Path(path.strip())))
+    return methods
+
+
+def ordered_methods(checkpoints: Sequence[Method]) -> list[Method]:
+    """Checkpoint methods then the baselines, in the paper's order (unknown names after, as given)."""
+    methods = list(checkpoints) + [Method(name) for name in BUILTIN_METHODS]
+    rank = {name: i for i, name in enumerate(METHOD_ORDER)}
+    return sorted(methods, key=lambda m: rank.get(m.name, len(rank)))
+
+
+def held_out_audio(config: EvaluateConfig) -> list[Path]:
+    """The songs to dance to: ``--music`` files (less the store's train songs), else the store's test songs."""
+    if config.music:
+        files = audio_files(config.music)
+        return keep_split(files, config.data, "test")
+    try:
+        store = Store(config.data)
+    except StoreError as exc:
+        raise EvaluateError(f"no songs: {exc}; or give a folder of songs with --music") from exc
+    corpus_music = Path(store.manifest.get("source", "")) / "music"
+    found, missing = [], []
+    for music_id, entry in sorted(store.manifest["music"].items()):
+        if entry.get("split") != "test":
+            continue
+        candidates = [corpus_music / f"{music_id}{suffix}" for suffix in AUDIO_SUFFIXES]
+        audio = next((path for path in candidates if path.is_file()), None)
+        (found if audio else missing).append(audio or music_id)
+    if missing:
+        raise EvaluateError(f"the store's test songs {', '.join(missing)} have no audio in {corpus_music}; give them with --music")
+    if not found:
+        raise EvaluateError(f"store {config.data} has no test songs; give a folder of songs with --music")
+    return found
+
+
+def cut_song(audio: Path, out: Path, max_seconds: float) -> Path:
+    """``audio``'s first ``max_seconds`` as a 16-bit wav in ``out`` (kept from an earlier run)."""
+    path = out / f"{audio.stem}.wav"
+    if not path.is_file():
+        info = sf.info(str(audio))
+        samples, rate = sf.read(str(audio), frames=int(round(max_seconds * info.samplerate)), dtype="float32")
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp.wav")
+        sf.write(str(tmp), samples, rate, subtype="PCM_16")
+        tmp.replace(path)
+    return path
+
+
+def score_record(beats: np.ndarray, music: MusicFeatures, frames: int) -> dict[str, dict[str, float]]:
+    """Table 1 scores of kinematic beats ``(B,)`` against ``music`` cut to the ``frames`` both last."""
+    frames = min(frames, len(music.features))
+    beats = np.asarray(beats)
+    cut = dataclasses.replace(music, features=music.features[:frames], beats=music.beats[music.beats < frames], peaks=music.peaks[music.peaks < frames])
+    return motion_music_scores(beats[beats < frames], cut)
+
+
+def summarise(scores: Sequence[dict[str, dict[str, float]]]) -> dict[str, dict[str, dict[str, float]]]:
+    """Mean and standard error (``std(ddof=1) / sqrt(n)``, NaN for one sample) of each score over runs."""
+    summary: dict[str, dict[str, dict[str, float]]] = {}
+    for kind in KINDS:
+        summary[kind] = {}
+        for key in SCORE_KEYS:
+            values = np.array([s[kind][key] for s in scores], dtype=np.float64)
+            se = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
+            summary[kind][key] = {"mean": float(values.mean()), "se": se}
+    return summary
+
+
+class Evaluation:
+    """One agent's evaluation: performs every (method, song, seed) not cached yet, then builds the table."""
+
+    def __init__(self, config: EvaluateConfig, client: RewardClient, flow_client: FlowClient | None = None, progress: bool = True):
+        self.config = config
+        self.client = client
+        self.flow_client = flow_client
+        self.progress = progress
+        self.env_id = resolve_env_id(config.agent)
+        self.out = config.out_dir
+        probe = make_dance_env(self.env_id)
+        try:
+            self.action_space = probe.action_space
+            self.state_dim = int(np.prod(probe.observation_space.shape))
+        finally:
+            probe.close()
+        self._loaded: dict[Path, Any] = {}
+        self.failures: dict[str, str] = {}
+
+    def songs(self) -> list[Song]:
+        """The held-out songs cut to ``max_seconds``, with their features (computed once, cached on disk)."""
+        songs = []
+        for audio in held_out_audio(self.config):
+            cut = cut_song(audio, self.out / "songs", self.config.max_seconds)
+            songs.append(Song(audio.stem, cut, music_features(cut)))
+        return songs
+
+    def run(self, methods: Sequence[Method], songs: Sequence[Song]) -> dict[Method, list[dict[str, Any]]]:
+        """Results per method: one record per (checkpoint, song, seed), loaded from the cache when there."""
+        jobs = [(m, s, seed) for m in methods for s in songs for seed in self.config.seeds]
+        results: dict[Method, list[dict[str, Any]]] = {m: [] for m in methods}
+        for method, song, seed in tqdm(jobs, desc="performing", unit="dance", disable=not self.progress):
+            if method.tag in self.failures:
+                continue
+            path = self.out / "results" / method.tag / f"{song.name}_seed{seed}.json"
+            if path.is_file():
+                results[method].append(json.loads(path.read_text()))
+                continue
+            try:
+                policy = self.policy(method, song, seed)
+                performance = perform(
+                    policy, self.env_id, song.audio, client=self.client, frame_size=self.config.frame_size,
+                    video_size=self.config.video_size, seed=seed, progress=False,
+                )
+            except ServiceError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - any policy that cannot dance is a row of the table, not a crash
+                self.failures[method.tag] = f"{type(exc).__name__}: {exc}"
+                continue
+            record = {
+                "method": method.name, "checkpoint": str(method.checkpoint) if method.checkpoint else None,
+                "song": song.name, "seed": seed, **performance.scores(),
+                "kinematic_beat_frames": performance.kinematic_beats().tolist(),
+                "l1_to_human": self.l1_to_human(performance, song),
+            }
+            if self.config.videos and seed == self.config.seeds[0]:
+                part = self.video_part(method, song)
+                part.parent.mkdir(parents=True, exist_ok=True)
+                # Written before the result, under a temporary name: a cached result always has its video.
+                tmp = part.with_name(f".{part.name}.tmp.mp4")
+                write_video(labelled(performance, method.label), tmp)
+                tmp.replace(part)
+            save_json(path, record)
+            results[method].append(record)
+        return results
+
+    def l1_to_human(self, performance: Performance, song: Song) -> float | None:
+        """Mean over frames of the w/o RM distance (`l1_flow_distance`, px/frame at ``frame_size``) between the
+        dance's flow (flow service) and the first human video of the song in the store; None without either."""
+        if self.flow_client is None:
+            return None
+        try:
+            store = Store(self.config.data)
+        except StoreError:
+            return None
+        videos = sorted(v["video_id"] for v in store.videos() if v["music_id"] == song.name)
+        if not videos:
+            return None
+        human = store.flows(videos[0])
+        size = self.config.frame_size
+        frames = np.stack([resize_frame(f, size, size) for f in performance.frames[: len(human)]])
+        distances = []
+        for start in range(1, len(frames), FLOW_CHUNK):
+            stop = min(start + FLOW_CHUNK, len(frames))
+            agent = self.flow_client.flow(frames[start - 1 : stop - 1], frames[start:stop])
+            distances.append(l1_flow_distance(agent, prepare_flow(np.array(human[start:stop]), size)))
+        return float(np.mean(np.concatenate(distances))) if distances else None
+
+    def policy(self, method: Method, song: Song, seed: int) -> Any:
+        """An object with SB3's ``predict`` that dances ``method`` to ``song``."""
+        if method.name == "bpm":
+            return BPMPolicy(self.action_space, song.music.beats, seed=seed)
+        if method.name == "random":
+            return RandomPolicy(self.action_space, seed=seed)
+        model = self._loaded.get(method.checkpoint)
+        if model is None:
+            model = self._loaded[method.checkpoint] = load_policy(method.checkpoint, self.env_id, find_run_config(method.checkpoint))
+        if model.observation_space.shape[0] == N_FEATURES + self.state_dim:
+            return RawMusicPolicy(model, song.music.features)
+        return model
+
+    def video_part(self, method: Method, song: Song) -> Path:
+        return self.out / "videos" / "parts" / f"{song.name}_{method.tag}.mp4"
+
+    def side_by_side(self, methods: Sequence[Method], songs: Sequence[Song]) -> list[Path]:
+        """One video per song: the methods' first-seed dances next to each other, with the song."""
+        written = []
+        for song in tqdm(songs, desc="videos", unit="song", disable=not self.progress):
+            parts = [self.video_part(m, song) for m in methods if self.video_part(m, song).is_file()]
+            if parts:
+                written.append(hstack_videos(parts, song.audio, self.out / "videos" / f"{song.name}.mp4"))
+        return written
+
+
+def labelled(performance: Performance, label: str) -> Performance:
+    """The performance with ``label`` written in the top-left corner of every frame."""
+    frames = performance.frames.copy()
+    thickness = max(1, frames.shape[2] // 256)
+    scale = VIDEO_LABEL_SCALE * frames.shape[2] / 128
+    for frame in frames:
+        cv2.putText(frame, label, (3, int(14 * frames.shape[2] / 128)), cv2.FONT_HERSHEY_SIMPLEX, scale, (200, 30, 30), thickness, cv2.LINE_AA)
+    return dataclasses.replace(performance, frames=frames)
+
+
+def hstack_videos(parts: Sequence[Path], audio: Path, out: Path) -> Path:
+    """Videos of equal height side by side, with ``audio`` muxed in, as H.264 + AAC MP4 (imageio-ffmpeg)."""
+    import imageio_ffmpeg
+
+    inputs = [arg for part in parts for arg in ("-i", str(part))]
+    streams = "".join(f"[{i}:v]" for i in range(len(parts)))
+    graph = f"{streams}hstack=inputs={len(parts)}[v]" if len(parts) > 1 else "[0:v]null[v]"
+    command = [
+        imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", *inputs, "-i", str(audio),
+        "-filter_complex", graph, "-map", "[v]", "-map", f"{len(parts)}:a", "-c:v", "libx264", "-pix_fmt", "yuv420p",
+        "-c:a", "aac", "-shortest", str(out),
+    ]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result = subprocess.run(command, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise EvaluateError(f"ffmpeg could not write {out}: {result.stderr.strip()[-500:]}")
+    return out
+
+
+def other_song(songs: Sequence[Song], name: str) -> Song | None:
+    """The control's song for ``name``: the next song in the list (cyclically), None when there is only one."""
+    names = [s.name for s in songs]
+    if len(songs) < 2:
+        return None
+    return songs[(names.index(name) + 1) % len(songs)]
+
+
+def method_rows(method: Method, records: Sequence[dict[str, Any]], songs: Sequence[Song], failure: str | None, agent: str) -> list[dict[str, Any]]:
+    """The method's own row and its other-song control row."""
+    by_name = {s.name: s for s in songs}
+    records = [r for r in records if r["song"] in by_name]
+    own = [{kind: r[kind] for kind in KINDS} for r in records]
+    controls = []
+    for r in records:
+        other = other_song(songs, r["song"])
+        if other is not None:
+            controls.append(score_record(np.asarray(r["kinematic_beat_frames"]), other.music, r["frames"]))
+    status, note = "ok", ""
+    if failure:
+        status, note = "failed", failure
+    elif not records:
+        status, note = "n/a", "no performances"
+    elif method.name == "bpm" and resolve_env_id(agent) == resolve_env_id("cartpole") and any(r["restarts"] for r in records):
+        left = sum(bool(r["restarts"]) for r in records)
+        status, note = "n/a", f"left the camera view in {left} of {len(records)} dances (as in the paper)"
+    rows = [row("ours", method.label, own, status, note)]
+    control_note = note if status != "ok" else ("needs two songs or more" if not controls else "scored against the next song's beats")
+    rows.append(row("control", f"{method.label} vs other song", controls, status if status != "ok" else ("ok" if controls else "n/a"), control_note))
+    for r in rows:
+        r["method"] = method.name
+        own_row = records and r["group"] == "ours"
+        r["similarity_mean"] = float(np.mean([x["similarity_mean"] for x in records])) if own_row else None
+        l1 = [x["l1_to_human"] for x in records if x.get("l1_to_human") is not None]
+        r["l1_to_human_mean"] = float(np.mean(l1)) if own_row and l1 else None
+        if own_row and r["status"] == "ok":
+            extra = f"RM similarity {r['similarity_mean']:.3f}" + (f", L1 to human flow {r['l1_to_human_mean']:.3f} px/frame" if l1 else "")
+            r["note"] = f"{r['note']}; {extra}" if r["note"] else extra
+    return rows
+
+
+def dataset_rows(data: str, max_seconds: float) -> list[dict[str, Any]]:
+    """The store's own test dancers (kinematic beats of their joints) and their other-song control."""
+    try:
+        store = Store(data)
+    except StoreError as exc:
+        note = f"no store: {exc}"
+        return [row("reference", "Dataset dancers (joints)", [], "n/a", note), row("control", "Dataset dancers vs other song", [], "n/a", note)]
+    videos = [v for v in store.videos("test") if v.get("joints")]
+    music_ids = sorted({v["music_id"] for v in videos})
+    music = {m: store.music(m) for m in music_ids}
+    own, controls = [], []
+    for v in videos:
+        frames = min(int(round(max_seconds * FPS)), len(store.joints(v["video_id"])))
+        beats = kinematic_beats(store.joints(v["video_id"])[:frames])
+        own.append(score_record(beats, music[v["music_id"]], frames))
+        if len(music_ids) > 1:
+            other = music_ids[(music_ids.index(v["music_id"]) + 1) % len(music_ids)]
+            controls.append(score_record(beats, music[other], frames))
+    note = "" if videos else "the store's test split has no videos with joints"
+    return [
+        row("reference", "Dataset dancers (joints)", own, "ok" if own else "n/a", note),
+        row("control", "Dataset dancers vs other song", controls, "ok" if controls else "n/a", note or ("" if controls else "needs two songs or more")),
+    ]
+
+
+def paper_rows(agent: str) -> list[dict[str, Any]]:
+    """The paper's Table 1 rows for this agent and its AIST++ row (DESIGN.md numbers)."""
+    name, scores = PAPER_TABLE["aist"]
+    rows = [_paper_row(f"paper: {name}", scores)]
+    key = "cartpole" if resolve_env_id(agent) == resolve_env_id("cartpole") else "ur5" if resolve_env_id(agent) == resolve_env_id("ur5") else None
+    for method, values in PAPER_TABLE.get(key, {}).items():
+        rows.append(_paper_row(f"paper: {METHOD_LABELS[method]}", values))
+    return rows
+
+
+def _paper_row(label: str, values: dict[str, tuple[float, ...]]) -> dict[str, Any]:
+    scores = {kind: {key: {"mean": v, "se": None} for key, v in zip(SCORE_KEYS, values[kind], strict=True)} for kind in KINDS}
+    return {"group": "paper", "label": label, "status": "ok", "note": "paper Table 1", "n": None, "scores": scores}
+
+
+def row(group: str, label: str, scores: Sequence[dict[str, dict[str, float]]], status: str, note: str) -> dict[str, Any]:
+    """A table row: mean ± SE over ``scores`` (one per song and seed), or none when ``status`` is not ok."""
+    return {"group": group, "label": label, "status": status, "note": note, "n": len(scores),
+            "scores": summarise(scores) if scores and status == "ok" else None}
+
+
+def markdown_table(rows: Sequence[dict[str, Any]], title: str) -> str:
+    """Table 1's layout: a Beat and a Peak line per row, ``mean ± SE`` (n = songs x seeds)."""
+    lines = [f"## {title}", "", "| Method | | F1@1/16 | F1@1/32 | F1@1/64 | AlignScore | n | note |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for kind in KINDS:
+            first = kind == KINDS[0]
+            if r["scores"] is None:
+                cells = [r["status"]] * len(SCORE_KEYS)
+            else:
+                cells = [_cell(r["scores"][kind][key]) for key in SCORE_KEYS]
+            label = f"**{r['label']}**" if first else ""
+            n = "" if not first or r["n"] is None else str(r["n"])
+            note = r["note"] if first else ""
+            lines.append(f"| {label} | {kind.capitalize()} | " + " | ".join(cells) + f" | {n} | {note} |")
+    return "\n".join(lines) + "\n"
+
+
+def _cell(value: dict[str, float | None]) -> str:
+    se = value["se"]
+    if se is None:
+        return f"{value['mean']:.3f}"
+    return f"{value['mean']:.3f} ± {se:.3f}" if np.isfinite(se) else f"{value['mean']:.3f}"
+
+
+def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
+    """Perform, score and write ``table.md`` / ``table.json`` (and videos); returns the JSON table."""
+    methods = ordered_methods(parse_policies(config.policies))
+    out = config.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    claim_config(out / CONFIG_FILE, config, run_only=RUN_ONLY_FIELDS)
+    flow_client = FlowClient(config.flow_url, api_key=config.api_key) if config.flow_url else None
+    try:
+        with RewardClient(config.reward_url, api_key=config.api_key) as client:
+            client.wait_ready(timeout=config.ready_timeout)
+            if flow_client is not None:
+                flow_client.wait_ready(timeout=config.ready_timeout)
+            evaluation = Evaluation(config, client, flow_client, progress=progress)
+            songs = evaluation.songs()
+            results = evaluation.run(methods, songs)
+    finally:
+        if flow_client is not None:
+            flow_client.close()
+    rows = paper_rows(config.agent) + dataset_rows(config.data, config.max_seconds)
+    for name in dict.fromkeys(m.name for m in methods):
+        pooled = [m for m in methods if m.name == name]
+        failures = [f"{m.checkpoint}: {evaluation.failures[m.tag]}" for m in pooled if m.tag in evaluation.failures]
+        records = [r for m in pooled for r in results[m]]
+        rows += method_rows(pooled[0], records, songs, "; ".join(failures) or None, config.agent)
+    videos = evaluation.side_by_side(methods, songs) if config.videos else []
+    table = {
+        "agent": config.agent, "env": evaluation.env_id, "songs": [s.name for s in songs], "seeds": config.seeds,
+        "max_seconds": config.max_seconds, "rows": rows, "videos": [str(v) for v in videos],
+    }
+    save_json(out / "table.json", table)
+    title = f"{config.agent}: {len(songs)} held-out songs x {len(config.seeds)} seeds, up to {config.max_seconds:g} s each"
+    (out / "table.md").write_text(markdown_table(rows, title))
+    return table
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m clients.rl.evaluate",
+        description=__doc__.split("\n\n")[0] + " Needs the reward service running.",
+        epilog="Methods: rm (Proposed w/ RM) and no-rm (Proposed w/o RM) come from --policy checkpoints; bpm and "
+        "random always run. Repeating a METHOD pools its checkpoints in one row.",
+    )
+    default = EvaluateConfig()
+    parser.add_argument("--agent", default=default.agent, help=f"the dancer: {', '.join(sorted(SHORT_NAMES))} or a gymnasium env id (default: %(default)s)")
+    parser.add_argument("--policy", action="append", default=[], metavar="METHOD=CKPT", help="a trained policy zip for METHOD (rm, no-rm or any name); repeatable")
+    parser.add_argument("--data", default=default.data, help="extracted store: its test songs are danced to and its test dancers are the reference row (default: %(default)s)")
+    parser.add_argument("--music", help="folder of songs to dance to instead of the store's test songs (the store's train songs are left out)")
+    parser.add_argument("--reward-url", default=default.reward_url, help="reward service URL (default: %(default)s)")
+    parser.add_argument("--flow-url", help="flow service URL: when set, each dance's mean L1 flow distance to the song's human video (the w/o RM objective) is reported too")
+    parser.add_argument("--api-key", help="API key of the services")
+    parser.add_argument("--seeds", type=_int_list, default=default.seeds, help="comma-separated seeds; each song is danced once per seed (default: 0)")
+    parser.add_argument("--max-seconds", type=float, default=default.max_seconds, help="dance to at most this many seconds of each song (default: %(default)s)")
+    parser.add_argument("--frame-size", type=int, default=default.frame_size, help="frame side the reward model scores the dance at (default: %(default)s)")
+    parser.add_argument("--video-size", type=int, default=default.video_size, help="side in pixels of each dance in the videos (default: %(default)s)")
+    parser.add_argument("--out", help="output folder (default: demo-out/evaluate/<agent>)")
+    parser.add_argument("--videos", action=argparse.BooleanOptionalAction, default=default.videos, help="write side-by-side videos with the music (default: on)")
+    parser.add_argument("--ready-timeout", type=float, default=default.ready_timeout, help="seconds to wait for the reward service (default: %(default)s)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    config = EvaluateConfig(
+        agent=args.agent, policies=args.policy, data=args.data, music=args.music, reward_url=args.reward_url, flow_url=args.flow_url,
+        api_key=args.api_key, seeds=args.seeds, max_seconds=args.max_seconds, frame_size=args.frame_size, video_size=args.video_size, out=args.out,
+        videos=args.videos, ready_timeout=args.ready_timeout,
+    )
+    problems = [
+        "--seeds needs at least one seed" if not config.seeds else "",
+        "--max-seconds must be at least 1" if not config.max_seconds >= 1 else "",
+        "--frame-size and --video-size must be at least 16" if min(config.frame_size, config.video_size) < 16 else "",
+    ]
+    if any(problems):
+        print("error: " + "; ".join(p for p in problems if p), file=sys.stderr)
+        return 2
+    try:
+        table = evaluate(config)
+    except (EvaluateError, DanceError, ConfigMismatch, MusicError, MusicLibraryError, ServiceError, StoreError, gym.error.Error) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    failed = [r["label"] for r in table["rows"] if r["status"] == "failed"]
+    print(f"wrote {config.out_dir}/table.md and table.json ({len(table['songs'])} songs)" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

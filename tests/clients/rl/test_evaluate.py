@@ -1,0 +1,205 @@
+import json
+
+import numpy as np
+import pytest
+
+from clients.rl import evaluate as evaluate_module
+from clients.rl import train
+from clients.rl.dance import media_streams
+from clients.rl.evaluate import EvaluateConfig, evaluate, main
+from dance.metrics import beat_align_score
+from dance.music import music_features
+
+SECONDS = 3.0
+SEEDS = [0, 1]
+VIDEO = 32
+
+
+def beat_dancer(beats, frames):
+    """(frames, 2, 2) joints that stop exactly on each beat: between beats b_k and b_k+1 a joint
+    travels x = k + u - sin(2 pi u) / (2 pi), u the fraction of the beat gone, whose speed
+    1 - cos(2 pi u) is 0 on the beats and largest half-way."""
+    t = np.arange(frames, dtype=np.float64)
+    edges = np.concatenate([[0], beats, [frames]])
+    x = np.zeros(frames)
+    for k in range(len(edges) - 1):
+        start, end = edges[k], edges[k + 1]
+        inside = (t >= start) & (t < end)
+        u = (t[inside] - start) / max(end - start, 1)
+        x[inside] = k + u - np.sin(2 * np.pi * u) / (2 * np.pi)
+    joints = np.zeros((frames, 2, 2), dtype=np.float32)
+    joints[:, 0, 0] = 10 * x
+    joints[:, 1, 1] = 5 * x
+    return joints
+
+
+@pytest.fixture(scope="module")
+def store(music_dir, tmp_path_factory):
+    """A store (internals.md layout) holding both songs as test music, each with one dancer on its beats."""
+    root = tmp_path_factory.mktemp("store")
+    videos, music = [], {}
+    for path in sorted(music_dir.glob("*.wav")):
+        features = music_features(path)
+        features.save(root / "music" / f"{path.stem}.npz")
+        frames = len(features.features)
+        video_id = f"g{path.stem[1:3]}_sBM_c01_d01_{path.stem}_ch01"
+        (root / "joints").mkdir(exist_ok=True)
+        np.save(root / "joints" / f"{video_id}.npy", beat_dancer(features.beats, frames))
+        (root / "flows").mkdir(exist_ok=True)
+        np.save(root / "flows" / f"{video_id}.npy", np.zeros((frames, 2, 32, 32), dtype=np.float16))  # a dancer seen standing still
+        videos.append({"video_id": video_id, "music_id": path.stem, "split": "test", "frames": frames, "height": 32, "width": 32,
+                       "flow": f"flows/{video_id}.npy", "joints": f"joints/{video_id}.npy"})
+        music[path.stem] = {"path": f"music/{path.stem}.npz", "split": "test", "frames": frames, "bpm": features.bpm}
+    manifest = {"feature_version": "aist35-v1", "backend": "dis", "fps": 60, "short_side": 32, "source": str(music_dir.parent),
+                "videos": videos, "music": music, "skipped": [], "backend_options": {}}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    return root
+
+
+@pytest.fixture(scope="module")
+def policy(reward_url, music_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("policy")
+    args = ["cartpole", "--reward-url", reward_url, "--music", str(music_dir), "--music-split", "none", "--out", str(out),
+            "--n-envs", "2", "--vec-env", "dummy", "--frame-size", "32", "--total-steps", "256", "--ppo-n-steps", "128",
+            "--batch-size", "128", "--ppo-n-epochs", "1", "--net-arch", "16,16"]
+    assert train.main(args) == 0
+    return out / "model.zip"
+
+
+@pytest.fixture(scope="module")
+def evaluated(policy, store, music_dir, reward_url, flow_url, tmp_path_factory):
+    broken = tmp_path_factory.mktemp("broken") / "model.zip"
+    broken.write_bytes(b"not a zip file")
+    config = EvaluateConfig(
+        agent="cartpole", policies=[f"rm={policy}", f"no-rm={broken}"], data=str(store), music=str(music_dir),
+        reward_url=reward_url, flow_url=flow_url, seeds=SEEDS, max_seconds=SECONDS, frame_size=32, video_size=VIDEO,
+        out=str(tmp_path_factory.mktemp("evaluate")),
+    )
+    return config, evaluate(config, progress=False)
+
+
+def rows_by_label(table):
+    return {row["label"]: row for row in table["rows"]}
+
+
+def test_the_table_has_every_row(evaluated):
+    config, table = evaluated
+    assert table["songs"] == ["mBR0", "mPO1"]
+    labels = [row["label"] for row in table["rows"]]
+    assert labels == [
+        "paper: AIST++ dancers", "paper: Proposed w/o RM", "paper: Proposed w/ RM",
+        "Dataset dancers (joints)", "Dataset dancers vs other song",
+        "Proposed w/ RM", "Proposed w/ RM vs other song",
+        "Proposed w/o RM", "Proposed w/o RM vs other song",
+        "BPM-based control", "BPM-based control vs other song",
+        "Random policy", "Random policy vs other song",
+    ]
+    rows = rows_by_label(table)
+    for label in ("Proposed w/ RM", "Proposed w/ RM vs other song", "Random policy", "Random policy vs other song"):
+        assert rows[label]["status"] == "ok" and rows[label]["n"] == 2 * len(SEEDS)
+        for kind in ("beat", "peak"):
+            for key in ("f1_16", "f1_32", "f1_64", "align"):
+                assert 0.0 <= rows[label]["scores"][kind][key]["mean"] <= 1.0
+    # The paper's numbers as DESIGN.md lists them.
+    assert [rows["paper: Proposed w/ RM"]["scores"]["beat"][k]["mean"] for k in ("f1_16", "f1_32", "f1_64", "align")] == [0.395, 0.209, 0.100, 0.206]
+    assert rows["paper: AIST++ dancers"]["scores"]["beat"]["align"]["mean"] == 0.259
+    # CartPole's BPM control is reported only if it stays in view (the paper: it does not).
+    bpm = rows["BPM-based control"]
+    assert bpm["status"] in ("ok", "n/a")
+    if bpm["status"] == "n/a":
+        assert "camera view" in bpm["note"] and bpm["scores"] is None
+    markdown = (config.out_dir / "table.md").read_text()
+    for label in labels:
+        assert f"**{label}**" in markdown
+    assert "±" in markdown and json.loads((config.out_dir / "table.json").read_text()) == table
+
+
+def test_a_policy_that_fails_to_load_is_a_row_not_a_crash(evaluated):
+    _, table = evaluated
+    row = rows_by_label(table)["Proposed w/o RM"]
+    assert row["status"] == "failed" and row["scores"] is None
+    assert "broken" in row["note"] and "model.zip" in row["note"]
+
+
+def test_dataset_dancers_on_their_beats_align_perfectly_and_less_with_another_song(evaluated):
+    _, table = evaluated
+    rows = rows_by_label(table)
+    own, other = rows["Dataset dancers (joints)"], rows["Dataset dancers vs other song"]
+    assert own["n"] == 2 and own["scores"]["beat"]["align"]["mean"] == pytest.approx(1.0)  # every stop is on a beat
+    assert own["scores"]["beat"]["align"]["se"] == pytest.approx(0.0)
+    assert other["scores"]["beat"]["align"]["mean"] < 0.8  # 80 and 90 BPM beats drift apart
+
+
+def test_means_and_errors_are_over_the_cached_songs_and_seeds(evaluated):
+    config, table = evaluated
+    results = sorted((config.out_dir / "results").glob("random/*.json"))
+    assert [p.name for p in results] == ["mBR0_seed0.json", "mBR0_seed1.json", "mPO1_seed0.json", "mPO1_seed1.json"]
+    records = [json.loads(p.read_text()) for p in results]
+    align = np.array([r["beat"]["align"] for r in records])
+    row = rows_by_label(table)["Random policy"]
+    assert row["scores"]["beat"]["align"]["mean"] == pytest.approx(align.mean())
+    assert row["scores"]["beat"]["align"]["se"] == pytest.approx(align.std(ddof=1) / 2)
+    # The control scores each dance's kinematic beats against the other song's beats (cut alike).
+    songs = {p.stem: music_features(p) for p in (config.out_dir / "songs").glob("*.wav")}
+    controls = []
+    for r in records:
+        other = songs["mPO1" if r["song"] == "mBR0" else "mBR0"]
+        frames = min(r["frames"], len(other.features))
+        beats = np.array(r["kinematic_beat_frames"])
+        controls.append(beat_align_score(beats[beats < frames], other.beats[other.beats < frames]))
+    assert rows_by_label(table)["Random policy vs other song"]["scores"]["beat"]["align"]["mean"] == pytest.approx(np.mean(controls))
+    # The 3 s cut: 92160 samples at 30720 Hz, hop 512: 92160 // 512 + 1 = 181 frames, all danced.
+    assert [r["frames"] for r in records] == [181] * 4
+
+
+def test_l1_distance_to_the_human_flow_is_reported_with_a_flow_service(evaluated):
+    config, table = evaluated
+    records = [json.loads(p.read_text()) for p in (config.out_dir / "results").glob("*/*.json")]
+    assert len(records) == 3 * 2 * len(SEEDS)
+    # Against a still human (zero flow) the distance is the dance's own mean flow: positive for
+    # a random CartPole, which never stands still for 3 s.
+    assert all(r["l1_to_human"] > 0 for r in records if r["method"] == "random")
+    row = rows_by_label(table)["Random policy"]
+    assert row["l1_to_human_mean"] == pytest.approx(np.mean([r["l1_to_human"] for r in records if r["method"] == "random"]))
+    assert "L1 to human flow" in row["note"]
+
+
+def test_side_by_side_videos_have_each_dancing_method_and_the_music(evaluated):
+    config, table = evaluated
+    assert sorted(table["videos"]) == sorted(str(config.out_dir / "videos" / f"{s}.mp4") for s in ("mBR0", "mPO1"))
+    import imageio_ffmpeg
+
+    for video in table["videos"]:
+        assert media_streams(video) == ["Video", "Audio"]
+        reader = imageio_ffmpeg.read_frames(video)
+        meta = next(reader)
+        assert tuple(meta["size"]) == (3 * VIDEO, VIDEO)  # w/ RM, BPM and random side by side (w/o RM failed)
+        reader.close()
+
+
+def test_a_rerun_reuses_the_cached_dances(evaluated, monkeypatch):
+    config, table = evaluated
+
+    def must_not_perform(*args, **kwargs):
+        raise AssertionError("a cached (method, song, seed) was performed again")
+
+    monkeypatch.setattr(evaluate_module, "perform", must_not_perform)
+    rerun = evaluate(config, progress=False)
+    assert rerun["rows"] == table["rows"]
+
+
+def test_cli_help_errors_and_settings_mismatch(evaluated, capsys, unused_port):
+    config, _ = evaluated
+    with pytest.raises(SystemExit) as exit_:
+        main(["--help"])
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    for flag in ("--agent", "--policy", "--data", "--music", "--reward-url", "--seeds", "--max-seconds", "--out", "--videos", "--no-videos"):
+        assert flag in text
+    assert main(["--policy", "no-equals-sign", "--out", str(config.out_dir.parent / "bad")]) == 2
+    assert "METHOD=CKPT" in capsys.readouterr().err
+    assert main(["--reward-url", f"http://127.0.0.1:{unused_port}", "--ready-timeout", "0.3", "--out", str(config.out_dir.parent / "down")]) == 2
+    err = capsys.readouterr().err
+    assert "reward service" in err and "Traceback" not in err
+    assert main(["--max-seconds", "2", "--out", str(config.out_dir), "--reward-url", config.reward_url, "--music", config.music, "--data", config.data]) == 2
+    assert "max_seconds" in capsys.readouterr().err
