@@ -1,0 +1,257 @@
+"""Training env steps per second with the full dance reward path, against the same pipeline
+in-process and against the simulator alone.
+
+    python -m bench.env_steps --out bench/results/env_steps.md
+    python -m bench.env_steps --quick
+
+For each agent (CartPole; UR5e when robosuite renders here) the same VecEnv of dancers (they
+simulate and draw their frame inside ``step``) is stepped with random actions:
+
+- simulator alone: physics + the frame each dancer draws, no reward;
+- in-process: `clients.rl.reward_wrapper.DanceRewardVecEnv` with the reward computed in this
+  process (DIS flow -> prepare_flow -> flow encoder ONNX -> cosine with the track's cached z);
+- services: the same wrapper with `RewardClient` (the reward service computes the flow), and with
+  `FlowClient` + `RewardClient` (flow service, then flows to the reward service).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from bench.common import (
+    BenchError,
+    ServiceProcess,
+    Stability,
+    WindowTiming,
+    command_line,
+    ensure_model,
+    fmt,
+    machine_info,
+    markdown_table,
+    report_header,
+    run_cli,
+    windows_until_stable,
+    write_report,
+    write_song,
+)
+
+PROG = "python -m bench.env_steps"
+AGENTS = ("cartpole", "ur5")
+QUICK_TIMING = WindowTiming(window_s=0.5, warmup_s=0.3, max_windows=4)
+SONG_SECONDS = 20.0
+MODES = ("simulator alone", "in-process reward", "services: reward (flow inside)", "services: flow + reward")
+
+
+@dataclass(frozen=True)
+class EnvStepsConfig:
+    """Everything that shapes an env_steps run; saved as <out>.json next to the report."""
+
+    agents: tuple[str, ...] = AGENTS
+    cartpole_envs: int = 4
+    ur5_envs: int = 2
+    vec_env: str = "subproc"
+    frame_size: int = 64
+    timing: WindowTiming = field(default_factory=WindowTiming)
+    model_dir: str | None = None
+    quick: bool = False
+
+
+class InProcessReward:
+    """What the reward service does for a /reward request with frame pairs and track references,
+    in this process: DIS flow, prepare_flow, flow encoder, cosine with the track's z per frame.
+    It has RewardClient's ``reward`` signature for these inputs, so the VecEnv wrapper is the same."""
+
+    def __init__(self, model_dir: Path, song: Path) -> None:
+        from dance.flow import get_backend
+        from dance.music import music_features
+        from dance.reward.windows import music_windows
+        from services.reward.scorer import Scorer
+
+        self.scorer = Scorer(model_dir)
+        # The service's default flow backend (dis with its default preset).
+        self.flow = get_backend("dis")
+        self.music = music_features(song)
+        frames = np.arange(len(self.music.features))
+        h, z = [], []
+        for start in range(0, len(frames), 32):
+            part = self.scorer.encode_music(music_windows(self.music.features, frames[start : start + 32], self.scorer.info.window))
+            h.append(part[0])
+            z.append(part[1])
+        self.h, self.z = np.concatenate(h), np.concatenate(z)
+        self._z_by_track: dict[str, np.ndarray] = {}
+
+    def reward(self, *, frames: np.ndarray, track_ids: list[str], track_frames: Sequence[int]):
+        from clients.rl.reward_client import RewardResult
+        from dance.reward.preprocess import prepare_flow
+        from services.reward.service import cosine
+
+        flows = self.flow.estimate(frames[:, 0], frames[:, 1])
+        _, z_flow = self.scorer.encode_flow(prepare_flow(flows, self.scorer.info.input_size))
+        z_music = np.stack([self._z_by_track[t][f] for t, f in zip(track_ids, track_frames, strict=True)])
+        return RewardResult(similarity=cosine(z_flow, z_music))
+
+    def library(self, song: Path, track_id: str):
+        """A music library of the song under ``track_id`` (the service's id for the same audio, so
+        that one VecEnv serves both paths), with the embeddings computed here."""
+        from clients.rl.music_library import LibraryTrack, MusicLibrary
+        from clients.rl.reward_client import TrackInfo
+
+        m = self.music
+        self._z_by_track[track_id] = self.z
+        info = TrackInfo(track_id, len(m.features), float(m.bpm), m.beats, float(m.fps), m.peaks, song.name)
+        return MusicLibrary([LibraryTrack(info, song, self.h)])
+
+
+def make_venv(agent: str, config: EnvStepsConfig, tracks: list[tuple[str, int]]):
+    """The agent's VecEnv, as clients.rl.train makes it."""
+    import functools
+
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    from clients.rl.envs import make_dance_env
+
+    n = config.cartpole_envs if agent == "cartpole" else config.ur5_envs
+    make = functools.partial(make_dance_env, agent, tracks=tracks, frame_size=config.frame_size)
+    vec_cls = SubprocVecEnv if config.vec_env == "subproc" and n > 1 else DummyVecEnv
+    venv = vec_cls([make] * n)
+    venv.seed(0)
+    return venv
+
+
+def steps_per_second(venv, timing: WindowTiming) -> Stability:
+    """Env steps/s (vector steps x envs) of ``venv`` under random actions."""
+    venv.reset()
+    space = venv.action_space
+    rng = np.random.default_rng(0)
+    space.seed(int(rng.integers(2**31)))
+
+    def window(seconds: float) -> float:
+        import time
+
+        steps, start = 0, time.perf_counter()
+        while True:
+            venv.step(np.stack([space.sample() for _ in range(venv.num_envs)]))
+            steps += venv.num_envs
+            elapsed = time.perf_counter() - start
+            if elapsed >= seconds:
+                return steps / elapsed
+
+    return windows_until_stable(window, timing)
+
+
+def agent_rows(agent: str, config: EnvStepsConfig, urls: tuple[str, str], local: InProcessReward, song: Path, progress: Callable[[str], None]) -> list[list[str]]:
+    from clients.rl.music_library import MusicLibrary
+    from clients.rl.reward_client import FlowClient, RewardClient
+    from clients.rl.reward_wrapper import DanceRewardVecEnv
+
+    reward_url, flow_url = urls
+    with RewardClient(reward_url) as client, FlowClient(flow_url) as flow_client:
+        library = MusicLibrary.register(client, [song], progress=False)
+        (track_id, _), = library.episodes()
+        local_library = local.library(song, track_id)
+        try:
+            venv = make_venv(agent, config, library.episodes())
+        except Exception as exc:  # robosuite/EGL missing or broken: say so instead of a traceback
+            return [[agent, "-", f"{config.frame_size}px", mode, "-", "-", "-", f"not run: {type(exc).__name__}: {exc}"] for mode in MODES]
+        wrappers = {
+            "simulator alone": lambda: venv,
+            "in-process reward": lambda: DanceRewardVecEnv(venv, local, local_library),
+            "services: reward (flow inside)": lambda: DanceRewardVecEnv(venv, client, library),
+            "services: flow + reward": lambda: DanceRewardVecEnv(venv, client, library, flow_client=flow_client),
+        }
+        rows, alone = [], None
+        try:
+            for mode in MODES:
+                progress(f"{agent}: {mode}")
+                measured = steps_per_second(wrappers[mode](), config.timing)
+                alone = alone or measured.rate
+                rows.append([
+                    agent, str(venv.num_envs), f"{config.frame_size}px", mode, fmt(measured.rate),
+                    fmt(1e3 * venv.num_envs / measured.rate, 2), fmt(measured.rate / alone, 2), measured.describe(),
+                ])
+        finally:
+            venv.close()
+    return rows
+
+
+def run(config: EnvStepsConfig, out: Path | None, command: str) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    machine = machine_info()
+    rows: list[list[str]] = []
+    with tempfile.TemporaryDirectory(prefix="flowdance-bench-") as tmp:
+        workdir = Path(tmp)
+        model_dir = ensure_model(Path(config.model_dir) if config.model_dir else None, workdir)
+        song = write_song(workdir, SONG_SECONDS)
+        local = InProcessReward(model_dir, song)
+        with ServiceProcess("services.reward", {"model_dir": str(model_dir)}, workdir / "reward.log") as reward_url, \
+                ServiceProcess("services.flow", {}, workdir / "flow.log") as flow_url, \
+                tqdm(total=len(config.agents) * len(MODES), desc="env steps", unit="row", file=sys.stderr) as bar:
+
+            def progress(label: str) -> None:
+                bar.set_postfix_str(label)
+                bar.update()
+
+            for agent in config.agents:
+                rows += agent_rows(agent, config, (reward_url, flow_url), local, song, progress)
+    text = "\n".join([
+        report_header("Training env steps per second: reward path through the services vs in-process vs simulator alone", command, config, machine),
+        f"Random actions; every dancer draws its {config.frame_size}x{config.frame_size} frame inside `step` (part of the simulator "
+        f"figure). VecEnv: {config.vec_env} (clients.rl.train defaults to subproc). Services: default settings, each its own process on "
+        "loopback, protobuf. `vs alone`: steps/s divided by the simulator-alone steps/s.\n",
+        markdown_table(["agent", "envs", "frame", "mode", "env steps/s", "ms per vector step", "vs alone", "windows"], rows),
+    ])
+    write_report(text, out, config, machine, command)
+
+
+def parse_args(argv: Sequence[str] | None) -> tuple[EnvStepsConfig, Path | None]:
+    defaults = EnvStepsConfig()
+    t = defaults.timing
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0] + ". Starts its own reward and flow services; the model "
+                                     "is an untrained exported `small` model in a temp dir unless --model-dir is given.")
+    parser.add_argument("--agents", type=lambda text: tuple(a for a in text.split(",") if a), default=defaults.agents,
+                        help=f"comma-separated agents from {', '.join(AGENTS)} (default %(default)s; ur5 needs robosuite with EGL)")
+    parser.add_argument("--cartpole-envs", type=int, default=defaults.cartpole_envs, help="CartPole envs in the VecEnv (default %(default)s)")
+    parser.add_argument("--ur5-envs", type=int, default=defaults.ur5_envs, help="UR5e envs in the VecEnv (default %(default)s; each renders with software EGL)")
+    parser.add_argument("--vec-env", choices=("subproc", "dummy"), default=defaults.vec_env, help="one process per env, or all in this one (default %(default)s, as training)")
+    parser.add_argument("--frame-size", type=int, default=defaults.frame_size, help="side of the dancers' frames, px (default %(default)s)")
+    parser.add_argument("--window-s", type=float, default=t.window_s, help="measurement window, s (default %(default)s)")
+    parser.add_argument("--warmup-s", type=float, default=t.warmup_s, help="warm-up before the first window, s (default %(default)s)")
+    parser.add_argument("--max-windows", type=int, default=t.max_windows, help="cap on windows when they do not agree (default %(default)s)")
+    parser.add_argument("--tolerance", type=float, default=t.tolerance, help="three windows agree when each is within this fraction of their mean (default %(default)s)")
+    parser.add_argument("--model-dir", type=Path, help="exported model folder (default: export an untrained small model to a temp dir)")
+    parser.add_argument("--quick", action="store_true", help="CI mode, under a minute: CartPole only, 2 envs in this process, 0.5 s windows (overrides those flags)")
+    parser.add_argument("--out", type=Path, help="also write the markdown report here (and the config as <out>.json)")
+    args = parser.parse_args(argv)
+    unknown = [a for a in args.agents if a not in AGENTS]
+    if unknown or not args.agents:
+        parser.error(f"--agents must be taken from {', '.join(AGENTS)}, got {','.join(args.agents) or 'none'}")
+    if min(args.cartpole_envs, args.ur5_envs, args.max_windows) < 1 or args.frame_size < 16:
+        parser.error("--cartpole-envs, --ur5-envs and --max-windows must be >= 1, --frame-size >= 16")
+    if args.window_s <= 0 or args.warmup_s < 0 or not 0 < args.tolerance < 1:
+        parser.error("--window-s must be > 0, --warmup-s >= 0 and --tolerance between 0 and 1")
+    config = EnvStepsConfig(
+        agents=args.agents, cartpole_envs=args.cartpole_envs, ur5_envs=args.ur5_envs, vec_env=args.vec_env, frame_size=args.frame_size,
+        timing=WindowTiming(args.window_s, args.warmup_s, args.max_windows, args.tolerance),
+        model_dir=str(args.model_dir) if args.model_dir else None, quick=args.quick,
+    )
+    if args.quick:
+        config = replace(config, agents=("cartpole",), cartpole_envs=2, vec_env="dummy", timing=QUICK_TIMING)
+    return config, args.out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    config, out = parse_args(argv)
+    return run_cli(PROG, lambda: run(config, out, command_line(PROG, argv)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
