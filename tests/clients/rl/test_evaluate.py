@@ -203,3 +203,21 @@ def test_cli_help_errors_and_settings_mismatch(evaluated, capsys, unused_port):
     assert "reward service" in err and "Traceback" not in err
     assert main(["--max-seconds", "2", "--out", str(config.out_dir), "--reward-url", config.reward_url, "--music", config.music, "--data", config.data]) == 2
     assert "max_seconds" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.robosuite
+def test_ur5_table_reports_the_bpm_control_scored_on_joint_velocities(store, music_dir, reward_url, tmp_path):
+    config = EvaluateConfig(agent="ur5", data=str(store), music=str(music_dir), reward_url=reward_url, seeds=[0],
+                            max_seconds=4.0, frame_size=32, video_size=32, out=str(tmp_path), videos=False)
+    table = evaluate(config, progress=False)
+    rows = rows_by_label(table)
+    assert [label for label in rows if label.startswith("paper:")] == [
+        "paper: AIST++ dancers", "paper: BPM-based control", "paper: Proposed w/o RM", "paper: Proposed w/ RM"]
+    assert rows["BPM-based control"]["status"] == "ok" and rows["BPM-based control"]["n"] == 2
+    records = [json.loads(p.read_text()) for p in (tmp_path / "results" / "bpm").glob("*.json")]
+    assert {r["speed_source"] for r in records} == {"env kinematics"}  # the UR5e's joint-velocity norm
+    assert all(r["kinematic_beats"] > 0 for r in records)
+    # Its speed dips where the command changes, on its own song's beats: another song's fit worse.
+    own, other = rows["BPM-based control"], rows["BPM-based control vs other song"]
+    assert own["scores"]["beat"]["align"]["mean"] > other["scores"]["beat"]["align"]["mean"]
