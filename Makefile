@@ -22,5 +22,9 @@ test: setup
 test-all: setup
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q
 
+# The whole pipeline on the embedded default (synthetic corpus, CPU); writes demo-out/.
+demo: setup
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m clients.demo
+
 clean:
 	rm -rf demo-out .pytest_cache

@@ -1,0 +1,242 @@
+"""The whole flowdance pipeline on a fresh machine, CPU only: ``python -m clients.demo`` (``make demo``).
+
+Stages, each a command a user could run by hand (they are printed as they run):
+
+1. ``dance.data.synth``      synthetic dance corpus in the AIST layout
+2. ``dance.data.extract``    DIS optical flow + music features into a store
+3. ``dance.reward.train``    the ``small`` reward model
+4. ``dance.reward.export``   ONNX encoders into ``models/``
+5. ``dance.reward.evaluate`` retrieval / timing report on held-out songs
+6. services                 ``services.flow`` and ``services.reward`` on loopback
+7. ``clients.rl.train``      a CartPole dancer through the services
+8. ``clients.rl.evaluate``   beat metrics on held-out songs against a random policy
+9. ``clients.rl.dance``      a dance video (with sound) + beat plot for a held-out song
+
+A stage that finished is skipped on the next run as long as its command is unchanged, so a second
+``make demo`` only redoes what changed. The services it starts are stopped at the end, on failure
+and on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import httpx
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Sizes of every stage; the defaults fit in about 30 minutes on 2 CPU cores."""
+
+    out: Path = Path("demo-out")
+    songs: int = 12
+    dancers: int = 2
+    seconds: float = 20.0
+    video_size: int = 128
+    reward_steps: int = 1500
+    reward_batch: int = 64
+    rl_steps: int = 40_000
+    rl_envs: int = 4
+    rl_n_steps: int = 512
+    rl_batch: int = 512
+    frame_size: int = 64
+    eval_seconds: float = 20.0
+    seed: int = 0
+
+    @classmethod
+    def tiny(cls, out: Path) -> "DemoConfig":
+        """Smallest sizes that still run every stage: for the end-to-end test."""
+        return cls(out=out, songs=3, dancers=1, seconds=4.0, video_size=64, reward_steps=20,
+                   reward_batch=16, rl_steps=256, rl_envs=2, rl_n_steps=64, rl_batch=64,
+                   frame_size=32, eval_seconds=3.0)
+
+
+class DemoError(RuntimeError):
+    """A stage failed; the message says which and how to see why."""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Pipeline:
+    def __init__(self, config: DemoConfig):
+        self.config = config
+        self.out = config.out.resolve()
+        self.stages_dir = self.out / ".stages"
+        self.logs = self.out / "logs"
+        self.services: list[subprocess.Popen] = []
+        self.services_file = self.logs / "services.json"
+
+    def path(self, *parts: str) -> Path:
+        return self.out.joinpath(*parts)
+
+    def stage(self, name: str, args: list[str], outputs: list[Path], service_args: tuple[str, ...] = ()) -> None:
+        """Run ``python -m <args> <service_args>`` unless ``args`` already finished and left its outputs.
+
+        ``service_args`` (service URLs, whose ports change from run to run) are not part of what is compared.
+        """
+        command = [sys.executable, "-m", *args, *service_args]
+        marker = self.stages_dir / f"{name}.json"
+        if marker.exists() and all(p.exists() for p in outputs):
+            if json.loads(marker.read_text()).get("command") == args:
+                print(f"[demo] {name}: done before, skipped", flush=True)
+                return
+        print(f"[demo] {name}: {shlex.join(['python', '-m', *args, *service_args])}", flush=True)
+        started = time.monotonic()
+        # Progress bars go straight to the terminal; the exit code decides.
+        result = subprocess.run(command)
+        if result.returncode != 0:
+            raise DemoError(f"stage '{name}' failed (exit {result.returncode}); its output is above. "
+                            f"Fix the cause and run `make demo` again: finished stages are kept.")
+        missing = [str(p) for p in outputs if not p.exists()]
+        if missing:
+            raise DemoError(f"stage '{name}' finished but did not write {', '.join(missing)}")
+        marker.write_text(json.dumps({"command": args, "seconds": round(time.monotonic() - started, 1)}))
+
+    def start_service(self, module: str, port: int, env: dict[str, str]) -> str:
+        url = f"http://127.0.0.1:{port}"
+        log = open(self.logs / f"{module.split('.')[-1]}.log", "w")
+        print(f"[demo] starting {module} on {url} (log: {log.name})", flush=True)
+        proc = subprocess.Popen([sys.executable, "-m", module, "--host", "127.0.0.1", "--port", str(port)],
+                                env={**os.environ, **env}, stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        self.services.append(proc)
+        # Written for the operator (and the e2e test) to see what was started and check it is gone.
+        started = json.loads(self.services_file.read_text()) if self.services_file.exists() else {}
+        started[module] = {"pid": proc.pid, "url": url}
+        self.services_file.write_text(json.dumps(started, indent=2))
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise DemoError(f"{module} exited with {proc.returncode} at start; see {log.name}")
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                    return url
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.5)
+        raise DemoError(f"{module} was not ready after 180 s; see {log.name}")
+
+    def stop_services(self) -> None:
+        for proc in self.services:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in self.services:
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        self.services.clear()
+
+    def held_out_song(self) -> Path:
+        manifest = json.loads(self.path("store", "manifest.json").read_text())
+        test_ids = sorted(mid for mid, m in manifest["music"].items() if m.get("split") == "test")
+        if not test_ids:
+            raise DemoError("the store has no held-out (test) songs; use more --songs")
+        return self.path("corpus", "music", f"{test_ids[0]}.wav")
+
+    def run(self) -> dict[str, Path]:
+        c = self.config
+        for d in (self.out, self.stages_dir, self.logs):
+            d.mkdir(parents=True, exist_ok=True)
+        self.services_file.unlink(missing_ok=True)
+        (self.out / "demo_config.json").write_text(json.dumps({k: str(v) for k, v in asdict(c).items()}, indent=2))
+
+        corpus, store, reward_run, models = (self.path(n) for n in ("corpus", "store", "reward", "models"))
+        self.stage("corpus", ["dance.data.synth", "--out", str(corpus), "--songs", str(c.songs),
+                              "--dancers", str(c.dancers), "--seconds", str(c.seconds),
+                              "--size", str(c.video_size), "--seed", str(c.seed)],
+                   [corpus / "videos", corpus / "music"])
+        self.stage("extract", ["dance.data.extract", "--corpus", str(corpus), "--out", str(store)],
+                   [store / "manifest.json"])
+        self.stage("reward-train", ["dance.reward.train", "--data", str(store), "--config", "small",
+                                    "--out", str(reward_run), "--steps", str(c.reward_steps),
+                                    "--batch-size", str(c.reward_batch), "--seed", str(c.seed)],
+                   [reward_run / "last.pt"])
+        self.stage("reward-export", ["dance.reward.export", "--checkpoint", str(reward_run / "last.pt"),
+                                     "--out", str(models)],
+                   [models / "flow_encoder.onnx", models / "music_encoder.onnx"])
+        self.stage("reward-evaluate", ["dance.reward.evaluate", "--data", str(store), "--model-dir", str(models),
+                                       "--out", str(self.path("reward-report"))],
+                   [self.path("reward-report", "metrics.md")])
+
+        flow_url = self.start_service("services.flow", _free_port(), {})
+        reward_url = self.start_service("services.reward", _free_port(),
+                                        {"FLOWDANCE_MODEL_DIR": str(models), "FLOWDANCE_FLOW_URL": flow_url})
+        dancer = self.path("cartpole")
+        self.stage("rl-train", ["clients.rl.train", "cartpole", "--store", str(store), "--music", str(corpus / "music"),
+                                "--out", str(dancer),
+                                "--n-envs", str(c.rl_envs), "--total-steps", str(c.rl_steps),
+                                "--ppo-n-steps", str(c.rl_n_steps), "--batch-size", str(c.rl_batch),
+                                "--frame-size", str(c.frame_size), "--seed", str(c.seed)],
+                   [dancer / "model.zip"], ("--reward-url", reward_url))
+        self.stage("rl-evaluate", ["clients.rl.evaluate", "--agent", "cartpole", "--policy", f"rm={dancer / 'model.zip'}",
+                                   "--data", str(store), "--max-seconds", str(c.eval_seconds),
+                                   "--out", str(self.path("evaluation"))],
+                   [self.path("evaluation", "table.md")], ("--reward-url", reward_url, "--flow-url", flow_url))
+        song = self.held_out_song()
+        self.stage("dance", ["clients.rl.dance", "--policy", str(dancer / "model.zip"), "--audio", str(song),
+                             "--out", str(self.path("dance"))],
+                   [self.path("dance", "dance.mp4"), self.path("dance", "speed.png")], ("--reward-url", reward_url))
+        self.stop_services()
+        return {
+            "dance video (with sound)": self.path("dance", "dance.mp4"),
+            "beat plot": self.path("dance", "speed.png"),
+            "dance metrics": self.path("dance", "metrics.json"),
+            "reward-model report": self.path("reward-report", "metrics.md"),
+            "metrics table": self.path("evaluation", "table.md"),
+            "ONNX models": models,
+        }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m clients.demo", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--out", type=Path, default=DemoConfig.out, help="folder everything is written to")
+    parser.add_argument("--tiny", action="store_true", help="smallest sizes that exercise every stage (a smoke test)")
+    for field in ("songs", "dancers", "seconds", "reward_steps", "rl_steps", "rl_envs", "seed"):
+        default = getattr(DemoConfig, field)
+        parser.add_argument(f"--{field.replace('_', '-')}", type=type(default), default=None,
+                            help=f"override the stage size (default {default})")
+    args = parser.parse_args(argv)
+    config = DemoConfig.tiny(args.out) if args.tiny else DemoConfig(out=args.out)
+    overrides = {f: getattr(args, f) for f in ("songs", "dancers", "seconds", "reward_steps", "rl_steps", "rl_envs", "seed")
+                 if getattr(args, f) is not None}
+    config = DemoConfig(**{**asdict(config), **overrides})
+
+    pipeline = Pipeline(config)
+    # SIGTERM (e.g. from CI or `kill`) takes the same clean-up path as Ctrl-C.
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    started = time.monotonic()
+    try:
+        artefacts = pipeline.run()
+    except DemoError as exc:
+        print(f"[demo] error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("[demo] interrupted; services stopped. Run again to continue where it stopped.", file=sys.stderr)
+        return 130
+    finally:
+        pipeline.stop_services()
+    print(f"\n[demo] finished in {(time.monotonic() - started) / 60:.1f} min. Results:")
+    for what, where in artefacts.items():
+        print(f"  {what:26s} {where}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
