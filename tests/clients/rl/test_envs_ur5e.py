@@ -1,3 +1,6 @@
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -72,3 +75,12 @@ def test_frames_are_upright_and_speed_is_the_joint_velocity_norm(env):
     assert wall > pedestal + 40
     assert info["speed"] == pytest.approx(float(np.linalg.norm(env._robot._joint_velocities)))
     assert info["speed"] > 0
+
+
+def test_triton_still_loads_after_the_renderer():
+    # Regression: SB3 building its optimizers imports triton through torch; loaded after MuJoCo's
+    # software-EGL context, it crashed the process (SIGSEGV).
+    pytest.importorskip("triton")
+    code = "from clients.rl.envs.ur5e import DancingUR5eEnv; e = DancingUR5eEnv(); e.reset(seed=0); import triton; print('ok')"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-2000:]
