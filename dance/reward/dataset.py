@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from dance.data.store import Store, StoreError
+from dance.music import MusicError
 from dance.reward.windows import music_windows
 
 
@@ -70,7 +71,10 @@ class PairSource:
             raise DataError(f"store {store.path} has no {split!r} videos")
         self.store = store
         self.music_ids = sorted({entry["music_id"] for entry in entries})
-        self.music = [store.music(music_id) for music_id in self.music_ids]
+        try:
+            self.music = [store.music(music_id) for music_id in self.music_ids]
+        except (MusicError, StoreError) as error:
+            raise DataError(str(error)) from None
         index = {music_id: i for i, music_id in enumerate(self.music_ids)}
         self.clips = []
         for entry in entries:

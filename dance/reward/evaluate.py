@@ -8,8 +8,10 @@ On the test songs (the store's split is by music id, so none was seen in trainin
   (a) retrieval: the flow O_t ranks its true window m_t among K = 16 candidates (1 true + 15 windows
       of other test songs at random times); top-1 and top-5 accuracy, with chance 1/K and 5/K;
   (b) timing: the fraction of (anchor, shift) pairs with sim(O_t, m_t) > sim(O_t, m_{t+d}) (ties
-      count half; this is the AUC of the paired comparison), for d = +-k half beats, k = 1..4, of
-      the same song (beat length from the song's tempo), overall and per k;
+      count half; this is the AUC of the paired comparison) for shifts d within the same song (beat
+      length from the song's tempo): the headline draws one |d| per anchor uniformly from half a
+      beat to ``max_beats`` beats, with a random sign; the breakdown uses exact multiples of half a
+      beat (whole-beat shifts land on the same beat phase and are the hardest);
   (c) mean cosine similarity of aligned, time-shifted and other-song pairs.
 """
 
@@ -94,7 +96,7 @@ class EvalConfig:
 
     anchors: int = 1000
     candidates: int = 16
-    max_half_beats: int = 4
+    max_beats: float = 2.0
     seed: int = 0
 
 
@@ -111,11 +113,12 @@ def paired_auc(positive: np.ndarray, negative: np.ndarray) -> float:
     return float(np.mean((positive > negative) + 0.5 * (positive == negative)))
 
 
-def _shifts(source: PairSource, clips: np.ndarray, frames: np.ndarray, k: int, rng: np.random.Generator):
-    """Frames t +- k half beats that stay inside each clip; returns (shifted frames, usable mask)."""
+def _shifts(source: PairSource, clips: np.ndarray, frames: np.ndarray, beats: np.ndarray, rng: np.random.Generator):
+    """Frames t +- ``beats (N,)`` beats, the sign flipped where needed to stay inside the clip;
+    returns (shifted frames, usable mask)."""
     songs = [source.music[source.clips[c].music_index] for c in clips]
-    half_beat = np.array([30.0 * song.fps / song.bpm for song in songs])
-    offset = np.maximum(1, np.round(k * half_beat)).astype(np.int64)
+    beat = np.array([60.0 * song.fps / song.bpm for song in songs])
+    offset = np.maximum(1, np.round(beats * beat)).astype(np.int64)
     length = np.array([source.clips[c].frames for c in clips])
     sign = np.where(rng.random(len(frames)) < 0.5, -1, 1)
     shifted = frames + sign * offset
@@ -133,24 +136,32 @@ def evaluate(encoders: Encoders, source: PairSource, config: EvalConfig, progres
     clips = rng.choice(len(source.clips), size=config.anchors, p=lengths / lengths.sum())
     frames = np.array([rng.integers(1, source.clips[c].frames) for c in clips], dtype=np.int64)
     batch = source.pairs(clips, frames, w)
-    bar = tqdm(total=3 + config.max_half_beats, desc="evaluate", disable=not progress, leave=False)
+    half_beats = range(1, int(2 * config.max_beats) + 1)
+    bar = tqdm(total=4 + len(half_beats), desc="evaluate", disable=not progress, leave=False)
     z_flow = _embed(encoders.flow_z, prepare_flow(batch.flow, encoders.input_size))
     z_true = _embed(encoders.music_z, batch.music)
     aligned = np.sum(z_flow * z_true, axis=1)
     bar.update(2)
 
     results: dict = {"anchors": int(config.anchors), "songs": len(source.music_ids), "clips": len(source.clips)}
-    timing_pos, timing_neg, per_k = [], [], {}
-    for k in range(1, config.max_half_beats + 1):
-        shifted, usable = _shifts(source, clips, frames, k, rng)
+
+    def shifted_similarity(beats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        shifted, usable = _shifts(source, clips, frames, beats, rng)
         z_shift = _embed(encoders.music_z, source.window_batch(batch.music_index[usable], shifted[usable], w))
-        negative = np.sum(z_flow[usable] * z_shift, axis=1)
-        per_k[f"{k / 2:g} beat"] = {"auc": paired_auc(aligned[usable], negative), "pairs": int(usable.sum())}
-        timing_pos.append(aligned[usable])
-        timing_neg.append(negative)
         bar.update(1)
-    positive, negative = np.concatenate(timing_pos), np.concatenate(timing_neg)
-    results["timing"] = {"auc": paired_auc(positive, negative), "pairs": int(len(positive)), "by_shift": per_k}
+        return np.sum(z_flow[usable] * z_shift, axis=1), usable
+
+    negative, usable = shifted_similarity(rng.uniform(0.5, config.max_beats, size=len(clips)))
+    by_shift = {}
+    for k in half_beats:
+        exact, exact_usable = shifted_similarity(np.full(len(clips), k / 2))
+        by_shift[f"{k / 2:g} beat"] = {"auc": paired_auc(aligned[exact_usable], exact), "pairs": int(exact_usable.sum())}
+    results["timing"] = {
+        "auc": paired_auc(aligned[usable], negative),
+        "pairs": int(usable.sum()),
+        "shifts_beats": [0.5, config.max_beats],
+        "by_shift": by_shift,
+    }
     results["similarity"] = {"aligned": float(aligned.mean()), "shifted": float(negative.mean())}
 
     if len(source.music_ids) >= 2:
@@ -191,7 +202,8 @@ def markdown(results: dict) -> str:
         ]
     else:
         lines.append("| retrieval | n/a (a single held-out song) |")
-    lines.append(f"| timing AUC, shifts 0.5-{results['config']['max_half_beats'] / 2:g} beats | {results['timing']['auc']:.3f} |")
+    low, high = results["timing"]["shifts_beats"]
+    lines.append(f"| timing AUC, shifts uniform in {low:g}-{high:g} beats | {results['timing']['auc']:.3f} |")
     for shift, entry in results["timing"]["by_shift"].items():
         lines.append(f"| timing AUC, shift {shift} | {entry['auc']:.3f} |")
     similarity = results["similarity"]
@@ -220,17 +232,17 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--split", default="test", choices=["test", "train"], help="split to evaluate (default: test)")
     parser.add_argument("--anchors", type=int, default=EvalConfig.anchors, help=f"random (clip, frame) anchors (default {EvalConfig.anchors})")
     parser.add_argument("--candidates", type=int, default=EvalConfig.candidates, help=f"K for retrieval (default {EvalConfig.candidates})")
-    parser.add_argument("--max-half-beats", type=int, default=EvalConfig.max_half_beats, help=f"timing shifts are 1..this many half beats (default {EvalConfig.max_half_beats})")
+    parser.add_argument("--max-beats", type=float, default=EvalConfig.max_beats, help=f"timing shifts run from half a beat to this many beats (default {EvalConfig.max_beats:g})")
     parser.add_argument("--seed", type=int, default=EvalConfig.seed, help=f"sampling seed (default {EvalConfig.seed})")
     args = parser.parse_args(argv)
-    if args.anchors < 1 or args.candidates < 2 or args.max_half_beats < 1:
-        parser.error("--anchors and --max-half-beats must be >= 1 and --candidates >= 2")
+    if args.anchors < 1 or args.candidates < 2 or args.max_beats < 0.5:
+        parser.error("--anchors must be >= 1, --candidates >= 2 and --max-beats >= 0.5")
     return args
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
-    config = EvalConfig(anchors=args.anchors, candidates=args.candidates, max_half_beats=args.max_half_beats, seed=args.seed)
+    config = EvalConfig(anchors=args.anchors, candidates=args.candidates, max_beats=args.max_beats, seed=args.seed)
     try:
         if args.checkpoint:
             checkpoint = load_checkpoint(args.checkpoint)

@@ -6,7 +6,7 @@ model:
   flow_encoder: cnn
   input_size: 64
   flow_gain: 100.0
-  cnn_channels: [24, 48, 96, 192]
+  cnn_channels: [16, 32, 64, 128]
   window: 60
   music_patch: 11
   d_model: 128
@@ -23,5 +23,9 @@ train:
   weight_decay: 0.05
   warmup_steps: 150
   crop_min: 0.7
+  # 8 clips x 16 frames per batch: most negatives are other times of the same clip, which only
+  # timing tells apart; the other clips keep song identity in play for retrieval.
+  times_per_clip: 16
+  timbre_dropout: 0.3
   checkpoint_every: 250
-  eval_every: 250
+  eval_every: 500

@@ -13,9 +13,9 @@ model:
   embed_dim: 64
   head_hidden: 64
 train:
-  steps: 300
+  steps: 400
   batch_size: 64
-  times_per_clip: 8
+  times_per_clip: 32
   lr: 2.0e-3
   warmup_steps: 30
   log_every: 50
