@@ -110,7 +110,8 @@ class SynthMusicConfig:
 class SynthTrack:
     """A generated track and its ground truth.
 
-    beat_times: (B,) float64 seconds of the true quarter-note beats (beat 0 at t = 0).
+    beat_times: (B,) float64 seconds of the true quarter-note beats (beat 0 after a lead-in of
+        less than one beat that depends on the seed).
     accents: (B,) float64 in 0..1, how strongly each beat is played.
     envelope: (F,) float64 in 0..1, the mix's loudness at ENVELOPE_HOP / sr steps (60 per second).
     """
@@ -155,6 +156,14 @@ def synth_track(path: str | os.PathLike, bpm: float, genre: str, seconds: float,
     chords = np.array(_LOOPS[int(rng.integers(len(_LOOPS)))])
     _add_bass(mix, style, config, chords, root_midi, accents)
     _add_melody(mix, style, config, chords, root_midi, accents, rng)
+
+    # A lead-in of a random fraction of a beat: songs of one tempo must not share a beat grid, or
+    # neither the reward model nor the other-song controls could tell them apart by timing.
+    lead_in = int(round(np.random.default_rng([config.seed, 7919]).uniform(0.0, beat_s) * sr))
+    mix = np.concatenate([np.zeros(lead_in), mix])[:n]
+    beat_times = beat_times + lead_in / sr
+    on_track = beat_times < config.seconds
+    beat_times, accents = beat_times[on_track], accents[on_track]
 
     mix *= 0.89 / max(np.abs(mix).max(), 1e-9)  # -1 dBFS peak
     out = Path(path)

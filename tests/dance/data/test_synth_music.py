@@ -36,12 +36,26 @@ def test_other_sample_rates(tmp_path):
     assert sf.info(track.path).samplerate == 22050 and sf.info(track.path).frames == 44100
 
 
-def test_beat_times_are_the_quarter_notes(tmp_path):
+def test_beat_times_are_the_quarter_notes_after_a_lead_in(tmp_path):
     track = synth_track(tmp_path / "a.wav", bpm=140, genre="KR", seconds=10, seed=0)
-    # 10 s at 140 BPM: beats at k * 60/140 s for k = 0 .. 23 (23 * 0.4286 = 9.86 s < 10 s).
-    np.testing.assert_allclose(track.beat_times, np.arange(24) * 60 / 140)
+    beat = 60 / 140
+    lead = track.beat_times[0]
+    assert 0.0 <= lead < beat
+    # Beats at lead + k * 60/140 s for every k that still falls inside the 10 s.
+    expected = lead + np.arange(int(np.ceil((10 - lead) / beat))) * beat
+    np.testing.assert_allclose(track.beat_times, expected)
+    assert track.beat_times[-1] < 10.0
     assert (track.bpm, track.genre, track.seconds, track.seed) == (140.0, "KR", 10.0, 0)
-    assert track.accents.shape == (24,)
+    assert track.accents.shape == track.beat_times.shape
+    # Nothing sounds before the first beat.
+    y, sr = sf.read(track.path)
+    assert np.abs(y[: int(lead * sr) - 1]).max(initial=0.0) == 0.0
+
+
+def test_same_tempo_songs_do_not_share_a_beat_grid(tmp_path):
+    leads = {synth_track(tmp_path / f"{seed}.wav", bpm=120, genre="PO", seconds=3, seed=seed).beat_times[0]
+             for seed in range(6)}
+    assert len(leads) == 6
 
 
 def test_sidecar_json_holds_config_and_truth(tmp_path):
