@@ -74,17 +74,24 @@ class MicroBatcher:
         parts = [job.future.result() for job in self._enqueue(inputs)]
         return tuple(np.concatenate(column) for column in zip(*parts))
 
+    def check_room(self, rows: int) -> None:
+        """QueueFull unless ``rows`` would fit now: lets a caller that needs several batchers
+        refuse early instead of running work on one whose result it then throws away."""
+        with self._cond:
+            self._check_room(rows)
+
+    def _check_room(self, rows: int) -> None:
+        if self._stopping:
+            raise QueueFull(f"{self.name} is shutting down")
+        if self._pending + rows > self.queue_size:
+            self._metrics.rejected.labels(self.name).inc()
+            raise QueueFull(f"{self.name} queue is full ({self._pending} of {self.queue_size} rows waiting)")
+
     def _enqueue(self, inputs: np.ndarray) -> list[_Job]:
         # A request bigger than max_batch becomes several jobs, queued together or not at all.
         jobs = [_Job(inputs[i : i + self.max_batch]) for i in range(0, len(inputs), self.max_batch)]
         with self._cond:
-            if self._stopping:
-                raise QueueFull(f"{self.name} is shutting down")
-            if self._pending + len(inputs) > self.queue_size:
-                self._metrics.rejected.labels(self.name).inc()
-                raise QueueFull(
-                    f"{self.name} queue is full ({self._pending} of {self.queue_size} rows waiting)"
-                )
+            self._check_room(len(inputs))
             self._queue.extend(jobs)
             self._pending += len(inputs)
             self._metrics.pending.labels(self.name).set(self._pending)

@@ -129,7 +129,9 @@ class RewardService:
 
     async def score(self, query: RewardQuery) -> dict[str, np.ndarray]:
         """similarity (N,) and, when asked for, z_flow, z_music, h_flow, h_music (N, D)."""
+        self.flow_encoder.check_room(query.n)
         if query.windows is not None:
+            self.music_encoder.check_room(query.n)
             (h_flow, z_flow), (h_music, z_music) = await asyncio.gather(self._motion(query), self.music_encoder.run(query.windows))
         else:
             h_music, z_music = self._track_rows(query)

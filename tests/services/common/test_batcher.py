@@ -81,6 +81,8 @@ def test_a_full_queue_raises_queue_full_and_frees_up_afterwards():
     queued = batcher._enqueue(np.ones((4, 1)))
     with pytest.raises(QueueFull, match="4 of 4 rows waiting"):
         batcher._enqueue(np.ones((1, 1)))
+    with pytest.raises(QueueFull, match="4 of 4 rows waiting"):
+        batcher.check_room(1)
     fn.gate.set()
     for job in first + queued:
         job.future.result(10)

@@ -336,9 +336,10 @@ def test_full_queue_answers_503_with_retry_after_and_recovers(model_dir):
             t.join()
         assert statuses.count(503) >= 1 and statuses.count(200) >= 1 and len(statuses) == 6, statuses
         assert retry_after == {"2"}
-        # Mostly the slow flow encoder's queue; the music encoder's can fill up too on a busy machine.
+        # Each 503 was refused by the flow encoder's queue or (on a busy machine) by the music
+        # encoder's; both queues can refuse the same request when it races in between.
         rejections = sum(metric(running.url, "flowdance_queue_rejections_total", model=m) for m in ("flow_encoder", "music_encoder"))
-        assert rejections == statuses.count(503)
+        assert statuses.count(503) <= rejections <= 2 * statuses.count(503)
         scorer.delay_s = 0.0
         _assert_still_serving(running.url)
         assert metric(running.url, "flowdance_pending_items", model="flow_encoder") == 0
