@@ -84,6 +84,8 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.frame_size < 16:
             raise ConfigError(f"frame_size must be >= 16, got {self.frame_size}")
+        if not self.ready_timeout > 0:
+            raise ConfigError(f"ready_timeout must be > 0, got {self.ready_timeout}")
         if self.sac_learning_starts < 0:
             raise ConfigError(f"sac_learning_starts must be >= 0, got {self.sac_learning_starts}")
         if not self.net_arch or any(size < 1 for size in self.net_arch):

@@ -15,7 +15,7 @@ import json
 import re
 import subprocess
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -229,7 +229,6 @@ class DanceConfig:
     seed: int = 0
     deterministic: bool = True
     ready_timeout: float = 60.0
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def find_run_config(policy: Path) -> TrainConfig | None:
