@@ -13,7 +13,7 @@ UR5_ACTIONS = gym.spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
 def track(tmp_path_factory):
     """A generated 5 s track at 120 BPM: its truth and the beats dance.music finds in it."""
     path = tmp_path_factory.mktemp("bpm") / "mHO2.wav"
-    truth = synth_track(path, 120.0, "HO", 5.0, seed=3)
+    truth = synth_track(path, 120.0, "HO", 5.0, seed=1)
     return truth, music_features(path, cache_dir=path.parent / "cache")
 
 

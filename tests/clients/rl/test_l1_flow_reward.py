@@ -165,3 +165,16 @@ def test_raw_music_policy_acts_as_the_wrapped_policy_on_m_t(library, flow_client
     np.testing.assert_array_equal(replay, actions[0])
     with pytest.raises(ValueError, match="35 music features"):
         RawMusicPolicy(model, features[:, :20])
+
+
+def test_ppo_trains_on_it_as_clients_rl_train_would_wrap_it(library, flow_client, tmp_path):
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    venv = VecMonitor(make_wrapper(library, flow_client, write_store(tmp_path, {"mBR0": 12, "mPO1": 12})))
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=32, n_epochs=1, device="cpu", seed=0)
+    model.learn(64)
+    # 12-frame human videos: every episode ends within 11 steps, and the monitor saw them end
+    # (64 steps over 2 envs: 32 each, so at least 2 whole episodes per env).
+    assert len(model.ep_info_buffer) >= 4
+    assert all(info["l"] <= 11 for info in model.ep_info_buffer)
+    assert all(info["r"] <= 0 for info in model.ep_info_buffer)  # -L1 + penalties never pays
