@@ -6,30 +6,36 @@ Public API (see docs/internals.md for the contracts):
   load_checkpoint(path) -> Checkpoint                   .model, .config, .step, .feature_version
   export_onnx(model, config, out_dir, provenance)       flow_encoder.onnx, music_encoder.onnx
   music_windows(features, frames, w), prepare_flow(flow, size)
+
+Names resolve on first use, so ``python -m dance.reward.<tool>`` does not import its own module
+twice and ``import dance.reward.windows`` stays light.
 """
 
-from dance.reward.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
-from dance.reward.config import ConfigError, ModelConfig, RewardConfig, TrainConfig, load_config
-from dance.reward.export import ExportError, Provenance, export_onnx
-from dance.reward.model import RewardModel, build_model
-from dance.reward.preprocess import prepare_flow
-from dance.reward.windows import music_windows
+from importlib import import_module
 
-__all__ = [
-    "Checkpoint",
-    "CheckpointError",
-    "ConfigError",
-    "ExportError",
-    "ModelConfig",
-    "Provenance",
-    "RewardConfig",
-    "RewardModel",
-    "TrainConfig",
-    "build_model",
-    "export_onnx",
-    "load_checkpoint",
-    "load_config",
-    "music_windows",
-    "prepare_flow",
-    "save_checkpoint",
-]
+_HOMES = {
+    "Checkpoint": "checkpoint",
+    "CheckpointError": "checkpoint",
+    "load_checkpoint": "checkpoint",
+    "save_checkpoint": "checkpoint",
+    "ConfigError": "config",
+    "ModelConfig": "config",
+    "RewardConfig": "config",
+    "TrainConfig": "config",
+    "load_config": "config",
+    "ExportError": "export",
+    "Provenance": "export",
+    "export_onnx": "export",
+    "RewardModel": "model",
+    "build_model": "model",
+    "prepare_flow": "preprocess",
+    "music_windows": "windows",
+}
+
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str):
+    if name not in _HOMES:
+        raise AttributeError(f"module 'dance.reward' has no attribute {name!r}")
+    return getattr(import_module(f"dance.reward.{_HOMES[name]}"), name)

@@ -80,8 +80,9 @@ class TrainConfig:
     # Random crop keeps this fraction range of each side before the resize back to S x S.
     crop_min: float = 0.7
     crop_max: float = 1.0
-    # Each batch holds batch_size / times_per_clip clips at this many frames each, so negatives
-    # come from other clips and from other times of the same clip.
+    # Each batch holds batch_size / times_per_clip clips at this many frames each (all frames of
+    # one clip when the batch is smaller), so negatives come from other clips and from other
+    # times of the same clip.
     times_per_clip: int = 4
     # Per sample, each timbre group of the music features (MFCC, chroma) is replaced by its
     # training mean with this probability: with few songs the timbre alone names the song, and the
@@ -100,8 +101,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 2:
             raise ConfigError("train.steps must be >= 1 and train.batch_size >= 2")
-        if not 1 <= self.times_per_clip <= self.batch_size:
-            raise ConfigError("train.times_per_clip must be between 1 and train.batch_size")
+        if self.times_per_clip < 1:
+            raise ConfigError("train.times_per_clip must be >= 1")
         if not 0.0 < self.crop_min <= self.crop_max <= 1.0:
             raise ConfigError("train.crop_min/crop_max must satisfy 0 < crop_min <= crop_max <= 1")
 

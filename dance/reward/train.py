@@ -238,7 +238,7 @@ def run(args: argparse.Namespace) -> Path:
             samples += train.batch_size
             step = trainer.step_count
             speed = samples / (time.perf_counter() - started)
-            postfix.update(loss=f"{loss:.3f}", samples_s=f"{speed:.0f}")
+            postfix.update(loss=f"{loss:.3f}", samples_s=f"{speed:.1f}")
             if step % train.log_every == 0 or step == train.steps:
                 writer.add_scalar("train/loss", loss, step)
                 writer.add_scalar("train/lr", trainer.scheduler.get_last_lr()[0], step)

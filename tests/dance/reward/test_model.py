@@ -1,0 +1,77 @@
+import dataclasses
+
+import numpy as np
+import torch
+from torch import nn
+
+from dance.reward.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from dance.reward.config import load_config
+from dance.reward.model import build_model, music_stats
+
+
+def test_paper_config_is_the_papers_model():
+    config = load_config("paper").model
+    model = build_model(config)
+    backbone = model.flow_encoder.backbone
+    assert type(backbone).__name__ == "ResNet" and len(backbone.layer3) == 6  # ResNet-50: 3-4-6-3 blocks
+    assert backbone.conv1.in_channels == 2
+    assert config.input_size == 224 and config.window == 60 and config.music_patch == 1
+    layers = model.music_encoder.transformer.layers
+    assert len(layers) == 4 and layers[0].self_attn.embed_dim == 512 and layers[0].self_attn.num_heads == 8
+    for head in (model.flow_head, model.music_head):
+        assert [type(m) for m in head] == [nn.Linear, nn.GELU, nn.Linear]
+    with torch.no_grad():
+        h, z = model.eval().encode_flow(torch.zeros(2, 2, 224, 224))
+        assert h.shape == z.shape == (2, 512)
+        h, z = model.encode_music(torch.zeros(3, 121, 35))
+        assert h.shape == z.shape == (3, 512)
+
+
+def test_small_model_gives_512_d_h_and_z():
+    model = build_model(load_config("small").model).eval()
+    with torch.no_grad():
+        assert all(t.shape == (4, 512) for t in model.encode_flow(torch.randn(4, 2, 64, 64)))
+        assert all(t.shape == (4, 512) for t in model.encode_music(torch.randn(4, 121, 35)))
+
+
+def test_flow_is_normalised_to_fractions_of_the_frame_times_the_gain():
+    config = load_config("small").model
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    unit = build_model(dataclasses.replace(config, flow_gain=float(config.input_size))).eval()
+    unit.load_state_dict(model.state_dict())
+    flow = torch.randn(2, 2, 64, 64)
+    with torch.no_grad():
+        # The unit model divides by S and multiplies by S: identity. Feeding it flow * gain / S
+        # must give what the real model gives on the raw flow.
+        want = unit.encode_flow(flow * config.flow_gain / config.input_size)[0]
+        torch.testing.assert_close(model.encode_flow(flow)[0], want)
+
+
+def test_h_m_is_the_output_at_the_window_centre():
+    config = load_config("small").model
+    torch.manual_seed(0)
+    encoder = build_model(config).music_encoder.eval()
+    window = torch.randn(1, 121, 35)
+    with torch.no_grad():
+        tokens = encoder.transformer(encoder.embed(window.reshape(1, 11, -1)) + encoder.position)
+        torch.testing.assert_close(encoder(window), encoder.to_embedding(tokens[:, 5]))
+
+
+def test_music_stats_are_per_column_over_all_tracks():
+    a = np.array([[0.0, 1.0], [2.0, 1.0]])
+    b = np.array([[4.0, 1.0]])
+    mean, std = music_stats([a, b])
+    np.testing.assert_allclose(mean, [2.0, 1.0])
+    np.testing.assert_allclose(std, [np.sqrt(8 / 3), 1e-3], rtol=1e-6)  # constant column: floored
+
+
+def test_checkpoint_round_trip_keeps_weights_config_and_provenance(tmp_path):
+    config = load_config("small")
+    model = build_model(config.model)
+    model.music_encoder.set_feature_stats(np.arange(35), np.ones(35) * 2)
+    save_checkpoint(tmp_path / "c.pt", Checkpoint(config, model, 7, "aist35-v1", "abc"))
+    loaded = load_checkpoint(tmp_path / "c.pt")
+    assert loaded.config == config and loaded.step == 7 and loaded.manifest_hash == "abc"
+    for a, b in zip(model.state_dict().values(), loaded.model.state_dict().values()):
+        assert torch.equal(a, b)
