@@ -3,17 +3,15 @@ in-process flow."""
 
 from __future__ import annotations
 
-import collections
 from typing import Any
 
 import numpy as np
 
-from dance.flow import FlowBackend, get_backend
+from dance.flow import get_backend
 from services.common.batcher import MicroBatcher
 from services.common.metrics import ServiceMetrics
 
 WARM_UP_SIDE = 64
-BACKENDS_KEPT = 4
 
 
 class FlowEstimator:
@@ -22,29 +20,13 @@ class FlowEstimator:
 
     def __init__(self, backend: str, options: dict[str, Any], *, max_batch: int, max_wait_ms: float, queue_size: int) -> None:
         """Builds a first backend now (FlowError for a bad name or options); work starts with start()."""
-        self._backend_args = (backend, options)
-        self._spare: FlowBackend | None = get_backend(backend, **options)
-        # OpenCV's DIS gives a different flow for one frame size once it has run on another, so
-        # each frame size gets its own instance: an answer must not depend on other clients' traffic.
-        self._backends: collections.OrderedDict[tuple[int, int], FlowBackend] = collections.OrderedDict()
+        self._backend = get_backend(backend, **options)
         self.description = f"flow backend {backend} {options or ''}".strip()
         self._batching = {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "queue_size": queue_size}
         self._batcher: MicroBatcher | None = None
 
-    def _backend_for(self, size: tuple[int, int]) -> FlowBackend:
-        backend = self._backends.get(size)
-        if backend is None:
-            backend = self._spare or get_backend(*self._backend_args[:1], **self._backend_args[1])
-            self._spare = None
-            self._backends[size] = backend
-            while len(self._backends) > BACKENDS_KEPT:
-                self._backends.popitem(last=False)
-        self._backends.move_to_end(size)
-        return backend
-
     def _estimate(self, pairs: np.ndarray) -> tuple[np.ndarray]:
-        backend = self._backend_for(pairs.shape[2:4])
-        return (backend.estimate(pairs[:, 0], pairs[:, 1]),)
+        return (self._backend.estimate(pairs[:, 0], pairs[:, 1]),)
 
     def start(self, metrics: ServiceMetrics) -> None:
         self._batcher = MicroBatcher("flow", self._estimate, metrics=metrics, **self._batching)

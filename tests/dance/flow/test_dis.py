@@ -79,3 +79,14 @@ def test_finest_scale_zero_follows_a_thin_bar_more_closely():
     assert error[0] < 0.05 and error[0] < error[None]
     with pytest.raises(FlowError, match="finest_scale"):
         get_backend("dis", finest_scale=7)
+
+
+def test_flow_does_not_depend_on_the_sizes_seen_before():
+    rng = np.random.default_rng(20)
+    a = rng.integers(0, 256, (2, 88, 72, 3), dtype=np.uint8)
+    b = np.roll(a, 3, axis=2)
+    fresh = get_backend("dis").estimate(a, b)
+    used = get_backend("dis")
+    small = rng.integers(0, 256, (1, 32, 32, 3), dtype=np.uint8)
+    used.estimate(small, np.roll(small, 3, axis=2))  # a smaller size first
+    np.testing.assert_array_equal(used.estimate(a, b), fresh)
