@@ -2,11 +2,17 @@ import json
 
 import numpy as np
 import pytest
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from clients.rl import evaluate as evaluate_module
 from clients.rl import train
 from clients.rl.dance import media_streams
+from clients.rl.envs import make_dance_env
 from clients.rl.evaluate import EvaluateConfig, evaluate, main
+from clients.rl.l1_flow_reward import make_l1_flow_wrapper
+from clients.rl.music_library import MusicLibrary, audio_files
+from clients.rl.reward_client import FlowClient, RewardClient
 from dance.metrics import beat_align_score
 from dance.music import music_features
 
@@ -67,11 +73,24 @@ def policy(reward_url, music_dir, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def evaluated(policy, store, music_dir, reward_url, flow_url, tmp_path_factory):
+def no_rm_policy(store, music_dir, reward_url, flow_url, tmp_path_factory):
+    """An untrained w/o RM policy: PPO on the L1-flow env, observing [m_t ; s_t]."""
+    with RewardClient(reward_url) as client:
+        library = MusicLibrary.register(client, audio_files(music_dir), progress=False)
+    venv = DummyVecEnv([lambda: make_dance_env("cartpole", tracks=library.episodes(), frame_size=32)])
+    with FlowClient(flow_url) as flow_client:
+        model = PPO("MlpPolicy", make_l1_flow_wrapper(venv, flow_client, store, library), n_steps=16, batch_size=16, device="cpu", seed=0)
+    path = tmp_path_factory.mktemp("no-rm") / "model.zip"
+    model.save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def evaluated(policy, no_rm_policy, store, music_dir, reward_url, flow_url, tmp_path_factory):
     broken = tmp_path_factory.mktemp("broken") / "model.zip"
     broken.write_bytes(b"not a zip file")
     config = EvaluateConfig(
-        agent="cartpole", policies=[f"rm={policy}", f"no-rm={broken}"], data=str(store), music=str(music_dir),
+        agent="cartpole", policies=[f"rm={policy}", f"no-rm={no_rm_policy}", f"broken={broken}"], data=str(store), music=str(music_dir),
         reward_url=reward_url, flow_url=flow_url, seeds=SEEDS, max_seconds=SECONDS, frame_size=32, video_size=VIDEO,
         out=str(tmp_path_factory.mktemp("evaluate")),
     )
@@ -93,9 +112,10 @@ def test_the_table_has_every_row(evaluated):
         "Proposed w/o RM", "Proposed w/o RM vs other song",
         "BPM-based control", "BPM-based control vs other song",
         "Random policy", "Random policy vs other song",
+        "broken", "broken vs other song",
     ]
     rows = rows_by_label(table)
-    for label in ("Proposed w/ RM", "Proposed w/ RM vs other song", "Random policy", "Random policy vs other song"):
+    for label in ("Proposed w/ RM", "Proposed w/ RM vs other song", "Proposed w/o RM", "Random policy", "Random policy vs other song"):
         assert rows[label]["status"] == "ok" and rows[label]["n"] == 2 * len(SEEDS)
         for kind in ("beat", "peak"):
             for key in ("f1_16", "f1_32", "f1_64", "align"):
@@ -116,7 +136,7 @@ def test_the_table_has_every_row(evaluated):
 
 def test_a_policy_that_fails_to_load_is_a_row_not_a_crash(evaluated):
     _, table = evaluated
-    row = rows_by_label(table)["Proposed w/o RM"]
+    row = rows_by_label(table)["broken"]
     assert row["status"] == "failed" and row["scores"] is None
     assert "broken" in row["note"] and "model.zip" in row["note"]
 
@@ -155,7 +175,7 @@ def test_means_and_errors_are_over_the_cached_songs_and_seeds(evaluated):
 def test_l1_distance_to_the_human_flow_is_reported_with_a_flow_service(evaluated):
     config, table = evaluated
     records = [json.loads(p.read_text()) for p in (config.out_dir / "results").glob("*/*.json")]
-    assert len(records) == 3 * 2 * len(SEEDS)
+    assert len(records) == 4 * 2 * len(SEEDS)
     # Against a still human (zero flow) the distance is the dance's own mean flow: positive for
     # a random CartPole, which never stands still for 3 s.
     assert all(r["l1_to_human"] > 0 for r in records if r["method"] == "random")
@@ -173,7 +193,7 @@ def test_side_by_side_videos_have_each_dancing_method_and_the_music(evaluated):
         assert media_streams(video) == ["Video", "Audio"]
         reader = imageio_ffmpeg.read_frames(video)
         meta = next(reader)
-        assert tuple(meta["size"]) == (3 * VIDEO, VIDEO)  # w/ RM, BPM and random side by side (w/o RM failed)
+        assert tuple(meta["size"]) == (4 * VIDEO, VIDEO)  # w/ RM, w/o RM, BPM and random side by side (not the broken one)
         reader.close()
 
 
