@@ -391,6 +391,10 @@ def method_rows(method: Method, records: Sequence[dict[str, Any]], songs: Sequen
         r["l1_to_human_mean"] = float(np.mean(l1)) if own_row and l1 else None
         if own_row and r["status"] == "ok":
             extra = f"RM similarity {r['similarity_mean']:.3f}" + (f", L1 to human flow {r['l1_to_human_mean']:.3f} px/frame" if l1 else "")
+            restarts = np.mean([len(x["restarts"]) for x in records])
+            if restarts:
+                # Each restart puts the agent back at rest: a speed minimum the policy did not dance.
+                extra += f", restarted {restarts:.1f} times per dance (episode ended early)"
             r["note"] = f"{r['note']}; {extra}" if r["note"] else extra
     return rows
 
