@@ -135,7 +135,7 @@ class Song:
 
 
 def parse_policies(specs: Sequence[str]) -> list[Method]:
-    """``METHOD=CKPT`` strings → checkpoint methods; a bare built-in name (``bpm``) is refused as redundant."""
+    """``METHOD=CKPT`` strings → checkpoint methods; the built-ins (``bpm``, ``random``) take no checkpoint."""
     methods = []
     for spec in specs:
         name, sep, path = spec.partition("=")
@@ -200,13 +200,13 @@ def score_record(beats: np.ndarray, music: MusicFeatures, frames: int) -> dict[s
 
 
 def summarise(scores: Sequence[dict[str, dict[str, float]]]) -> dict[str, dict[str, dict[str, float]]]:
-    """Mean and standard error (``std(ddof=1) / sqrt(n)``, NaN for one sample) of each score over runs."""
+    """Mean and standard error (``std(ddof=1) / sqrt(n)``, None for one sample) of each score over runs."""
     summary: dict[str, dict[str, dict[str, float]]] = {}
     for kind in KINDS:
         summary[kind] = {}
         for key in SCORE_KEYS:
             values = np.array([s[kind][key] for s in scores], dtype=np.float64)
-            se = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
+            se = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else None
             summary[kind][key] = {"mean": float(values.mean()), "se": se}
     return summary
 
@@ -234,7 +234,10 @@ class Evaluation:
         """The held-out songs cut to ``max_seconds``, with their features (computed once, cached on disk)."""
         songs = []
         for audio in held_out_audio(self.config):
-            cut = cut_song(audio, self.out / "songs", self.config.max_seconds)
+            try:
+                cut = cut_song(audio, self.out / "songs", self.config.max_seconds)
+            except (sf.LibsndfileError, RuntimeError) as exc:
+                raise EvaluateError(f"{audio}: cannot read the song ({exc})") from exc
             songs.append(Song(audio.stem, cut, music_features(cut)))
         return songs
 
@@ -411,8 +414,9 @@ def dataset_rows(data: str, max_seconds: float) -> list[dict[str, Any]]:
     music = {m: store.music(m) for m in music_ids}
     own, controls = [], []
     for v in videos:
-        frames = min(int(round(max_seconds * FPS)), len(store.joints(v["video_id"])))
-        beats = kinematic_beats(store.joints(v["video_id"])[:frames])
+        joints = store.joints(v["video_id"])
+        frames = min(int(round(max_seconds * FPS)), len(joints))
+        beats = kinematic_beats(joints[:frames])
         own.append(score_record(beats, music[v["music_id"]], frames))
         if len(music_ids) > 1:
             other = music_ids[(music_ids.index(v["music_id"]) + 1) % len(music_ids)]
@@ -464,9 +468,7 @@ def markdown_table(rows: Sequence[dict[str, Any]], title: str) -> str:
 
 def _cell(value: dict[str, float | None]) -> str:
     se = value["se"]
-    if se is None:
-        return f"{value['mean']:.3f}"
-    return f"{value['mean']:.3f} ± {se:.3f}" if np.isfinite(se) else f"{value['mean']:.3f}"
+    return f"{value['mean']:.3f}" if se is None else f"{value['mean']:.3f} ± {se:.3f}"
 
 
 def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
