@@ -115,13 +115,18 @@ class PairSource:
             frames=np.asarray(frames, dtype=np.int64),
         )
 
+    def random_clips(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``(n,)`` clip indices drawn in proportion to the clips' usable frames."""
+        lengths = np.array([clip.frames - 1 for clip in self.clips], dtype=np.float64)
+        return rng.choice(len(self.clips), size=n, p=lengths / lengths.sum())
+
+    def random_frames(self, rng: np.random.Generator, clip_index: np.ndarray) -> np.ndarray:
+        """One uniformly drawn usable frame (1 .. frames-1) per clip in ``clip_index (N,)``."""
+        return np.array([rng.integers(1, self.clips[c].frames) for c in clip_index], dtype=np.int64)
+
     def sample(self, rng: np.random.Generator, batch_size: int, times_per_clip: int, w: int) -> PairBatch:
         """A training batch: ``batch_size / times_per_clip`` clips drawn in proportion to their
         length, each at ``times_per_clip`` random frames, so the negatives of a pair are other
         clips and other times of the same clip."""
-        lengths = np.array([clip.frames - 1 for clip in self.clips], dtype=np.float64)
-        n_clips = -(-batch_size // times_per_clip)
-        clip_index = np.repeat(rng.choice(len(self.clips), size=n_clips, p=lengths / lengths.sum()), times_per_clip)
-        clip_index = clip_index[:batch_size]
-        frames = np.array([rng.integers(1, self.clips[c].frames) for c in clip_index], dtype=np.int64)
-        return self.pairs(clip_index, frames, w)
+        clip_index = np.repeat(self.random_clips(rng, -(-batch_size // times_per_clip)), times_per_clip)[:batch_size]
+        return self.pairs(clip_index, self.random_frames(rng, clip_index), w)

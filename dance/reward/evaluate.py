@@ -115,9 +115,10 @@ def paired_auc(positive: np.ndarray, negative: np.ndarray) -> float:
 
 def _shifts(source: PairSource, clips: np.ndarray, frames: np.ndarray, beats: np.ndarray, rng: np.random.Generator):
     """Frames t +- ``beats (N,)`` beats, the sign flipped where needed to stay inside the clip;
-    returns (shifted frames, usable mask)."""
+    returns (shifted frames, usable mask). Songs without a tempo (bpm 0) are not usable."""
     songs = [source.music[source.clips[c].music_index] for c in clips]
-    beat = np.array([60.0 * song.fps / song.bpm for song in songs])
+    bpm = np.array([song.bpm for song in songs])
+    beat = np.array([60.0 * song.fps for song in songs]) / np.where(bpm > 0, bpm, 1.0)
     offset = np.maximum(1, np.round(beats * beat)).astype(np.int64)
     length = np.array([source.clips[c].frames for c in clips])
     sign = np.where(rng.random(len(frames)) < 0.5, -1, 1)
@@ -125,16 +126,15 @@ def _shifts(source: PairSource, clips: np.ndarray, frames: np.ndarray, beats: np
     flipped = frames - sign * offset
     outside = (shifted < 1) | (shifted >= length)
     shifted = np.where(outside, flipped, shifted)
-    return shifted, (shifted >= 1) & (shifted < length)
+    return shifted, (shifted >= 1) & (shifted < length) & (bpm > 0)
 
 
 def evaluate(encoders: Encoders, source: PairSource, config: EvalConfig, progress: bool = False) -> dict:
     """The metrics of the module docstring on ``source`` (a held-out split), as a JSON-able dict."""
     rng = np.random.default_rng(config.seed)
     w = encoders.window
-    lengths = np.array([clip.frames - 1 for clip in source.clips], dtype=np.float64)
-    clips = rng.choice(len(source.clips), size=config.anchors, p=lengths / lengths.sum())
-    frames = np.array([rng.integers(1, source.clips[c].frames) for c in clips], dtype=np.int64)
+    clips = source.random_clips(rng, config.anchors)
+    frames = source.random_frames(rng, clips)
     batch = source.pairs(clips, frames, w)
     half_beats = range(1, int(2 * config.max_beats) + 1)
     bar = tqdm(total=4 + len(half_beats), desc="evaluate", disable=not progress, leave=False)

@@ -49,22 +49,15 @@ class Provenance:
     checkpoint: str | None = None
 
 
-class _FlowGraph(nn.Module):
-    def __init__(self, model: RewardModel) -> None:
+class _EncoderGraph(nn.Module):
+    """One side of the model as a graph of its own: ``side`` is ``"flow"`` or ``"music"``."""
+
+    def __init__(self, model: RewardModel, side: str) -> None:
         super().__init__()
-        self.model = model
+        self.model, self.side = model, side
 
-    def forward(self, flow: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.model.encode_flow(flow)
-
-
-class _MusicGraph(nn.Module):
-    def __init__(self, model: RewardModel) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, music: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.model.encode_music(music)
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.encode_flow(x) if self.side == "flow" else self.model.encode_music(x)
 
 
 def normalization_text(config: RewardConfig) -> str:
@@ -169,8 +162,8 @@ def export_onnx(model: RewardModel, config: RewardConfig, out_dir: str | Path, p
     props = metadata(config, provenance)
     paths = {"flow": out / FLOW_FILE, "music": out / MUSIC_FILE, "config": out / CONFIG_FILE}
     flow, music = sample_inputs(config, 2, np.random.default_rng(1))
-    _export_graph(_FlowGraph(model), torch.from_numpy(flow), paths["flow"], "flow", props)
-    _export_graph(_MusicGraph(model), torch.from_numpy(music), paths["music"], "music", props)
+    _export_graph(_EncoderGraph(model, "flow"), torch.from_numpy(flow), paths["flow"], "flow", props)
+    _export_graph(_EncoderGraph(model, "music"), torch.from_numpy(music), paths["music"], "music", props)
     worst = check_parity(model, paths, config)
     summary = {"config": config.to_dict(), "provenance": asdict(provenance), "metadata": props, "parity_max_abs_diff": worst}
     paths["config"].write_text(json.dumps(summary, indent=2, sort_keys=True))

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from dance.music import FEATURE_VERSION
+from dance.reward import export
 from dance.reward.config import load_config
 from dance.reward.export import ExportError, check_parity, export_onnx, Provenance
 from dance.reward.model import build_model
@@ -105,14 +106,14 @@ def test_music_standardisation_is_inside_the_graph(tmp_path):
     np.testing.assert_allclose(session.run(["z"], {"music": raw})[0], want.numpy(), atol=1e-4)
 
 
-def test_cli_refuses_bad_requests_with_a_message():
-    result = _run("--config", "small", "--out", "x")
-    assert result.returncode == 2 and "needs --untrained" in result.stderr
-    result = _run("--config", "no-such-config", "--untrained", "--out", "x")
-    assert result.returncode == 1 and "no config named 'no-such-config'" in result.stderr
-    assert "Traceback" not in result.stderr
-    result = _run("--checkpoint", "missing.pt", "--out", "x")
-    assert result.returncode == 1 and "does not exist" in result.stderr
+def test_cli_refuses_bad_requests_with_a_message(capsys):
+    with pytest.raises(SystemExit) as stopped:
+        export.main(["--config", "small", "--out", "x"])
+    assert stopped.value.code == 2 and "needs --untrained" in capsys.readouterr().err
+    assert export.main(["--config", "no-such-config", "--untrained", "--out", "x"]) == 1
+    assert capsys.readouterr().err == "error: no config named 'no-such-config'; known names: paper, small\n"
+    assert export.main(["--checkpoint", "missing.pt", "--out", "x"]) == 1
+    assert capsys.readouterr().err == "error: checkpoint missing.pt does not exist\n"
 
 
 @pytest.mark.slow

@@ -148,3 +148,13 @@ def test_resume_refuses_a_checkpoint_of_another_store(tiny_store, tmp_path, caps
     capsys.readouterr()
     assert train.main(["--data", str(other), *args, "--steps", "2", "--resume"]) == 1
     assert "another store" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_paper_config_trains_end_to_end_on_cpu(tiny_store, tmp_path):
+    # ResNet-50 at 224x224: a couple of steps prove the whole path; a real run needs a GPU.
+    args = ["--data", str(tiny_store), "--config", "paper", "--out", str(tmp_path), "--steps", "2", "--batch-size", "4"]
+    assert train.main([*args, "--warmup-steps", "1", "--eval-every", "0"]) == 0
+    checkpoint = load_checkpoint(tmp_path / "last.pt")
+    assert checkpoint.step == 2 and checkpoint.config.name == "paper"
+    assert export.main(["--checkpoint", str(tmp_path / "last.pt"), "--out", str(tmp_path / "model")]) == 0
