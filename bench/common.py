@@ -11,10 +11,12 @@ request.
 
 from __future__ import annotations
 
+import argparse
 import datetime
 import json
 import os
 import platform
+import signal
 import socket
 import subprocess
 import sys
@@ -118,7 +120,9 @@ def command_line(prog: str, argv: Sequence[str] | None) -> str:
 
 
 def run_cli(prog: str, body: Callable[[], None]) -> int:
-    """Runs ``body``; a BenchError becomes one clear line on stderr and exit status 2."""
+    """Runs ``body``; a BenchError becomes one clear line on stderr and exit status 2. SIGTERM
+    unwinds like Ctrl-C, so the services this run started are stopped too."""
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         body()
     except BenchError as exc:
@@ -130,10 +134,29 @@ def run_cli(prog: str, body: Callable[[], None]) -> int:
     return 0
 
 
+def add_timing_flags(parser: argparse.ArgumentParser, defaults: WindowTiming) -> None:
+    """--window-s, --warmup-s, --max-windows, --tolerance."""
+    parser.add_argument("--window-s", type=float, default=defaults.window_s, help="measurement window, s (default %(default)s)")
+    parser.add_argument("--warmup-s", type=float, default=defaults.warmup_s, help="warm-up before the first window, s (default %(default)s)")
+    parser.add_argument("--max-windows", type=int, default=defaults.max_windows, help="cap on windows when they do not agree (default %(default)s)")
+    parser.add_argument("--tolerance", type=float, default=defaults.tolerance, help="three windows agree when each is within this fraction of their mean (default %(default)s)")
+
+
+def timing_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> WindowTiming:
+    """The WindowTiming of the flags add_timing_flags added; a usage error when out of range."""
+    if args.window_s <= 0 or args.warmup_s < 0 or args.max_windows < 1 or not 0 < args.tolerance < 1:
+        parser.error("--window-s must be > 0, --warmup-s >= 0, --max-windows >= 1 and --tolerance between 0 and 1")
+    return WindowTiming(args.window_s, args.warmup_s, args.max_windows, args.tolerance)
+
+
+def bench_main(prog: str, parse_args: Callable[[Sequence[str] | None], tuple[Any, Path | None]], run: Callable[[Any, Path | None, str], Any], argv: Sequence[str] | None) -> int:
+    """A benchmark's ``main``: parse, run, and turn BenchError into one line and exit status 2."""
+    config, out = parse_args(argv)
+    return run_cli(prog, lambda: run(config, out, command_line(prog, argv)))
+
+
 def positive_ints(text: str) -> tuple[int, ...]:
     """An argparse type: "1,2,4" -> (1, 2, 4), all >= 1."""
-    import argparse
-
     try:
         values = tuple(int(part) for part in text.split(",") if part.strip())
     except ValueError:

@@ -28,17 +28,17 @@ import numpy as np
 from tqdm import tqdm
 
 from bench.common import (
-    BenchError,
     ServiceProcess,
     Stability,
     WindowTiming,
-    command_line,
+    add_timing_flags,
+    bench_main,
     ensure_model,
     fmt,
     machine_info,
     markdown_table,
     report_header,
-    run_cli,
+    timing_from_args,
     windows_until_stable,
     write_report,
     write_song,
@@ -214,7 +214,6 @@ def run(config: EnvStepsConfig, out: Path | None, command: str) -> None:
 
 def parse_args(argv: Sequence[str] | None) -> tuple[EnvStepsConfig, Path | None]:
     defaults = EnvStepsConfig()
-    t = defaults.timing
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0] + ". Starts its own reward and flow services; the model "
                                      "is an untrained exported `small` model in a temp dir unless --model-dir is given.")
     parser.add_argument("--agents", type=lambda text: tuple(a for a in text.split(",") if a), default=defaults.agents,
@@ -223,10 +222,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[EnvStepsConfig, Path | None]
     parser.add_argument("--ur5-envs", type=int, default=defaults.ur5_envs, help="UR5e envs in the VecEnv (default %(default)s; each renders with software EGL)")
     parser.add_argument("--vec-env", choices=("subproc", "dummy"), default=defaults.vec_env, help="one process per env, or all in this one (default %(default)s, as training)")
     parser.add_argument("--frame-size", type=int, default=defaults.frame_size, help="side of the dancers' frames, px (default %(default)s)")
-    parser.add_argument("--window-s", type=float, default=t.window_s, help="measurement window, s (default %(default)s)")
-    parser.add_argument("--warmup-s", type=float, default=t.warmup_s, help="warm-up before the first window, s (default %(default)s)")
-    parser.add_argument("--max-windows", type=int, default=t.max_windows, help="cap on windows when they do not agree (default %(default)s)")
-    parser.add_argument("--tolerance", type=float, default=t.tolerance, help="three windows agree when each is within this fraction of their mean (default %(default)s)")
+    add_timing_flags(parser, defaults.timing)
     parser.add_argument("--model-dir", type=Path, help="exported model folder (default: export an untrained small model to a temp dir)")
     parser.add_argument("--quick", action="store_true", help="CI mode, under a minute: CartPole only, 2 envs in this process, 0.5 s windows (overrides those flags)")
     parser.add_argument("--out", type=Path, help="also write the markdown report here (and the config as <out>.json)")
@@ -234,13 +230,12 @@ def parse_args(argv: Sequence[str] | None) -> tuple[EnvStepsConfig, Path | None]
     unknown = [a for a in args.agents if a not in AGENTS]
     if unknown or not args.agents:
         parser.error(f"--agents must be taken from {', '.join(AGENTS)}, got {','.join(args.agents) or 'none'}")
-    if min(args.cartpole_envs, args.ur5_envs, args.max_windows) < 1 or args.frame_size < 16:
-        parser.error("--cartpole-envs, --ur5-envs and --max-windows must be >= 1, --frame-size >= 16")
-    if args.window_s <= 0 or args.warmup_s < 0 or not 0 < args.tolerance < 1:
-        parser.error("--window-s must be > 0, --warmup-s >= 0 and --tolerance between 0 and 1")
+    if min(args.cartpole_envs, args.ur5_envs) < 1 or args.frame_size < 16:
+        parser.error("--cartpole-envs and --ur5-envs must be >= 1, --frame-size >= 16")
+    timing = timing_from_args(parser, args)
     config = EnvStepsConfig(
         agents=args.agents, cartpole_envs=args.cartpole_envs, ur5_envs=args.ur5_envs, vec_env=args.vec_env, frame_size=args.frame_size,
-        timing=WindowTiming(args.window_s, args.warmup_s, args.max_windows, args.tolerance),
+        timing=timing,
         model_dir=str(args.model_dir) if args.model_dir else None, quick=args.quick,
     )
     if args.quick:
@@ -249,8 +244,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[EnvStepsConfig, Path | None]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    config, out = parse_args(argv)
-    return run_cli(PROG, lambda: run(config, out, command_line(PROG, argv)))
+    return bench_main(PROG, parse_args, run, argv)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,8 @@ from bench.common import (
     ServiceProcess,
     WindowTiming,
     batcher_split,
-    command_line,
+    add_timing_flags,
+    bench_main,
     fmt,
     in_process_rate,
     machine_info,
@@ -33,9 +34,9 @@ from bench.common import (
     moving_frames,
     positive_ints,
     report_header,
-    run_cli,
     run_closed_loop,
     server_ms_per_request,
+    timing_from_args,
     write_report,
 )
 
@@ -130,7 +131,6 @@ def run(config: FlowBenchConfig, out: Path | None, command: str) -> None:
 
 def parse_args(argv: Sequence[str] | None) -> tuple[FlowBenchConfig, Path | None]:
     defaults = FlowBenchConfig()
-    t = defaults.timing
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     parser.add_argument("--presets", type=lambda text: tuple(p for p in text.split(",") if p), default=defaults.presets,
                         help=f"comma-separated DIS presets from {', '.join(DIS_PRESETS)} (default %(default)s)")
@@ -138,23 +138,19 @@ def parse_args(argv: Sequence[str] | None) -> tuple[FlowBenchConfig, Path | None
     parser.add_argument("--pairs-per-request", type=int, default=defaults.pairs_per_request, help="pairs per estimate call and per request (default %(default)s)")
     parser.add_argument("--concurrency", type=int, default=defaults.concurrency, help="clients of the flow service (default %(default)s)")
     parser.add_argument("--raft-small", action="store_true", help="also torchvision raft_small with random weights at the sizes it takes (>= 128, multiple of 8): speed only")
-    parser.add_argument("--window-s", type=float, default=t.window_s, help="measurement window, s (default %(default)s)")
-    parser.add_argument("--warmup-s", type=float, default=t.warmup_s, help="warm-up before the first window, s (default %(default)s)")
-    parser.add_argument("--max-windows", type=int, default=t.max_windows, help="cap on windows when they do not agree (default %(default)s)")
-    parser.add_argument("--tolerance", type=float, default=t.tolerance, help="three windows agree when each is within this fraction of their mean (default %(default)s)")
+    add_timing_flags(parser, defaults.timing)
     parser.add_argument("--quick", action="store_true", help="CI mode, well under a minute: dis ultrafast and medium at 64 px, 2 clients, 0.3 s windows (overrides those flags)")
     parser.add_argument("--out", type=Path, help="also write the markdown report here (and the config as <out>.json)")
     args = parser.parse_args(argv)
     unknown = [p for p in args.presets if p not in DIS_PRESETS]
     if unknown or not args.presets:
         parser.error(f"--presets must be taken from {', '.join(DIS_PRESETS)}, got {','.join(args.presets) or 'none'}")
-    if args.pairs_per_request < 1 or args.concurrency < 1 or args.max_windows < 1:
-        parser.error("--pairs-per-request, --concurrency and --max-windows must be >= 1")
-    if args.window_s <= 0 or args.warmup_s < 0 or not 0 < args.tolerance < 1:
-        parser.error("--window-s must be > 0, --warmup-s >= 0 and --tolerance between 0 and 1")
+    if args.pairs_per_request < 1 or args.concurrency < 1:
+        parser.error("--pairs-per-request and --concurrency must be >= 1")
+    timing = timing_from_args(parser, args)
     config = FlowBenchConfig(
         presets=args.presets, sizes=args.sizes, pairs_per_request=args.pairs_per_request, concurrency=args.concurrency,
-        raft_small=args.raft_small, timing=WindowTiming(args.window_s, args.warmup_s, args.max_windows, args.tolerance), quick=args.quick,
+        raft_small=args.raft_small, timing=timing, quick=args.quick,
     )
     if args.quick:
         config = replace(config, presets=("ultrafast", "medium"), sizes=(64,), concurrency=2, raft_small=False, timing=QUICK_TIMING)
@@ -162,8 +158,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[FlowBenchConfig, Path | None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    config, out = parse_args(argv)
-    return run_cli(PROG, lambda: run(config, out, command_line(PROG, argv)))
+    return bench_main(PROG, parse_args, run, argv)
 
 
 if __name__ == "__main__":

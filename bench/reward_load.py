@@ -28,13 +28,13 @@ from tqdm import tqdm
 
 from bench.common import (
     BatcherSplit,
-    BenchError,
     LoadLevel,
     ServiceProcess,
     Stability,
     WindowTiming,
     batcher_split,
-    command_line,
+    add_timing_flags,
+    bench_main,
     ensure_model,
     fmt,
     in_process_rate,
@@ -43,9 +43,9 @@ from bench.common import (
     moving_frames,
     positive_ints,
     report_header,
-    run_cli,
     run_closed_loop,
     server_ms_per_request,
+    timing_from_args,
     write_report,
     write_song,
 )
@@ -338,7 +338,7 @@ def targets(results: Sequence[Measured], config: RewardLoadConfig) -> list[str]:
 
 
 def limit_table(limit: InProcessLimit) -> str:
-    """Median over the levels of each (pipeline, batch) limit, and prepare_flow's own cost."""
+    """Median over the levels of each (pipeline, batch) limit."""
     groups: dict[tuple[str, str, int, int], list[float]] = {}
     for key, stability in limit.measured:
         groups.setdefault(key, []).append(stability.rate)
@@ -347,10 +347,17 @@ def limit_table(limit: InProcessLimit) -> str:
         models = ("DIS + " if motion == "frames" else "") + "flow encoder" + (" + music encoder" if music == "window" else "")
         rate = float(np.median(rates))
         rows.append([f"{models} ({motion} {size}px)", str(batch), fmt(rate), fmt(1e3 * batch / rate, 2), str(len(rates))])
-    for (size, batch, threads), stability in sorted(limit.preprocessing.items()):
-        rows.append([f"prepare_flow only, torch {threads} thread(s) ({size}px; service preprocessing, not in the limit)", str(batch), fmt(stability.rate),
-                     fmt(1e3 * batch / stability.rate, 2), "1"])
     return markdown_table(["models", "batch", "items/s (median)", "ms/batch", "measurements"], rows)
+
+
+def preprocessing_table(limit: InProcessLimit) -> str:
+    """prepare_flow's time per call with torch's default intra-op threads and with one."""
+    threads = sorted({t for _, _, t in limit.preprocessing}, reverse=True)
+    rows = []
+    for size, batch in sorted({(s, b) for s, b, _ in limit.preprocessing}):
+        cells = [limit.preprocessing.get((size, batch, t)) for t in threads]
+        rows.append([f"{size}px", str(batch), *(fmt(1e3 * batch / c.rate, 2) if c else "-" for c in cells)])
+    return markdown_table(["flow size", "batch", *(f"ms/call, torch {t} thread(s)" for t in threads)], rows)
 
 
 def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measured]:
@@ -379,6 +386,8 @@ def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measur
                         bar.set_postfix_str(f"{case.variant} c={case.concurrency} n={case.items}")
                         results.append(measure_case(case, url, (info.track_id, info.frames), inputs, limit, config))
                         bar.update()
+    # Measured server by server; reported in the order of the plan.
+    results.sort(key=lambda m: cases.index(m.case))
     sweep = [m for m in results if m.case.variant == "sweep"]
     variants = [m for m in results if m.case.variant != "sweep"]
     parts = [
@@ -398,14 +407,20 @@ def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measur
     ]
     if variants:
         parts += [f"### Variants at {config.variant_concurrency} clients\n", markdown_table(LEVEL_HEADERS, [level_row(m) for m in variants])]
-    parts += ["### In-process limit by batch size\n", limit_table(limit), "### Targets (issue 9)\n", "\n".join(targets(results, config)) + "\n"]
+    parts += [
+        "### In-process limit by batch size\n",
+        limit_table(limit),
+        "### prepare_flow, the service's preprocessing before the flow encoder (not in the limit)\n",
+        preprocessing_table(limit),
+        "### Targets (issue 9)\n",
+        "\n".join(targets(results, config)) + "\n",
+    ]
     write_report("\n".join(parts), out, config, machine, command)
     return results
 
 
 def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | None]:
     defaults = RewardLoadConfig()
-    t = defaults.timing
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0] + ". Starts its own reward service(s) on loopback; "
                                      "the model is an untrained exported `small` model in a temp dir unless --model-dir is given.")
     parser.add_argument("--concurrency", type=positive_ints, default=defaults.concurrency, help="comma-separated client counts of the sweep (default %(default)s)")
@@ -421,20 +436,15 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
     parser.add_argument("--max-batch", type=int, default=defaults.max_batch, help="service max_batch with batching on (default %(default)s)")
     parser.add_argument("--max-wait-ms", type=float, default=defaults.max_wait_ms, help="service max_wait_ms with batching on (default %(default)s)")
     parser.add_argument("--flow-preset", choices=("ultrafast", "fast", "medium"), default=defaults.flow_preset, help="DIS preset of the frames input, service and limit (default %(default)s)")
-    parser.add_argument("--window-s", type=float, default=t.window_s, help="measurement window, s (default %(default)s)")
-    parser.add_argument("--warmup-s", type=float, default=t.warmup_s, help="warm-up before the first window, s (default %(default)s)")
-    parser.add_argument("--max-windows", type=int, default=t.max_windows, help="cap on windows when they do not agree (default %(default)s)")
-    parser.add_argument("--tolerance", type=float, default=t.tolerance, help="three windows agree when each is within this fraction of their mean (default %(default)s)")
+    add_timing_flags(parser, defaults.timing)
     parser.add_argument("--model-dir", type=Path, help="exported model folder (default: export an untrained small model to a temp dir)")
     parser.add_argument("--quick", action="store_true", help="CI mode, about a minute: 1 and 16 clients, variants at 4 items, batching off for 1 item, protocols at 1 client, 0.3 s windows, at most 4 (overrides those flags)")
     parser.add_argument("--out", type=Path, help="also write the markdown report here (and the config as <out>.json)")
     args = parser.parse_args(argv)
-    for name in ("frame_size", "protocol_frame_size", "max_batch", "max_windows", "variant_concurrency", "variant_items"):
+    for name in ("frame_size", "protocol_frame_size", "max_batch", "variant_concurrency", "variant_items"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
-    if args.window_s <= 0 or args.warmup_s < 0 or not 0 < args.tolerance < 1:
-        parser.error("--window-s must be > 0, --warmup-s >= 0 and --tolerance between 0 and 1")
-    timing = WindowTiming(args.window_s, args.warmup_s, args.max_windows, args.tolerance)
+    timing = timing_from_args(parser, args)
     config = RewardLoadConfig(
         concurrency=args.concurrency, items=args.items, variant_concurrency=args.variant_concurrency, variant_items=args.variant_items,
         batching_off_items=args.batching_off_items, protocol_concurrency=args.protocol_concurrency,
@@ -450,8 +460,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    config, out = parse_args(argv)
-    return run_cli(PROG, lambda: run(config, out, command_line(PROG, argv)))
+    return bench_main(PROG, parse_args, run, argv)
 
 
 if __name__ == "__main__":

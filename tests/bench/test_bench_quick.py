@@ -1,0 +1,216 @@
+"""The benchmarks' building blocks against hand-worked values, their CLIs' errors, and each
+benchmark's --quick mode run end to end in a subprocess (real services on loopback, a real
+exported model), checking that the report has every row and column it promises.
+
+The --quick runs take minutes on the shared 2-core machine (each starts real services), so they
+are marked slow; the rest runs in seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bench.common import MetricsSnapshot, WindowTiming, agree, batcher_split, markdown_table, windows_until_stable
+
+REPO = Path(__file__).resolve().parents[2]
+BENCHES = ("bench.reward_load", "bench.flow", "bench.env_steps")
+
+
+def _run(module: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+
+
+def tables(markdown: str) -> list[list[dict[str, str]]]:
+    """Every markdown table of the report, as rows of {header: cell}."""
+    found, lines = [], markdown.splitlines()
+    for i, line in enumerate(lines[:-1]):
+        if line.startswith("| ") and re.fullmatch(r"\|(---\|)+", lines[i + 1]) and (i == 0 or not lines[i - 1].startswith("|")):
+            headers = [cell.strip() for cell in line.strip("|").split("|")]
+            rows = []
+            for body in lines[i + 2 :]:
+                if not body.startswith("|"):
+                    break
+                cells = [cell.strip() for cell in body.strip("|").split("|")]
+                assert len(cells) == len(headers), body
+                rows.append(dict(zip(headers, cells)))
+            found.append(rows)
+    return found
+
+
+# --- building blocks ------------------------------------------------------------------------
+
+
+def test_agree_within_tolerance_of_the_mean():
+    assert agree([100.0, 105.0, 95.0], 0.10)  # mean 100, farthest 5 %
+    assert not agree([100.0, 120.0, 95.0], 0.10)  # mean 105, 120 is 14 % above it
+    assert not agree([0.0, 0.0, 0.0], 0.10)
+
+
+def test_windows_until_stable_discards_warm_up_and_stops_at_three_that_agree():
+    script = iter([1000.0, 50.0, 100.0, 104.0, 98.0, 500.0])  # warm-up first; the last is never asked for
+    asked = []
+
+    def window(seconds: float) -> float:
+        asked.append(seconds)
+        return next(script)
+
+    result = windows_until_stable(window, WindowTiming(window_s=2.0, warmup_s=0.5, max_windows=8))
+    assert asked == [0.5, 2.0, 2.0, 2.0, 2.0]
+    assert result.stable and result.rates == (50.0, 100.0, 104.0, 98.0)
+    assert result.rate == pytest.approx((100 + 104 + 98) / 3)
+
+
+def test_windows_until_stable_gives_up_at_the_cap():
+    rates = iter([0.0, 10.0, 20.0, 40.0, 80.0, 160.0])
+    result = windows_until_stable(lambda s: next(rates), WindowTiming(window_s=1.0, warmup_s=0.0, max_windows=4))
+    assert not result.stable and result.rates == (10.0, 20.0, 40.0, 80.0)
+    assert result.describe() == "4 (not stable)"
+
+
+def test_markdown_table():
+    assert markdown_table(["a", "b"], [[1, "x"], [2.5, "y"]]) == "| a | b |\n|---|---|\n| 1 | x |\n| 2.5 | y |\n"
+    with pytest.raises(ValueError, match="2 headers"):
+        markdown_table(["a", "b"], [[1]])
+
+
+def test_batcher_split_from_metric_deltas():
+    def sample(name, value, model="flow_encoder"):
+        return (name, (("model", model),)), value
+
+    before = MetricsSnapshot(dict([sample("flowdance_items_total", 100.0), sample("flowdance_queue_duration_seconds_sum", 1.0)]))
+    after = MetricsSnapshot(dict([
+        sample("flowdance_items_total", 112.0),
+        sample("flowdance_queue_duration_seconds_sum", 1.03),
+        sample("flowdance_queue_duration_seconds_count", 3.0),
+        sample("flowdance_compute_duration_seconds_sum", 0.05),
+        sample("flowdance_compute_duration_seconds_count", 2.0),
+        sample("flowdance_items_total", 7.0, model="music_encoder"),
+    ]))
+    split = batcher_split(after.minus(before), "flow_encoder")
+    # 12 items in 2 executions; 30 ms of queueing over 3 jobs; 50 ms of compute over 2 executions.
+    assert split.items_per_execution == pytest.approx(6.0)
+    assert split.queue_ms_per_job == pytest.approx(10.0)
+    assert split.compute_ms_per_execution == pytest.approx(25.0)
+    assert batcher_split(after.minus(before), "flow").executions == 0
+
+
+# --- command lines --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("module", BENCHES)
+def test_help_documents_every_flag(module):
+    done = _run(module, "--help", timeout=120)
+    assert done.returncode == 0, done.stderr
+    source = (REPO / (module.replace(".", "/") + ".py")).read_text()
+    flags = set(re.findall(r'add_argument\(\s*"(--[a-z0-9-]+)"', source))
+    assert flags and all(flag in done.stdout for flag in flags), flags - set(re.findall(r"--[a-z0-9-]+", done.stdout))
+
+
+@pytest.mark.parametrize("module,args,message", [
+    ("bench.reward_load", ["--concurrency", "0,2"], "--concurrency"),
+    ("bench.reward_load", ["--tolerance", "1.5"], "--tolerance"),
+    ("bench.flow", ["--presets", "slow"], "--presets"),
+    ("bench.env_steps", ["--agents", "hopper"], "--agents"),
+])
+def test_bad_flags_are_refused_in_words(module, args, message):
+    done = _run(module, *args, timeout=120)
+    assert done.returncode == 2
+    assert message in done.stderr and "Traceback" not in done.stderr
+
+
+def test_missing_model_is_a_clear_error(tmp_path):
+    done = _run("bench.reward_load", "--quick", "--model-dir", str(tmp_path), timeout=120)
+    assert done.returncode == 2
+    assert "lacks flow_encoder.onnx, music_encoder.onnx" in done.stderr and "Traceback" not in done.stderr
+
+
+# --- --quick end to end ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("model")
+    done = _run("dance.reward.export", "--config", "small", "--untrained", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    return out
+
+
+def _quick(module: str, model_dir: Path | None, out: Path) -> tuple[list[list[dict[str, str]]], dict]:
+    args = ["--quick", "--out", str(out)] + (["--model-dir", str(model_dir)] if model_dir else [])
+    done = _run(module, *args)
+    assert done.returncode == 0, done.stderr[-3000:]
+    text = out.read_text()
+    assert done.stdout.strip().startswith(text.strip()[:200])
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert record["config"]["quick"] is True and "cpu" in record["machine"]
+    return tables(text), record
+
+
+def _positive(cell: str) -> float:
+    value = float(cell)
+    assert value > 0, cell
+    return value
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_reward_load_quick(model_dir, tmp_path):
+    found, _ = _quick("bench.reward_load", model_dir, tmp_path / "reward_load.md")
+    sweep, variants, limits, preprocessing = found
+    assert [(r["clients"], r["items/req"]) for r in sweep] == [("1", "1"), ("16", "1"), ("1", "8"), ("16", "8")]
+    assert [(r["variant"], r["wire"], r["clients"]) for r in variants] == [
+        ("batching off", "protobuf", "16"),
+        ("frames input", "protobuf", "16"),
+        ("window reference", "protobuf", "16"),
+        ("protobuf frames 128px", "protobuf", "1"),
+        ("json frames 128px", "json", "1"),
+    ]
+    for row in sweep + variants:
+        for column in ("req/s", "items/s", "p50 ms", "p99 ms", "limit items/s", "service/limit", "server ms/req"):
+            _positive(row[column])
+        assert row["errors"] == "0"
+        assert float(row["p99 ms"]) >= float(row["p90 ms"]) >= float(row["p50 ms"])
+    by_case = {(r["variant"], r["clients"], r["items/req"]): r for r in sweep + variants}
+    # One client with one item at a time: the batcher can only ever form batches of one.
+    assert float(by_case[("sweep", "1", "1")]["formed batch"]) == 1.0
+    assert float(by_case[("batching off", "16", "1")]["formed batch"]) == 1.0
+    # Track references never run the music encoder; windows always do.
+    assert float(by_case[("sweep", "16", "8")]["music enc ms/req"]) == 0.0
+    assert float(by_case[("window reference", "16", "4")]["music enc ms/req"]) > 0.0
+    assert float(by_case[("frames input", "16", "4")]["flow ms/req"]) > 0.0
+    assert {r["models"].split(" (")[0] for r in limits} >= {"flow encoder", "flow encoder + music encoder", "DIS + flow encoder"}
+    assert {r["flow size"] for r in preprocessing} == {"64px", "128px"}
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_flow_quick(tmp_path):
+    (rows,), _ = _quick("bench.flow", None, tmp_path / "flow.md")
+    assert [(r["backend"], r["size"]) for r in rows] == [("dis ultrafast", "64x64"), ("dis medium", "64x64")]
+    for row in rows:
+        pairs = _positive(row["in-process pairs/s"])
+        assert float(row["in-process ms/pair"]) == pytest.approx(1e3 / pairs, rel=0.01, abs=0.01)
+        _positive(row["service pairs/s"])
+        _positive(row["flow compute ms/pair"])
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_env_steps_quick(model_dir, tmp_path):
+    (rows,), _ = _quick("bench.env_steps", model_dir, tmp_path / "env_steps.md")
+    assert [(r["agent"], r["mode"]) for r in rows] == [
+        ("cartpole", "simulator alone"),
+        ("cartpole", "in-process reward"),
+        ("cartpole", "services: reward (flow inside)"),
+        ("cartpole", "services: flow + reward"),
+    ]
+    alone = _positive(rows[0]["env steps/s"])
+    for row in rows[1:]:
+        # Adding a reward to every step can only cost time.
+        assert 0 < float(row["env steps/s"]) < alone
