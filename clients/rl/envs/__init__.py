@@ -7,7 +7,14 @@ Every dancer renders its frame inside `step` (``info["frame"]``), reports ``pena
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
+
+# triton, which torch imports lazily (e.g. when SB3 builds its optimizers), segfaults when its
+# native libraries load after those of software EGL (MuJoCo rendering; both bring LLVM). Load it
+# before any env can render.
+with contextlib.suppress(ImportError):
+    import triton  # noqa: F401
 
 import gymnasium as gym
 

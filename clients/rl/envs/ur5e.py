@@ -10,7 +10,6 @@ limits are gymnasium truncations.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 from typing import Any
@@ -101,11 +100,6 @@ class DancingUR5eEnv(gym.Env):
 
     def _make_renderer(self):
         import mujoco
-
-        # triton, which torch imports lazily (e.g. when SB3 builds its optimizers), segfaults when
-        # its native libraries load after software EGL's (both bring LLVM): load it first.
-        with contextlib.suppress(ImportError):
-            import triton  # noqa: F401
 
         # Software EGL spends most of a small frame on the 4096² shadow map and multisampling,
         # which are sized when a rendering context is made: turn them off before making ours.

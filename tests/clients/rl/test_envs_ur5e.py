@@ -81,6 +81,9 @@ def test_triton_still_loads_after_the_renderer():
     # Regression: SB3 building its optimizers imports triton through torch; loaded after MuJoCo's
     # software-EGL context, it crashed the process (SIGSEGV).
     pytest.importorskip("triton")
-    code = "from clients.rl.envs.ur5e import DancingUR5eEnv; e = DancingUR5eEnv(); e.reset(seed=0); import triton; print('ok')"
+    code = (
+        "import clients.rl.envs as envs; envs.make_dance_env('InvertedPendulum-v5').reset(seed=0); "
+        "e = envs.make_dance_env('ur5'); e.reset(seed=0); import torch._dynamo; print('ok')"
+    )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-2000:]
