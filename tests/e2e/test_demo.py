@@ -7,6 +7,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -61,10 +62,10 @@ def test_every_artefact_is_written(demo_run):
     report = (out / "reward-report" / "metrics.md").read_text()
     assert "AUC" in report or "auc" in report
     table = (out / "evaluation" / "table.md").read_text()
-    for row in ("w/ RM", "random"):
+    for row in ("paper: Proposed w/ RM", "Dataset dancers", "**Proposed w/ RM**", "Random policy", "BPM-based control"):
         assert row in table, table
     metrics = json.loads((out / "dance" / "metrics.json").read_text())
-    assert {"beat", "peak"} <= set(metrics) or "scores" in metrics
+    assert {"f1_16", "f1_32", "f1_64", "align"} <= set(metrics["beat"])
     for what in ("dance video", "beat plot", "metrics table"):
         assert what in log
 
@@ -80,19 +81,26 @@ def test_second_run_reuses_work_and_ctrl_c_stops_services(demo_run):
     out, _, cwd = demo_run
     (out / ".stages" / "dance.json").unlink()  # only the last stage is left to redo
     proc = _demo(out, cwd)
-    deadline = time.monotonic() + 300
-    services_file = out / "logs" / "services.json"
-    while time.monotonic() < deadline:
-        if services_file.exists() and len(json.loads(services_file.read_text() or "{}")) == 2:
-            break
-        time.sleep(0.2)
-    else:
+    lines: list[str] = []
+    dancing = threading.Event()
+
+    def read() -> None:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("[demo] dance:"):
+                dancing.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    if not dancing.wait(timeout=300):
         proc.kill()
-        pytest.fail("the second run never started its services")
+        pytest.fail("the second run never reached the dance stage:\n" + "".join(lines)[-3000:])
     time.sleep(1.0)
-    proc.send_signal(signal.SIGINT)
-    log, _ = proc.communicate(timeout=120)
-    assert "corpus: done before, skipped" in log
-    assert "rl-train: done before, skipped" in log
+    proc.send_signal(signal.SIGINT)  # Ctrl-C while a stage runs against the services
+    proc.wait(timeout=120)
+    reader.join(timeout=10)
+    log = "".join(lines)
+    for stage in ("corpus", "extract", "reward-train", "reward-export", "reward-evaluate", "rl-train", "rl-evaluate"):
+        assert f"{stage}: done before, skipped" in log, log[-3000:]
     assert proc.returncode in (0, 130), log[-3000:]
-    _gone(json.loads(services_file.read_text()))
+    _gone(json.loads((out / "logs" / "services.json").read_text()))

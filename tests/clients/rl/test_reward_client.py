@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 
+import httpx
 import numpy as np
 import onnxruntime as ort
 import pytest
@@ -49,6 +51,17 @@ def inputs(seed: int):
     return (rng.standard_normal((1, 2, 24, 24)) * 2).astype(np.float32), rng.standard_normal((1, 121, 35)).astype(np.float32)
 
 
+def _wait_until_queue_full(url: str, timeout: float = 30.0) -> None:
+    """The blocker is executing and the queued request waits: one pending row (queue_size=1)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        text = httpx.get(f"{url}/metrics").text
+        if re.search(r'^flowdance_pending_items\{model="\w+"\} 1\.0$', text, flags=re.M):
+            return
+        time.sleep(0.02)
+    raise AssertionError("the queue never filled up")
+
+
 def test_client_retries_503_honouring_retry_after_and_gets_the_right_answer(model_dir):
     scorer = SlowScorer(model_dir, intra_op_threads=1)
     settings = RewardSettings(model_dir=model_dir, max_batch=1, queue_size=1, max_wait_ms=0.0, retry_after_s=2, log_level="warning")
@@ -75,10 +88,12 @@ def test_client_retries_503_honouring_retry_after_and_gets_the_right_answer(mode
             # No retries: the 503 reaches the caller.
             blocker = threading.Thread(target=lambda: RewardClient(server.url).reward(flows=inputs(0)[0], windows=inputs(0)[1]))
             queued = threading.Thread(target=lambda: RewardClient(server.url).reward(flows=inputs(1)[0], windows=inputs(1)[1]))
+            # Long enough that the queue stays full while we look, however loaded the machine is.
+            scorer.delay_s = 2.0
             blocker.start()
             time.sleep(0.1)
             queued.start()
-            time.sleep(0.1)
+            _wait_until_queue_full(server.url)
             with pytest.raises(ServiceUnavailable, match="HTTP 503: busy, retry later") as busy:
                 client.reward(flows=inputs(2)[0], windows=inputs(2)[1])
             assert busy.value.status == 503
