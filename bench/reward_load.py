@@ -51,11 +51,11 @@ from bench.common import (
 )
 
 PROG = "python -m bench.reward_load"
-QUICK_TIMING = WindowTiming(window_s=0.3, warmup_s=0.3, max_windows=4)
+QUICK_TIMING = WindowTiming(window_s=0.25, warmup_s=0.2, max_windows=3)
 # Flows of a 64 px frame moving a few pixels per frame: the size of the motion does not change the cost.
 FLOW_SCALE = 2.0
 # prepare_flow is a side figure of the report: short windows keep it from doubling the run time.
-DIAGNOSTIC_TIMING = WindowTiming(window_s=0.25, warmup_s=0.1, max_windows=3)
+DIAGNOSTIC_TIMING = WindowTiming(window_s=0.15, warmup_s=0.05, max_windows=3)
 RATIO_TARGET = 0.8
 PROTOBUF_TARGET = 2.0
 
@@ -438,7 +438,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
     parser.add_argument("--flow-preset", choices=("ultrafast", "fast", "medium"), default=defaults.flow_preset, help="DIS preset of the frames input, service and limit (default %(default)s)")
     add_timing_flags(parser, defaults.timing)
     parser.add_argument("--model-dir", type=Path, help="exported model folder (default: export an untrained small model to a temp dir)")
-    parser.add_argument("--quick", action="store_true", help="CI mode, about a minute: 1 and 16 clients, variants at 4 items, batching off for 1 item, protocols at 1 client, 0.3 s windows, at most 4 (overrides those flags)")
+    parser.add_argument("--quick", action="store_true", help="CI mode, about a minute: 1 and 16 clients, variants at 4 items, batching off for 1 item, protocols at 1 client, 0.25 s windows, at most 3 (overrides those flags)")
     parser.add_argument("--out", type=Path, help="also write the markdown report here (and the config as <out>.json)")
     args = parser.parse_args(argv)
     for name in ("frame_size", "protocol_frame_size", "max_batch", "variant_concurrency", "variant_items"):
