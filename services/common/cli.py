@@ -63,6 +63,10 @@ def parse_settings(settings_cls: type[ServiceSettings], prog: str, description: 
 
 
 def serve(app, settings: ServiceSettings) -> None:
+    # Set here, not in create_app: it is process-wide, and tests embed apps in their own process.
+    import torch
+
+    torch.set_num_threads(settings.torch_threads)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level)
 
 

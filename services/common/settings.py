@@ -25,6 +25,7 @@ class ServiceSettings(BaseSettings):
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds sent with 503 answers.")
     flow_backend: str = Field("dis", description="dance.flow backend for in-process flow: dis or raft.")
     flow_options: dict[str, Any] = Field(default_factory=dict, description="Options of the flow backend as JSON, e.g. '{\"preset\": \"fast\"}'.")
+    torch_threads: int = Field(1, ge=1, description="torch CPU threads of a service process (flow resizing, RAFT); more than 1 collapsed under load on shared CPUs, see bench/README.md.")
     log_level: str = Field("info", description="uvicorn log level: critical, error, warning, info, debug.")
 
     @model_validator(mode="after")
