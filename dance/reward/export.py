@@ -22,6 +22,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
+from dance.music import FEATURE_VERSION
 from dance.reward.checkpoint import CheckpointError, load_checkpoint
 from dance.reward.config import ConfigError, RewardConfig, config_names, load_config
 from dance.reward.model import RewardModel, build_model
@@ -211,8 +212,6 @@ def main(argv: list[str] | None = None) -> int:
                 checkpoint=str(args.checkpoint),
             )
         else:
-            from dance.music import FEATURE_VERSION
-
             config = load_config(args.config)
             torch.manual_seed(args.seed)
             model = build_model(config.model)

@@ -25,7 +25,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from dance.music import N_CHROMA, N_MFCC
+from dance.music import FEATURE_VERSION, N_CHROMA, N_MFCC
 from dance.reward.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 from dance.reward.config import ConfigError, RewardConfig, TrainConfig, config_names, load_config
 from dance.reward.dataset import DataError, PairSource, open_store
@@ -192,8 +192,6 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 def run(args: argparse.Namespace) -> Path:
     """Trains as ``args`` say; returns the path of the final checkpoint."""
-    from dance.music import FEATURE_VERSION
-
     store = open_store(args.data, FEATURE_VERSION)
     source = PairSource(store, "train")
     held_out = PairSource(store, "test") if store.videos("test") else None

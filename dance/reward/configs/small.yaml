@@ -17,7 +17,7 @@ model:
   embed_dim: 512
   head_hidden: 512
 train:
-  steps: 3000
+  steps: 2000
   batch_size: 128
   lr: 1.0e-3
   weight_decay: 0.05
