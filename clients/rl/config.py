@@ -19,6 +19,7 @@ from dance.data.store import SPLITS
 
 ALGORITHMS = ("auto", "ppo", "sac")
 VEC_ENVS = ("subproc", "dummy")
+REWARDS = ("rm", "l1-flow")
 CONFIG_FILE = "config.yaml"
 
 
@@ -39,6 +40,7 @@ class TrainConfig:
     music: str = field(default="demo-out/corpus/music", metadata=_help("folder of audio files to dance to"))
     store: str = field(default="demo-out/store", metadata=_help("extracted store whose manifest says which songs are train/test (used when it exists)"))
     music_split: str | None = field(default="train", metadata=_help("dance only to songs of this split in --store's manifest (songs it does not list are kept); 'none' for all"))
+    reward: str = field(default="rm", metadata=_help("rm: the reward model's similarity; l1-flow: the w/o RM baseline, -L1 to the --store's human flow of the same music (needs --flow-url)"))
     reward_url: str = field(default="http://127.0.0.1:8000", metadata=_help("reward service URL"))
     flow_url: str | None = field(default=None, metadata=_help("flow service URL; when set, flows are computed there and sent to the reward service instead of frames"))
     api_key: str | None = field(default=None, metadata=_help("API key of the services (also FLOWDANCE_API_KEY)"))
@@ -75,6 +77,10 @@ class TrainConfig:
             raise ConfigError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
         if self.vec_env not in VEC_ENVS:
             raise ConfigError(f"vec_env must be one of {', '.join(VEC_ENVS)}, got {self.vec_env!r}")
+        if self.reward not in REWARDS:
+            raise ConfigError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
+        if self.reward == "l1-flow" and not self.flow_url:
+            raise ConfigError("reward l1-flow computes the agent's flow with the flow service: give --flow-url")
         if self.activation not in ("gelu", "relu", "tanh"):
             raise ConfigError(f"activation must be gelu, relu or tanh, got {self.activation!r}")
         positive = ("n_envs", "total_steps", "frame_size", "max_episode_steps", "checkpoint_every", "batch_size",

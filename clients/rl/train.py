@@ -33,9 +33,11 @@ from tqdm import tqdm
 
 from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig, load_yaml
 from clients.rl.envs import SHORT_NAMES, make_dance_env
+from clients.rl.l1_flow_reward import make_l1_flow_wrapper
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from clients.rl.reward_wrapper import DanceRewardVecEnv
+from dance.data.store import StoreError
 
 ACTIVATIONS = {"gelu": torch.nn.GELU, "relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
 ALGORITHM_CLASSES = {"ppo": PPO, "sac": SAC}
@@ -87,6 +89,12 @@ def make_vec_env(config: TrainConfig, library: MusicLibrary, client: RewardClien
     vec_cls = SubprocVecEnv if config.vec_env == "subproc" and config.n_envs > 1 else DummyVecEnv
     venv = vec_cls([make] * config.n_envs)
     venv.seed(config.seed)
+    if config.reward == "l1-flow":
+        try:
+            return VecMonitor(make_l1_flow_wrapper(venv, flow, config.store, library, seed=config.seed))
+        except (StoreError, ValueError) as exc:
+            venv.close()
+            raise TrainError(f"--reward l1-flow: {exc}") from exc
     return VecMonitor(DanceRewardVecEnv(venv, client, library, flow_client=flow))
 
 
@@ -132,7 +140,7 @@ class DanceProgress(BaseCallback):
     def __init__(self, total_steps: int):
         super().__init__()
         self.total_steps = total_steps
-        self.recent = {key: deque(maxlen=RECENT) for key in ("similarity", "penalty", "reward_scale")}
+        self.recent = {key: deque(maxlen=RECENT) for key in ("similarity", "penalty", "reward_scale", "distance")}
         self._bar: tqdm | None = None
         self._start = 0.0
 
@@ -142,8 +150,9 @@ class DanceProgress(BaseCallback):
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
-            for key, value in info.get("dance", {}).items():
-                self.recent[key].append(value)
+            for key, value in info.get("dance", info.get("l1_flow", {})).items():
+                if key in self.recent:
+                    self.recent[key].append(value)
         self._bar.update(self.training_env.num_envs)
         if self.n_calls % 50 == 0 and self.recent["similarity"]:
             self._bar.set_postfix(similarity=f"{np.mean(self.recent['similarity']):.3f}", refresh=False)

@@ -178,3 +178,27 @@ def test_ppo_trains_on_it_as_clients_rl_train_would_wrap_it(library, flow_client
     assert len(model.ep_info_buffer) >= 4
     assert all(info["l"] <= 11 for info in model.ep_info_buffer)
     assert all(info["r"] <= 0 for info in model.ep_info_buffer)  # -L1 + penalties never pays
+
+
+def test_clients_rl_train_trains_the_w_o_rm_baseline(reward_url, flow_url, music_dir, tmp_path):
+    from clients.rl import train
+    from clients.rl.config import TrainConfig
+
+    store = write_store(tmp_path / "store", {"mBR0": 40, "mPO1": 40})
+    out = tmp_path / "run"
+    args = ["cartpole", "--reward", "l1-flow", "--flow-url", flow_url, "--reward-url", reward_url, "--store", str(store.path),
+            "--music", str(music_dir), "--out", str(out), "--n-envs", "2", "--vec-env", "dummy", "--frame-size", str(FRAME),
+            "--ppo-n-steps", "64", "--batch-size", "64", "--ppo-n-epochs", "1", "--net-arch", "16,16",
+            "--total-steps", "128", "--checkpoint-every", "128"]
+    assert train.main(args) == 0
+    model = PPO.load(out / "model.zip")
+    assert model.observation_space.shape == (35 + 5,)  # [m_t ; s_t]: no reward-model music embedding
+    assert TrainConfig.load(out / "config.yaml").reward == "l1-flow"
+
+
+def test_l1_flow_training_needs_the_flow_service(reward_url, music_dir, tmp_path, capsys):
+    from clients.rl import train
+
+    assert train.main(["cartpole", "--reward", "l1-flow", "--reward-url", reward_url, "--music", str(music_dir),
+                       "--out", str(tmp_path / "run")]) == 2
+    assert "give --flow-url" in capsys.readouterr().err
