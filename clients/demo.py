@@ -43,8 +43,8 @@ class DemoConfig:
     dancers: int = 2
     seconds: float = 20.0
     video_size: int = 128
-    reward_steps: int = 1500
-    reward_batch: int = 64
+    reward_steps: int = 1200
+    reward_batch: int = 128
     rl_steps: int = 40_000
     rl_envs: int = 4
     rl_n_steps: int = 512
