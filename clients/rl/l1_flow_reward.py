@@ -21,14 +21,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import VecEnv
 
 from clients.rl.baselines import MusicClock, song_starts
 from clients.rl.music_library import MusicLibrary
 from clients.rl.reward_client import FlowClient
-from clients.rl.reward_wrapper import dancer_observation
+from clients.rl.reward_wrapper import DancerVecEnv, dancer_observation
 from dance.data.store import Store
 from dance.music import N_FEATURES
 from dance.reward.preprocess import prepare_flow
@@ -50,7 +49,7 @@ def l1_flow_reward(distance: np.ndarray, penalty: np.ndarray) -> np.ndarray:
     return (-np.asarray(distance, dtype=np.float64) + np.asarray(penalty, dtype=np.float64)).astype(np.float32)
 
 
-class L1FlowRewardVecEnv(VecEnvWrapper):
+class L1FlowRewardVecEnv(DancerVecEnv):
     """Rewards ``-|O^a_t - O^h_t|_1`` (+ the env penalty) from one batched flow request per step.
 
     ``venv``: envs made by `clients.rl.envs.make_dance_env` with ``library``'s tracks (square frames,
@@ -62,12 +61,7 @@ class L1FlowRewardVecEnv(VecEnvWrapper):
     """
 
     def __init__(self, venv: VecEnv, flow_client: FlowClient, store: Store, library: MusicLibrary, seed: int = 0):
-        state_space = venv.observation_space
-        if not isinstance(state_space, gym.spaces.Box) or len(state_space.shape) != 1:
-            raise ValueError(f"dancers need a flat Box observation (the agent state s_t), got {state_space}")
-        low = np.concatenate([np.full(N_FEATURES, -np.inf), state_space.low]).astype(np.float32)
-        high = np.concatenate([np.full(N_FEATURES, np.inf), state_space.high]).astype(np.float32)
-        super().__init__(venv, observation_space=gym.spaces.Box(low, high, dtype=np.float32))
+        super().__init__(venv, N_FEATURES)
         self.flow_client = flow_client
         self.store = store
         self._rng = np.random.default_rng(seed)
@@ -92,22 +86,18 @@ class L1FlowRewardVecEnv(VecEnvWrapper):
             raise ValueError(f"store {store.path} has no human video (of 2 frames or more) for the music {', '.join(sorted(missing))}: "
                              "the w/o RM reward needs one for every song the agent dances to")
         self._episode_video: list[tuple[str, int]] = [("", 0)] * self.num_envs
-        self._previous_frames: np.ndarray | None = None
 
     def reset(self) -> np.ndarray:
         states = self.venv.reset()
         infos = list(self.venv.reset_infos)
         for i in range(self.num_envs):
             states[i], infos[i] = self._begin_episode(i, states[i], infos[i])
-        self._previous_frames = np.stack([info["frame"] for info in infos])
+        self._remember_frames(infos)
         return self._observe(states, infos)
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
-        if self._previous_frames is None:
-            raise RuntimeError("call reset() before step()")
-        states, _, dones, infos = self.venv.step_wait()
-        frames = np.stack([info["frame"] for info in infos])
-        agent_flow = self.flow_client.flow(self._previous_frames, frames)
+        states, dones, infos, previous, frames = self._step_frame_pairs()
+        agent_flow = self.flow_client.flow(previous, frames)
         human_flow = np.stack([self._human_flow(i, info["music_frame"], frames.shape[1:3]) for i, info in enumerate(infos)])
         distance = l1_flow_distance(agent_flow, human_flow)
         penalty = np.array([info["penalty"] for info in infos], dtype=np.float64)
@@ -128,7 +118,7 @@ class L1FlowRewardVecEnv(VecEnvWrapper):
                 states[i], next_infos[i] = self._begin_episode(i, states[i], self.venv.reset_infos[i])
             if dones[i] and "terminal_observation" in info:
                 info["terminal_observation"] = self._observe(info["terminal_observation"][None], [info])[0]
-        self._previous_frames = np.stack([info["frame"] for info in next_infos])
+        self._remember_frames(next_infos)
         return self._observe(states, next_infos), rewards, dones, infos
 
     def _begin_episode(self, i: int, state: np.ndarray, info: dict[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:

@@ -38,7 +38,33 @@ def dancer_observation(music: np.ndarray, states: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(music, dtype=np.float32), states], axis=1)
 
 
-class DanceRewardVecEnv(VecEnvWrapper):
+class DancerVecEnv(VecEnvWrapper):
+    """What every dance reward wrapper shares: observations ``[music_t ; s_t]`` with ``music_dim``
+    music columns before the agent state, and the previous frame of each env, so each step yields
+    the frame pairs (previous, current) that the agent's flow is measured on."""
+
+    def __init__(self, venv: VecEnv, music_dim: int):
+        state_space = venv.observation_space
+        if not isinstance(state_space, gym.spaces.Box) or len(state_space.shape) != 1:
+            raise ValueError(f"dancers need a flat Box observation (the agent state s_t), got {state_space}")
+        low = np.concatenate([np.full(music_dim, -np.inf), state_space.low]).astype(np.float32)
+        high = np.concatenate([np.full(music_dim, np.inf), state_space.high]).astype(np.float32)
+        super().__init__(venv, observation_space=gym.spaces.Box(low, high, dtype=np.float32))
+        self._previous_frames: np.ndarray | None = None
+
+    def _remember_frames(self, infos: list[dict[str, Any]]) -> None:
+        """Frames of the infos the next step starts from (after a reset: the new episode's)."""
+        self._previous_frames = np.stack([info["frame"] for info in infos])
+
+    def _step_frame_pairs(self) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]], np.ndarray, np.ndarray]:
+        """The wrapped step: ``(states, dones, infos, previous_frames, frames)``, frames uint8 ``(N, H, W, 3)``."""
+        if self._previous_frames is None:
+            raise RuntimeError("call reset() before step()")
+        states, _, dones, infos = self.venv.step_wait()
+        return states, dones, infos, self._previous_frames, np.stack([info["frame"] for info in infos])
+
+
+class DanceRewardVecEnv(DancerVecEnv):
     """Replaces the envs' rewards with the dance reward and prepends h^m to their observations.
 
     ``venv``: envs made by `clients.rl.envs.make_dance_env` with the library's tracks, whose
@@ -47,31 +73,21 @@ class DanceRewardVecEnv(VecEnvWrapper):
     """
 
     def __init__(self, venv: VecEnv, client: RewardClient, library: MusicLibrary, flow_client: FlowClient | None = None):
-        state_space = venv.observation_space
-        if not isinstance(state_space, gym.spaces.Box) or len(state_space.shape) != 1:
-            raise ValueError(f"dancers need a flat Box observation (the agent state s_t), got {state_space}")
-        dim = library.embedding_dim
-        low = np.concatenate([np.full(dim, -np.inf), state_space.low]).astype(np.float32)
-        high = np.concatenate([np.full(dim, np.inf), state_space.high]).astype(np.float32)
-        super().__init__(venv, observation_space=gym.spaces.Box(low, high, dtype=np.float32))
+        super().__init__(venv, library.embedding_dim)
         self.client = client
         self.flow_client = flow_client
         self.library = library
-        self._previous_frames: np.ndarray | None = None
 
     def reset(self) -> np.ndarray:
         states = self.venv.reset()
         infos = list(self.venv.reset_infos)
-        self._previous_frames = np.stack([info["frame"] for info in infos])
+        self._remember_frames(infos)
         return self._observe(states, infos)
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
-        if self._previous_frames is None:
-            raise RuntimeError("call reset() before step()")
-        states, _, dones, infos = self.venv.step_wait()
-        frames = np.stack([info["frame"] for info in infos])
+        states, dones, infos, previous, frames = self._step_frame_pairs()
         similarity = self.similarity(
-            np.stack([self._previous_frames, frames], axis=1),
+            np.stack([previous, frames], axis=1),
             [info["track_id"] for info in infos],
             [info["music_frame"] for info in infos],
         )
@@ -88,7 +104,7 @@ class DanceRewardVecEnv(VecEnvWrapper):
                 if "terminal_observation" in infos[i]:
                     terminal_state = infos[i]["terminal_observation"][None]
                     infos[i]["terminal_observation"] = self._observe(terminal_state, [infos[i]])[0]
-        self._previous_frames = np.stack([info["frame"] for info in next_infos])
+        self._remember_frames(next_infos)
         return self._observe(states, next_infos), rewards, dones, infos
 
     def similarity(self, frame_pairs: np.ndarray, track_ids: list[str], music_frames: list[int]) -> np.ndarray:
