@@ -28,6 +28,7 @@ from tqdm import tqdm
 from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig
 from clients.rl.envs import make_dance_env
 from clients.rl.envs.frames import resize_frame
+from clients.rl.l1_flow_reward import RawMusicPolicy
 from clients.rl.music_library import LibraryTrack, MusicLibrary
 from clients.rl.reward_client import RewardClient, ServiceError
 from clients.rl.reward_wrapper import dancer_observation
@@ -262,6 +263,12 @@ def dance(config: DanceConfig) -> dict[str, Any]:
         policy = load_policy(policy_path, env_id, run)
     except gym.error.Error as exc:
         raise DanceError(f"cannot make env {env_id!r}: {exc}") from exc
+    if run is not None and run.reward == "l1-flow":
+        # A w/o RM policy was trained on the raw music features, not on h^m.
+        try:
+            policy = RawMusicPolicy(policy, music_features(config.audio).features)
+        except MusicError as exc:
+            raise DanceError(str(exc)) from exc
     frame_size = config.frame_size or (run.frame_size if run else 64)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)

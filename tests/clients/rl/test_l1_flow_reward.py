@@ -195,6 +195,15 @@ def test_clients_rl_train_trains_the_w_o_rm_baseline(reward_url, flow_url, music
     assert model.observation_space.shape == (35 + 5,)  # [m_t ; s_t]: no reward-model music embedding
     assert TrainConfig.load(out / "config.yaml").reward == "l1-flow"
 
+    # clients.rl.dance performs it on the raw music features it was trained on.
+    from clients.rl import dance
+
+    danced = tmp_path / "dance"
+    assert dance.main(["--policy", str(out / "model.zip"), "--audio", str(music_dir / "mBR0.wav"), "--out", str(danced),
+                       "--reward-url", reward_url, "--video-size", "64"]) == 0
+    assert dance.media_streams(danced / "dance.mp4") == ["Video", "Audio"]
+    assert json.loads((danced / "metrics.json").read_text())["frames"] == MUSIC_FRAMES
+
 
 def test_l1_flow_training_needs_the_flow_service(reward_url, music_dir, tmp_path, capsys):
     from clients.rl import train
