@@ -8,8 +8,9 @@ For each agent (CartPole; UR5e when robosuite renders here) the same VecEnv of d
 simulate and draw their frame inside ``step``) is stepped with random actions:
 
 - simulator alone: physics + the frame each dancer draws, no reward;
-- in-process: `clients.rl.reward_wrapper.DanceRewardVecEnv` with the reward computed in this
-  process (DIS flow -> prepare_flow -> flow encoder ONNX -> cosine with the track's cached z);
+- in-process: `clients.rl.reward_wrapper.DanceRewardVecEnv` with `clients.rl.local_reward.LocalRewardModel`
+  (``train --reward-model``: DIS flow -> prepare_flow -> flow encoder ONNX -> cosine with the
+  track's cached z, in this process);
 - services: the same wrapper with `RewardClient` (the reward service computes the flow), and with
   `FlowClient` + `RewardClient` (flow service, then flows to the reward service).
 """
@@ -43,6 +44,7 @@ from bench.common import (
     write_report,
     write_song,
 )
+from clients.rl.local_reward import LocalRewardModel
 
 PROG = "python -m bench.env_steps"
 AGENTS = ("cartpole", "ur5")
@@ -63,52 +65,6 @@ class EnvStepsConfig:
     timing: WindowTiming = field(default_factory=WindowTiming)
     model_dir: str | None = None
     quick: bool = False
-
-
-class InProcessReward:
-    """What the reward service does for a /reward request with frame pairs and track references,
-    in this process: DIS flow, prepare_flow, flow encoder, cosine with the track's z per frame.
-    It has RewardClient's ``reward`` signature for these inputs, so the VecEnv wrapper is the same."""
-
-    def __init__(self, model_dir: Path, song: Path) -> None:
-        from dance.flow import get_backend
-        from dance.music import music_features
-        from dance.reward.windows import music_windows
-        from services.reward.scorer import Scorer
-
-        self.scorer = Scorer(model_dir)
-        # The service's default flow backend (dis with its default preset).
-        self.flow = get_backend("dis")
-        self.music = music_features(song)
-        frames = np.arange(len(self.music.features))
-        h, z = [], []
-        for start in range(0, len(frames), 32):
-            part = self.scorer.encode_music(music_windows(self.music.features, frames[start : start + 32], self.scorer.info.window))
-            h.append(part[0])
-            z.append(part[1])
-        self.h, self.z = np.concatenate(h), np.concatenate(z)
-        self._z_by_track: dict[str, np.ndarray] = {}
-
-    def reward(self, *, frames: np.ndarray, track_ids: list[str], track_frames: Sequence[int]):
-        from clients.rl.reward_client import RewardResult
-        from dance.reward.preprocess import prepare_flow
-        from services.reward.service import cosine
-
-        flows = self.flow.estimate(frames[:, 0], frames[:, 1])
-        _, z_flow = self.scorer.encode_flow(prepare_flow(flows, self.scorer.info.input_size))
-        z_music = np.stack([self._z_by_track[t][f] for t, f in zip(track_ids, track_frames, strict=True)])
-        return RewardResult(similarity=cosine(z_flow, z_music))
-
-    def library(self, song: Path, track_id: str):
-        """A music library of the song under ``track_id`` (the service's id for the same audio, so
-        that one VecEnv serves both paths), with the embeddings computed here."""
-        from clients.rl.music_library import LibraryTrack, MusicLibrary
-        from clients.rl.reward_client import TrackInfo
-
-        m = self.music
-        self._z_by_track[track_id] = self.z
-        info = TrackInfo(track_id, len(m.features), float(m.bpm), m.beats, float(m.fps), m.peaks, song.name)
-        return MusicLibrary([LibraryTrack(info, song, self.h)])
 
 
 def make_venv(agent: str, config: EnvStepsConfig, tracks: list[tuple[str, int]]):
@@ -148,7 +104,7 @@ def steps_per_second(venv, timing: WindowTiming) -> Stability:
     return windows_until_stable(window, timing)
 
 
-def agent_rows(agent: str, config: EnvStepsConfig, urls: tuple[str, str], local: InProcessReward, song: Path, progress: Callable[[str], None]) -> list[list[str]]:
+def agent_rows(agent: str, config: EnvStepsConfig, urls: tuple[str, str], local: LocalRewardModel, song: Path, progress: Callable[[str], None]) -> list[list[str]]:
     from clients.rl.music_library import MusicLibrary
     from clients.rl.reward_client import FlowClient, RewardClient
     from clients.rl.reward_wrapper import DanceRewardVecEnv
@@ -156,8 +112,8 @@ def agent_rows(agent: str, config: EnvStepsConfig, urls: tuple[str, str], local:
     reward_url, flow_url = urls
     with RewardClient(reward_url) as client, FlowClient(flow_url) as flow_client:
         library = MusicLibrary.register(client, [song], progress=False)
-        (track_id, _), = library.episodes()
-        local_library = local.library(song, track_id)
+        # The same track id on both paths (a content hash), so one VecEnv of dancers serves both.
+        local_library = MusicLibrary.register(local, [song], progress=False)
         try:
             venv = make_venv(agent, config, library.episodes())
         except Exception as exc:  # robosuite/EGL missing or broken: say so instead of a traceback
@@ -191,7 +147,7 @@ def run(config: EnvStepsConfig, out: Path | None, command: str) -> None:
         workdir = Path(tmp)
         model_dir = ensure_model(Path(config.model_dir) if config.model_dir else None, workdir)
         song = write_song(workdir, SONG_SECONDS)
-        local = InProcessReward(model_dir, song)
+        local = LocalRewardModel(model_dir)
         with ServiceProcess("services.reward", {"model_dir": str(model_dir)}, workdir / "reward.log") as reward_url, \
                 ServiceProcess("services.flow", {}, workdir / "flow.log") as flow_url, \
                 tqdm(total=len(config.agents) * len(MODES), desc="env steps", unit="row", file=sys.stderr) as bar:

@@ -42,6 +42,7 @@ class TrainConfig:
     music_split: str | None = field(default="train", metadata=_help("dance only to songs of this split in --store's manifest (songs it does not list are kept); 'none' for all"))
     reward: str = field(default="rm", metadata=_help("rm: the reward model's similarity; l1-flow: the w/o RM baseline, -L1 to the --store's human flow of the same music (needs --flow-url)"))
     reward_url: str = field(default="http://127.0.0.1:8000", metadata=_help("reward service URL"))
+    reward_model: str | None = field(default=None, metadata=_help("exported reward model folder (flow_encoder.onnx, music_encoder.onnx): score in this process, as the service would, instead of calling --reward-url; no services needed"))
     flow_url: str | None = field(default=None, metadata=_help("flow service URL; when set, flows are computed there and sent to the reward service instead of frames"))
     api_key: str | None = field(default=None, metadata=_help("API key of the services (also FLOWDANCE_API_KEY)"))
     ready_timeout: float = field(default=60.0, metadata=_help("seconds to wait for the services to be ready before giving up"))
@@ -81,6 +82,8 @@ class TrainConfig:
             raise ConfigError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
         if self.reward == "l1-flow" and not self.flow_url:
             raise ConfigError("reward l1-flow computes the agent's flow with the flow service: give --flow-url")
+        if self.reward_model and (self.reward != "rm" or self.flow_url):
+            raise ConfigError("reward_model scores the reward model here, with its own flow: it needs reward rm and no flow_url")
         if self.activation not in ("gelu", "relu", "tanh"):
             raise ConfigError(f"activation must be gelu, relu or tanh, got {self.activation!r}")
         positive = ("n_envs", "total_steps", "frame_size", "max_episode_steps", "checkpoint_every", "batch_size",

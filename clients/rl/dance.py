@@ -30,6 +30,7 @@ from clients.rl.envs import make_dance_env
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy
 from clients.rl.music_library import LibraryTrack, MusicLibrary
+from clients.rl.local_reward import LocalRewardModel
 from clients.rl.reward_client import RewardClient, ServiceError
 from clients.rl.reward_wrapper import dancer_observation
 from clients.rl.train import ALGORITHM_CLASSES, algorithm_for
@@ -224,6 +225,7 @@ class DanceConfig:
     out: str
     env: str | None = None
     reward_url: str = "http://127.0.0.1:8000"
+    reward_model: str | None = None
     api_key: str | None = None
     frame_size: int | None = None
     video_size: int = 256
@@ -272,7 +274,8 @@ def dance(config: DanceConfig) -> dict[str, Any]:
     frame_size = config.frame_size or (run.frame_size if run else 64)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    with RewardClient(config.reward_url, api_key=config.api_key) as client:
+    reward = LocalRewardModel(config.reward_model) if config.reward_model else RewardClient(config.reward_url, api_key=config.api_key)
+    with reward as client:
         client.wait_ready(timeout=config.ready_timeout)
         performance = perform(
             policy, env_id, config.audio, client=client, frame_size=frame_size, video_size=config.video_size,
@@ -287,12 +290,13 @@ def dance(config: DanceConfig) -> dict[str, Any]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m clients.rl.dance", description=__doc__.split("\n\n")[0] + " Needs the reward service running.")
+    parser = argparse.ArgumentParser(prog="python -m clients.rl.dance", description=__doc__.split("\n\n")[0] + " Needs the reward service running, or --reward-model.")
     parser.add_argument("--policy", required=True, help="a model zip written by python -m clients.rl.train (model.zip or a checkpoint)")
     parser.add_argument("--audio", required=True, help="the song: any audio file librosa reads (wav, flac, ogg, mp3)")
     parser.add_argument("--out", default="demo-out/dance", help="folder for dance.mp4, speed.png, metrics.json (default: %(default)s)")
     parser.add_argument("--env", help="env the policy dances in (default: the env in the training config.yaml next to the policy)")
     parser.add_argument("--reward-url", default=DanceConfig.reward_url, help="reward service URL (default: %(default)s)")
+    parser.add_argument("--reward-model", help="exported reward model folder to score with in this process instead of the reward service")
     parser.add_argument("--api-key", help="API key of the reward service")
     parser.add_argument("--frame-size", type=int, help="frame side the similarity is scored at (default: the training frame size)")
     parser.add_argument("--video-size", type=int, default=DanceConfig.video_size, help="side in pixels of the video frames (default: %(default)s)")
@@ -305,8 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     config = DanceConfig(
-        policy=args.policy, audio=args.audio, out=args.out, env=args.env, reward_url=args.reward_url, api_key=args.api_key,
-        frame_size=args.frame_size, video_size=args.video_size, seed=args.seed, deterministic=not args.stochastic,
+        policy=args.policy, audio=args.audio, out=args.out, env=args.env, reward_url=args.reward_url, reward_model=args.reward_model,
+        api_key=args.api_key, frame_size=args.frame_size, video_size=args.video_size, seed=args.seed, deterministic=not args.stochastic,
         ready_timeout=args.ready_timeout,
     )
     if config.video_size < 16 or (config.frame_size is not None and config.frame_size < 16):

@@ -24,6 +24,7 @@ import hashlib
 import json
 import subprocess
 import sys
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,7 @@ from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance
 from clients.rl.music_library import AUDIO_SUFFIXES, MusicLibraryError, audio_files, keep_split
+from clients.rl.local_reward import LocalRewardModel
 from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
 from dance.metrics import kinematic_beats, motion_music_scores
@@ -85,6 +87,7 @@ class EvaluateConfig:
     data: str = "demo-out/store"
     music: str | None = None
     reward_url: str = "http://127.0.0.1:8000"
+    reward_model: str | None = None
     flow_url: str | None = None
     api_key: str | None = None
     seeds: list[int] = field(default_factory=lambda: [0])
@@ -102,7 +105,7 @@ class EvaluateConfig:
 
 # A rerun may add methods, seeds or songs, or point at the services elsewhere; what a cached result
 # depends on (agent, song length, frame sizes) must stay the same.
-RUN_ONLY_FIELDS = ("policies", "data", "music", "reward_url", "flow_url", "api_key", "seeds", "out", "videos", "ready_timeout")
+RUN_ONLY_FIELDS = ("policies", "data", "music", "reward_url", "reward_model", "flow_url", "api_key", "seeds", "out", "videos", "ready_timeout")
 
 
 @dataclass(frozen=True)
@@ -307,7 +310,9 @@ class Evaluation:
         if method.name == "bpm":
             return BPMPolicy(self.action_space, song.music.beats, seed=seed)
         if method.name == "random":
-            return RandomPolicy(self.action_space, seed=seed)
+            # Its own actions for each song: with one seed for all, every song would get the same
+            # dance, and the other-song control would score that one dance again.
+            return RandomPolicy(self.action_space, seed=zlib.crc32(f"{seed}:{song.name}".encode()))
         model = self._loaded.get(method.checkpoint)
         if model is None:
             model = self._loaded[method.checkpoint] = load_policy(method.checkpoint, self.env_id, find_run_config(method.checkpoint))
@@ -479,7 +484,8 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     claim_config(out / CONFIG_FILE, config, run_only=RUN_ONLY_FIELDS)
     flow_client = FlowClient(config.flow_url, api_key=config.api_key) if config.flow_url else None
     try:
-        with RewardClient(config.reward_url, api_key=config.api_key) as client:
+        reward = LocalRewardModel(config.reward_model) if config.reward_model else RewardClient(config.reward_url, api_key=config.api_key)
+        with reward as client:
             client.wait_ready(timeout=config.ready_timeout)
             if flow_client is not None:
                 flow_client.wait_ready(timeout=config.ready_timeout)
@@ -516,7 +522,7 @@ def _int_list(text: str) -> list[int]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m clients.rl.evaluate",
-        description=__doc__.split("\n\n")[0] + " Needs the reward service running.",
+        description=__doc__.split("\n\n")[0] + " Needs the reward service running, or --reward-model.",
         epilog="Methods: rm (Proposed w/ RM) and no-rm (Proposed w/o RM) come from --policy checkpoints; bpm and "
         "random always run. Repeating a METHOD pools its checkpoints in one row.",
     )
@@ -526,6 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--data", default=default.data, help="extracted store: its test songs are danced to and its test dancers are the reference row (default: %(default)s)")
     parser.add_argument("--music", help="folder of songs to dance to instead of the store's test songs (the store's train songs are left out)")
     parser.add_argument("--reward-url", default=default.reward_url, help="reward service URL (default: %(default)s)")
+    parser.add_argument("--reward-model", help="exported reward model folder to score with in this process instead of the reward service")
     parser.add_argument("--flow-url", help="flow service URL: when set, each dance's mean L1 flow distance to the song's human video (the w/o RM objective) is reported too")
     parser.add_argument("--api-key", help="API key of the services")
     parser.add_argument("--seeds", type=_int_list, default=default.seeds, help="comma-separated seeds; each song is danced once per seed (default: 0)")
@@ -541,8 +548,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     config = EvaluateConfig(
-        agent=args.agent, policies=args.policy, data=args.data, music=args.music, reward_url=args.reward_url, flow_url=args.flow_url,
-        api_key=args.api_key, seeds=args.seeds, max_seconds=args.max_seconds, frame_size=args.frame_size, video_size=args.video_size, out=args.out,
+        agent=args.agent, policies=args.policy, data=args.data, music=args.music, reward_url=args.reward_url, reward_model=args.reward_model,
+        flow_url=args.flow_url, api_key=args.api_key, seeds=args.seeds, max_seconds=args.max_seconds, frame_size=args.frame_size, video_size=args.video_size, out=args.out,
         videos=args.videos, ready_timeout=args.ready_timeout,
     )
     problems = [

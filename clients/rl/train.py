@@ -1,7 +1,8 @@
 """Teach an agent to dance: ``python -m clients.rl.train cartpole|ur5|--env <gym id>``.
 
 The reward comes from the reward service alone (paper §3.2): envs run in worker processes, one
-`DanceRewardVecEnv` in this process asks the service for all envs' similarities once per step.
+`DanceRewardVecEnv` in this process asks the service for all envs' similarities once per step
+(or, with ``--reward-model``, the same reward model scores them here, with no services).
 PPO for discrete actions, SAC for continuous ones. Writes into ``--out``: ``config.yaml``,
 ``checkpoints/model_<steps>_steps.zip`` (+ SAC replay buffer), TensorBoard logs in ``tb/`` and
 the final ``model.zip``.
@@ -34,6 +35,7 @@ from tqdm import tqdm
 from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig, load_yaml
 from clients.rl.envs import SHORT_NAMES, make_dance_env
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
+from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from clients.rl.reward_wrapper import DanceRewardVecEnv
@@ -57,8 +59,11 @@ def algorithm_for(config: TrainConfig, action_space: gym.Space) -> str:
     return "sac" if isinstance(action_space, gym.spaces.Box) else "ppo"
 
 
-def connect(config: TrainConfig) -> tuple[RewardClient, FlowClient | None]:
-    """Clients of the services, once they answer ready (`ServiceUnavailable` otherwise)."""
+def connect(config: TrainConfig) -> tuple[RewardClient | LocalRewardModel, FlowClient | None]:
+    """Clients of the services, once they answer ready (`ServiceUnavailable` otherwise), or the
+    reward model loaded here with ``reward_model``."""
+    if config.reward_model:
+        return LocalRewardModel(config.reward_model), None
     api_key = config.api_key or os.environ.get("FLOWDANCE_API_KEY")
     reward = RewardClient(config.reward_url, api_key=api_key)
     reward.wait_ready(timeout=config.ready_timeout)
@@ -224,7 +229,7 @@ def _flag_type(annotation: Any):
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m clients.rl.train",
-        description=__doc__.split("\n\n")[0] + " Services must be running: python -m services.reward (and services.flow with --flow-url).",
+        description=__doc__.split("\n\n")[0] + " Services must be running: python -m services.reward (and services.flow with --flow-url), unless --reward-model scores here.",
         epilog="Every option can also be set in the YAML file given with --config (keys with underscores, "
         "e.g. batch_size: 256); options on the command line win. Defaults are the paper's.",
     )

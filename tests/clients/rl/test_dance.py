@@ -60,6 +60,18 @@ def test_bad_inputs_are_reported_without_a_traceback(policy, reward_url, tmp_pat
     assert "song.wav" in err and "Traceback" not in err
 
 
+def test_the_reward_model_in_process_gives_the_services_dance(policy, reward_url, model_dir, music_dir, tmp_path, unused_port):
+    song = music_dir / "mBR0.wav"
+    common = ["--policy", str(policy), "--audio", str(song), "--video-size", "32"]
+    assert dance.main([*common, "--out", str(tmp_path / "service"), "--reward-url", reward_url]) == 0
+    # Nothing listens at this URL: the local run must not call it.
+    local = ["--out", str(tmp_path / "local"), "--reward-model", str(model_dir), "--reward-url", f"http://127.0.0.1:{unused_port}"]
+    assert dance.main([*common, *local]) == 0
+    service, here = (json.loads((tmp_path / name / "metrics.json").read_text()) for name in ("service", "local"))
+    assert here["beat"] == service["beat"] and here["kinematic_beats"] == service["kinematic_beats"]
+    assert here["similarity_mean"] == pytest.approx(service["similarity_mean"], abs=1e-5)
+
+
 def _performance(speeds, beats, audio, bpm=120.0):
     n = len(speeds)
     music = MusicFeatures(np.zeros((n, 35), np.float32), np.asarray(beats, np.int64), np.asarray(beats, np.int64), bpm, 60.0, "test")

@@ -134,6 +134,14 @@ def test_the_table_has_every_row(evaluated):
     assert "±" in markdown and json.loads((config.out_dir / "table.json").read_text()) == table
 
 
+def test_the_random_policy_dances_each_song_its_own_way(evaluated):
+    # One dance for every song would make its other-song control that same dance scored again.
+    config, _ = evaluated
+    records = [json.loads(p.read_text()) for p in sorted((config.out_dir / "results" / "random").glob("*_seed0.json"))]
+    assert [r["song"] for r in records] == ["mBR0", "mPO1"]
+    assert records[0]["kinematic_beat_frames"] != records[1]["kinematic_beat_frames"]
+
+
 def test_a_policy_that_fails_to_load_is_a_row_not_a_crash(evaluated):
     _, table = evaluated
     row = rows_by_label(table)["broken"]

@@ -103,6 +103,24 @@ def test_short_ppo_run_checkpoints_logs_and_resumes(reward_url, music_dir, tmp_p
     )  # it kept learning from where it stopped
 
 
+def test_reward_model_in_process_trains_without_any_service(model_dir, music_dir, tmp_path, unused_port, capsys):
+    out = tmp_path / "local"
+    # A reward URL where nothing listens: the run must not need it.
+    args = ["cartpole", "--reward-model", str(model_dir), "--reward-url", f"http://127.0.0.1:{unused_port}",
+            "--music", str(music_dir), "--out", str(out), *SHORT_PPO, "--total-steps", "512"]
+    assert train.main(args) == 0
+    model = PPO.load(out / "model.zip")
+    assert model.num_timesteps == 512 and model.observation_space.shape == (512 + 5,)
+    assert TrainConfig.load(out / "config.yaml").reward_model == str(model_dir)
+    assert "dance/similarity" in tensorboard_tags(out / "tb")
+
+    assert train.main(["cartpole", "--reward-model", str(tmp_path / "missing"), "--music", str(music_dir), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot load the reward model" in err and "Traceback" not in err
+    with pytest.raises(ConfigError, match="reward_model"):
+        TrainConfig(reward_model=str(model_dir), reward="l1-flow", flow_url="http://127.0.0.1:1")
+
+
 def test_any_gym_env_trains_with_sac_through_the_services(reward_url, music_dir, tmp_path):
     out = tmp_path / "pendulum"
     args = ["--env", "Pendulum-v1", "--reward-url", reward_url, "--music", str(music_dir), "--out", str(out), "--n-envs", "2",

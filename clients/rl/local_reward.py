@@ -1,0 +1,144 @@
+"""The reward service's scoring in this process: for one machine, without starting any service.
+
+`LocalRewardModel` has the `RewardClient` methods that training, `dance` and `evaluate` call
+(``register_track``, ``track_info``, ``track_embeddings``, ``reward``), computed the way the
+reward service computes them: DIS flow of the frame pairs (the service's default backend),
+`prepare_flow`, the exported ONNX encoders and the cosine with the track's per-frame z^m. So a
+run against ``--reward-model <folder>`` sees the rewards a run against the service with that
+folder sees, without the ~30 ms of HTTP per vectorised step that dominates on a small machine.
+
+The service stays the way to share one model (and one GPU) between many simulators.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from clients.rl.reward_client import RewardResult, ServiceError, TrackInfo
+from dance.flow import FlowError, get_backend
+from dance.music import MusicError, MusicFeatures, music_features
+from dance.reward.preprocess import prepare_flow
+from dance.reward.windows import music_windows
+from services.reward.scorer import ModelError, Scorer
+from services.reward.service import cosine, track_id
+
+MUSIC_CHUNK = 64
+"""Music windows encoded per ONNX run when a track is registered."""
+
+
+@dataclass(frozen=True)
+class _Track:
+    info: TrackInfo
+    h: np.ndarray
+    z: np.ndarray
+
+
+class LocalRewardModel:
+    """An exported reward model (``model_dir`` with ``flow_encoder.onnx`` and ``music_encoder.onnx``)
+    scored here. ``onnx_threads`` intra-op threads per ONNX run (1 is fastest on small CPUs
+    shared with simulators). `ServiceError` for unusable models, audio or requests, as the client
+    raises for the service's errors, so callers handle both the same way."""
+
+    service = "local reward model"
+
+    def __init__(self, model_dir: str | Path, *, flow_backend: str = "dis", onnx_threads: int = 1, device: str = "auto") -> None:
+        try:
+            self.scorer = Scorer(model_dir, intra_op_threads=onnx_threads, device=device)
+        except ModelError as exc:
+            raise ServiceError(f"cannot load the reward model: {exc}") from None
+        self.flow = get_backend(flow_backend)
+        self.url = str(model_dir)
+        self._tracks: dict[str, _Track] = {}
+
+    def wait_ready(self, timeout: float = 0.0) -> None:
+        """Ready once constructed (kept for the client's interface)."""
+
+    def close(self) -> None:
+        self._tracks.clear()
+
+    def __enter__(self) -> LocalRewardModel:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def register_track(self, path: str | Path) -> TrackInfo:
+        """Features of the audio file and the music encoder's h^m, z^m for every frame (once per content)."""
+        path = Path(path)
+        try:
+            tid = track_id(path.read_bytes(), path.name)
+        except OSError as exc:
+            raise ServiceError(f"cannot read {path}: {exc.strerror}") from None
+        if tid not in self._tracks:
+            try:
+                music = music_features(path)
+            except MusicError as exc:
+                raise ServiceError(str(exc)) from None
+            h, z = self._encode_track(music)
+            info = TrackInfo(tid, len(music.features), float(music.bpm), music.beats, float(music.fps), music.peaks, path.name)
+            self._tracks[tid] = _Track(info, h, z)
+        return self._tracks[tid].info
+
+    def _encode_track(self, music: MusicFeatures) -> tuple[np.ndarray, np.ndarray]:
+        frames = np.arange(len(music.features))
+        parts = [
+            self.scorer.encode_music(music_windows(music.features, frames[start : start + MUSIC_CHUNK], self.scorer.info.window))
+            for start in range(0, len(frames), MUSIC_CHUNK)
+        ]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    def _track(self, tid: str) -> _Track:
+        try:
+            return self._tracks[tid]
+        except KeyError:
+            raise ServiceError(f"unknown track_id {tid!r}; register the audio first", status=404) from None
+
+    def track_info(self, track_id: str) -> TrackInfo:
+        return self._track(track_id).info
+
+    def track_embeddings(self, track_id: str) -> np.ndarray:
+        """(T, D) float32 h^m of every frame of a registered track."""
+        return self._track(track_id).h
+
+    def reward(
+        self,
+        *,
+        frames: np.ndarray | None = None,
+        flows: np.ndarray | None = None,
+        windows: np.ndarray | None = None,
+        track_ids: list[str] | None = None,
+        track_frames: np.ndarray | list[int] | None = None,
+        return_embeddings: bool = False,
+    ) -> RewardResult:
+        """`RewardClient.reward`: motion as ``frames`` uint8 (N, 2, H, W, 3) or ``flows`` float32
+        (N, 2, H, W); music as ``windows`` (N, 2w+1, 35) or ``track_ids`` with ``track_frames``."""
+        if (frames is None) == (flows is None):
+            raise ServiceError("give exactly one of frames or flows", status=422)
+        if frames is not None:
+            frames = np.asarray(frames)
+            if frames.ndim != 5 or frames.shape[1] != 2:
+                raise ValueError(f"frames must be (N, 2, H, W, 3), got shape {frames.shape}")
+            try:
+                flows = self.flow.estimate(frames[:, 0], frames[:, 1])
+            except FlowError as exc:
+                raise ServiceError(f"flow backend refused the frames: {exc}", status=422) from None
+        h_flow, z_flow = self.scorer.encode_flow(prepare_flow(np.asarray(flows, dtype=np.float32), self.scorer.info.input_size))
+        if windows is not None:
+            h_music, z_music = self.scorer.encode_music(np.asarray(windows, dtype=np.float32))
+        elif track_ids is not None and track_frames is not None:
+            rows = []
+            for i, (tid, frame) in enumerate(zip(track_ids, np.asarray(track_frames).tolist(), strict=True)):
+                track = self._track(tid)
+                if not 0 <= frame < track.info.frames:
+                    raise ServiceError(f"track_frames[{i}] = {frame} is outside track {tid} (frames 0..{track.info.frames - 1})", status=422)
+                rows.append((track.h[frame], track.z[frame]))
+            h_music, z_music = np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+        else:
+            raise ServiceError("give the music as windows or as track_ids with track_frames", status=422)
+        similarity = cosine(z_flow, z_music)
+        if not return_embeddings:
+            return RewardResult(similarity=similarity)
+        return RewardResult(similarity=similarity, z_flow=z_flow, z_music=z_music, h_flow=h_flow, h_music=h_music)
