@@ -3,7 +3,8 @@
 A dance is a sequence of key poses placed on beat times; between keys the pose eases in and out
 (cosine), so joint speed falls to zero on every key and kinematic beats land on music beats.
 Key-pose amplitude follows the track's loudness and the beat's accent. Each genre has its own
-move vocabulary; a phrase now and then doubles its keys onto off-beats for variety.
+move vocabulary; phrases start on the downbeat, and a phrase now and then doubles its keys onto
+off-beats for variety.
 """
 
 from __future__ import annotations
@@ -157,21 +158,26 @@ def key_poses(
     gains = dancer.amplitude * (0.3 + 0.7 * loud) * (0.75 + 0.25 * np.asarray(accents, dtype=np.float64))
     vocabulary = GENRE_MOVES[genre]
     times, poses = [0.0], [REST.copy()]
-    step = 0
     # The dance starts from REST at t=0; a beat at (or next to) t=0 would be a jump, not a move.
     first = int(np.searchsorted(beat_times, MIN_FIRST_KEY_S))
-    for start in range(first, len(beat_times), config.phrase_beats):
+    # Dancers count from the downbeat: phrases start on beat 0 of the track (a downbeat, as
+    # synth_music writes it) and every phrase_beats after, and a move's keys follow the position in
+    # the phrase. So the same beat of the bar always gets the same key pose, and which way a dancer
+    # moves says where in the bar the music is; a phrase cut by the late start is danced from the middle.
+    for start in range(0, len(beat_times), config.phrase_beats):
         move = MOVES[vocabulary[rng.integers(len(vocabulary))]]
         bounce = 0.5 if rng.random() < config.layer_bounce else 0.0
         double_time = rng.random() < dancer.off_beat_rate
+        step = 0
         for b in range(start, min(start + config.phrase_beats, len(beat_times))):
             beat_keys = [beat_times[b]]
             if double_time and b + 1 < len(beat_times):
                 beat_keys.append((beat_times[b] + beat_times[b + 1]) / 2)
             for t in beat_keys:
-                delta = move[step % len(move)] + bounce * MOVES["bounce"][step % 2]
-                times.append(t + rng.normal(0.0, config.timing_jitter_s))
-                poses.append(REST + gains[b] * delta)
+                if b >= first:
+                    delta = move[step % len(move)] + bounce * MOVES["bounce"][step % 2]
+                    times.append(t + rng.normal(0.0, config.timing_jitter_s))
+                    poses.append(REST + gains[b] * delta)
                 step += 1
     times = np.maximum.accumulate(np.maximum(times, 0.0))
     return times, np.stack(poses)

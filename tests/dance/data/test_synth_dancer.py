@@ -122,3 +122,16 @@ def test_video_roundtrip(tmp_path):
 def test_unknown_genre():
     with pytest.raises(ValueError, match="unknown genre"):
         sd.key_poses(BEATS, np.ones(len(BEATS)), _loud, "XX", _dancer())
+
+
+@pytest.mark.parametrize("lead_in_s", [0.1, 0.3])
+def test_phrases_start_on_the_downbeat(monkeypatch, lead_in_s):
+    # A vocabulary of one two-key move (sway right, sway left): the key on each beat follows the
+    # beat's place in the bar (beat 0 a downbeat), also when the dance skips a too-early beat 0.
+    monkeypatch.setitem(sd.GENRE_MOVES, "BR", ("sway",))
+    beats = lead_in_s + np.arange(16) * 0.5
+    times, poses = sd.key_poses(beats, np.full(16, 0.8), _loud, "BR", _dancer(off_beat_rate=0.0, amplitude=1.0))
+    keyed = np.searchsorted(beats, sd.MIN_FIRST_KEY_S)
+    assert keyed == (1 if lead_in_s < sd.MIN_FIRST_KEY_S else 0) and len(times) == 1 + 16 - keyed
+    root_x = poses[1:, sd.POSE.index("root_x")]
+    np.testing.assert_array_equal(np.sign(root_x), [1 if b % 2 == 0 else -1 for b in range(keyed, 16)])
