@@ -39,11 +39,11 @@ class DemoConfig:
     """Sizes of every stage; the defaults fit in about 30 minutes on 2 CPU cores."""
 
     out: Path = Path("demo-out")
-    songs: int = 12
+    songs: int = 24
     dancers: int = 2
     seconds: float = 20.0
     video_size: int = 128
-    reward_steps: int = 1200
+    reward_steps: int = 2000
     reward_batch: int = 128
     rl_steps: int = 40_000
     rl_envs: int = 4

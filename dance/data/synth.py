@@ -33,7 +33,7 @@ CONFIG_FILE = "synth_config.json"
 class SynthConfig:
     """What ``python -m dance.data.synth`` builds; saved as DIR/synth_config.json."""
 
-    songs: int = 12
+    songs: int = 24
     dancers: int = 2
     seconds: float = 20.0
     width: int = 128

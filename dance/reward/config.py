@@ -80,6 +80,9 @@ class TrainConfig:
     # Random crop keeps this fraction range of each side before the resize back to S x S.
     crop_min: float = 0.7
     crop_max: float = 1.0
+    # Each clip of a batch is played at a rate drawn log-uniformly in 1/tempo_stretch ..
+    # tempo_stretch (music resampled in time, flow scaled): more tempos than the corpus has.
+    tempo_stretch: float = 1.0
     # Each batch holds batch_size / times_per_clip clips at this many frames each (all frames of
     # one clip when the batch is smaller), so negatives come from other clips and from other
     # times of the same clip.
@@ -105,6 +108,8 @@ class TrainConfig:
             raise ConfigError("train.times_per_clip must be >= 1")
         if not 0.0 < self.crop_min <= self.crop_max <= 1.0:
             raise ConfigError("train.crop_min/crop_max must satisfy 0 < crop_min <= crop_max <= 1")
+        if not self.tempo_stretch >= 1.0:
+            raise ConfigError("train.tempo_stretch must be >= 1 (1: no stretching)")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ import numpy as np
 
 from dance.data.store import Store, StoreError
 from dance.music import MusicError
-from dance.reward.windows import music_windows
+from dance.reward.windows import music_windows, stretched_music_windows
 
 
 class DataError(ValueError):
@@ -91,12 +91,16 @@ class PairSource:
         """The ``(T, F)`` features of one song."""
         return self.music[music_index].features
 
-    def window_batch(self, music_index: np.ndarray, frames: np.ndarray, w: int) -> np.ndarray:
-        """Windows ``(N, 2w+1, F)`` for songs ``music_index (N,)`` at ``frames (N,)``."""
+    def window_batch(self, music_index: np.ndarray, frames: np.ndarray, w: int, rates: np.ndarray | None = None) -> np.ndarray:
+        """Windows ``(N, 2w+1, F)`` for songs ``music_index (N,)`` at ``frames (N,)``; with
+        ``rates (N,)``, of the music played that many times as fast (`stretched_music_windows`)."""
         windows = np.empty((len(frames), 2 * w + 1, self.features(0).shape[1]), np.float32)
         for song in np.unique(music_index):
             rows = music_index == song
-            windows[rows] = music_windows(self.features(int(song)), frames[rows], w)
+            if rates is None:
+                windows[rows] = music_windows(self.features(int(song)), frames[rows], w)
+            else:
+                windows[rows] = stretched_music_windows(self.features(int(song)), frames[rows], w, rates[rows])
         return windows
 
     def flow_batch(self, clip_index: np.ndarray, frames: np.ndarray) -> np.ndarray:
@@ -105,12 +109,17 @@ class PairSource:
             [np.asarray(self._flows[self.clips[c].video_id][t], dtype=np.float32) for c, t in zip(clip_index, frames)]
         )
 
-    def pairs(self, clip_index: np.ndarray, frames: np.ndarray, w: int) -> PairBatch:
-        """Aligned pairs for clips ``clip_index (N,)`` at ``frames (N,)``."""
+    def pairs(self, clip_index: np.ndarray, frames: np.ndarray, w: int, rates: np.ndarray | None = None) -> PairBatch:
+        """Aligned pairs for clips ``clip_index (N,)`` at ``frames (N,)``. With ``rates (N,)``, each
+        pair is of the clip played that many times as fast: the music window is resampled in time
+        and the flow, a displacement per frame, is scaled by the rate."""
         music_index = np.array([self.clips[c].music_index for c in clip_index], dtype=np.int64)
+        flow = self.flow_batch(clip_index, frames)
+        if rates is not None:
+            flow *= np.asarray(rates, dtype=np.float32)[:, None, None, None]
         return PairBatch(
-            flow=self.flow_batch(clip_index, frames),
-            music=self.window_batch(music_index, frames, w),
+            flow=flow,
+            music=self.window_batch(music_index, frames, w, rates),
             music_index=music_index,
             frames=np.asarray(frames, dtype=np.int64),
         )
@@ -124,9 +133,16 @@ class PairSource:
         """One uniformly drawn usable frame (1 .. frames-1) per clip in ``clip_index (N,)``."""
         return np.array([rng.integers(1, self.clips[c].frames) for c in clip_index], dtype=np.int64)
 
-    def sample(self, rng: np.random.Generator, batch_size: int, times_per_clip: int, w: int) -> PairBatch:
+    def sample(self, rng: np.random.Generator, batch_size: int, times_per_clip: int, w: int, tempo_stretch: float = 1.0) -> PairBatch:
         """A training batch: ``batch_size / times_per_clip`` clips drawn in proportion to their
         length, each at ``times_per_clip`` random frames, so the negatives of a pair are other
-        clips and other times of the same clip."""
-        clip_index = np.repeat(self.random_clips(rng, -(-batch_size // times_per_clip)), times_per_clip)[:batch_size]
-        return self.pairs(clip_index, self.random_frames(rng, clip_index), w)
+        clips and other times of the same clip. With ``tempo_stretch > 1`` each clip is played at
+        a rate drawn log-uniformly in ``1/tempo_stretch .. tempo_stretch`` (a new tempo)."""
+        n_clips = -(-batch_size // times_per_clip)
+        clip_index = np.repeat(self.random_clips(rng, n_clips), times_per_clip)[:batch_size]
+        frames = self.random_frames(rng, clip_index)
+        rates = None
+        if tempo_stretch > 1.0:
+            span = np.log(tempo_stretch)
+            rates = np.repeat(np.exp(rng.uniform(-span, span, n_clips)), times_per_clip)[:batch_size]
+        return self.pairs(clip_index, frames, w, rates)

@@ -77,7 +77,7 @@ class Trainer:
     def step(self) -> float:
         """One optimisation step; returns the loss."""
         train, m = self.config.train, self.config.model
-        batch = self.source.sample(self.rng, train.batch_size, train.times_per_clip, m.window)
+        batch = self.source.sample(self.rng, train.batch_size, train.times_per_clip, m.window, train.tempo_stretch)
         flow = random_crop_flow(batch.flow, m.input_size, self.rng, train.crop_min, train.crop_max).to(self.device)
         if train.timbre_dropout:
             self._drop_timbre(batch.music)

@@ -24,6 +24,7 @@ def test_config_round_trips_through_its_dict():
         ("model:\n  d_model: 100\n  n_heads: 8\n", "divisible by n_heads"),
         ("optimizer: {}\n", "unknown config sections"),
         ("train:\n  crop_min: 0\n", "crop_min"),
+        ("train:\n  tempo_stretch: 0.5\n", "tempo_stretch"),
         ("model: [\n", "not valid YAML"),
     ],
 )
