@@ -165,7 +165,10 @@ class Pipeline:
                    [store / "manifest.json"])
         self.stage("reward-train", ["dance.reward.train", "--data", str(store), "--config", "small",
                                     "--out", str(reward_run), "--steps", str(c.reward_steps),
-                                    "--batch-size", str(c.reward_batch), "--seed", str(c.seed)],
+                                    "--batch-size", str(c.reward_batch), "--seed", str(c.seed),
+                                    # One torch thread: with two, a step took 3.5 s instead of 0.25 s
+                                    # as soon as anything else ran on the 2 cores.
+                                    "--threads", "1"],
                    [reward_run / "last.pt"])
         self.stage("reward-export", ["dance.reward.export", "--checkpoint", str(reward_run / "last.pt"),
                                      "--out", str(models)],
