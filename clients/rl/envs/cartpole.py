@@ -62,9 +62,13 @@ class DancingCartPoleEnv(gym.Env):
         return 2.0 * self._physics.length
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """gymnasium's random start near upright; ``options={"pole": "down"}`` starts at rest at the
+        centre with the pole hanging straight down instead."""
         super().reset(seed=seed)
         # The physics draws its initial state from its own generator: seed it from ours.
         self._physics.reset(seed=int(self.np_random.integers(2**31)))
+        if (options or {}).get("pole") == "down":
+            self._physics.state = np.array([0.0, 0.0, math.pi, 0.0])
         return self._observation(), self._info(penalty=0.0)
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:

@@ -91,3 +91,10 @@ def test_frame_size_is_configurable():
     env = envs.make_dance_env("cartpole", frame_size=(48, 80))
     _, info = env.reset(seed=0)
     assert info["frame"].shape == (48, 80, 3) and info["frame"].dtype == np.uint8
+
+
+def test_reset_can_start_with_the_pole_hanging_at_rest():
+    env = DancingCartPoleEnv(frame_size=32)
+    state, info = env.reset(seed=3, options={"pole": "down"})
+    np.testing.assert_allclose(state, [0.0, 0.0, -1.0, 0.0, 0.0], atol=1e-6)  # cos(pi) = -1
+    assert info["speed"] == 0.0
