@@ -30,7 +30,7 @@ from clients.rl.envs import make_dance_env
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy
 from clients.rl.music_library import LibraryTrack, MusicLibrary
-from clients.rl.local_reward import LocalRewardModel
+from clients.rl.local_reward import reward_scorer
 from clients.rl.reward_client import RewardClient, ServiceError
 from clients.rl.reward_wrapper import dancer_observation
 from clients.rl.train import ALGORITHM_CLASSES, algorithm_for
@@ -135,7 +135,7 @@ def perform(
         speed, source = np.asarray(speeds, dtype=np.float64), "env kinematics"
     else:
         speed, source = flow_speed(small), "mean flow magnitude (px/frame)"
-    return Performance(video, speed, source, _trimmed(music, frames_total), _similarity(client, small, info.track_id), restarts, audio)
+    return Performance(video, speed, source, _trimmed(music, frames_total), frame_similarity(client, small, info.track_id), restarts, audio)
 
 
 def flow_speed(frames: np.ndarray) -> np.ndarray:
@@ -145,7 +145,9 @@ def flow_speed(frames: np.ndarray) -> np.ndarray:
     return np.concatenate([magnitude[:1], magnitude]).astype(np.float64)
 
 
-def _similarity(client: RewardClient, frames: np.ndarray, track_id: str) -> np.ndarray:
+def frame_similarity(client: RewardClient, frames: np.ndarray, track_id: str) -> np.ndarray:
+    """Reward-model similarity ``(T - 1,)`` of each frame pair of ``frames (T, H, W, 3)`` against the
+    track's music at the pair's second frame, in requests of `REWARD_CHUNK` pairs."""
     pairs = np.stack([frames[:-1], frames[1:]], axis=1)
     scores = []
     for start in range(0, len(pairs), REWARD_CHUNK):
@@ -274,8 +276,7 @@ def dance(config: DanceConfig) -> dict[str, Any]:
     frame_size = config.frame_size or (run.frame_size if run else 64)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    reward = LocalRewardModel(config.reward_model) if config.reward_model else RewardClient(config.reward_url, api_key=config.api_key)
-    with reward as client:
+    with reward_scorer(config.reward_model, config.reward_url, config.api_key) as client:
         client.wait_ready(timeout=config.ready_timeout)
         performance = perform(
             policy, env_id, config.audio, client=client, frame_size=frame_size, video_size=config.video_size,

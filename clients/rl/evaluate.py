@@ -42,7 +42,7 @@ from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance
 from clients.rl.music_library import AUDIO_SUFFIXES, MusicLibraryError, audio_files, keep_split
-from clients.rl.local_reward import LocalRewardModel
+from clients.rl.local_reward import reward_scorer
 from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
 from dance.metrics import kinematic_beats, motion_music_scores
@@ -484,8 +484,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     claim_config(out / CONFIG_FILE, config, run_only=RUN_ONLY_FIELDS)
     flow_client = FlowClient(config.flow_url, api_key=config.api_key) if config.flow_url else None
     try:
-        reward = LocalRewardModel(config.reward_model) if config.reward_model else RewardClient(config.reward_url, api_key=config.api_key)
-        with reward as client:
+        with reward_scorer(config.reward_model, config.reward_url, config.api_key) as client:
             client.wait_ready(timeout=config.ready_timeout)
             if flow_client is not None:
                 flow_client.wait_ready(timeout=config.ready_timeout)

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.rl.reward_client import RewardResult, ServiceError, TrackInfo
+from clients.rl.reward_client import RewardClient, RewardResult, ServiceError, TrackInfo
 from dance.flow import FlowError, get_backend
 from dance.music import MusicError, MusicFeatures, music_features
 from dance.reward.preprocess import prepare_flow
-from dance.reward.windows import music_windows
+from dance.reward.windows import track_windows
 from services.reward.scorer import ModelError, Scorer
 from services.reward.service import cosine, track_id
 
@@ -83,11 +83,7 @@ class LocalRewardModel:
         return self._tracks[tid].info
 
     def _encode_track(self, music: MusicFeatures) -> tuple[np.ndarray, np.ndarray]:
-        frames = np.arange(len(music.features))
-        parts = [
-            self.scorer.encode_music(music_windows(music.features, frames[start : start + MUSIC_CHUNK], self.scorer.info.window))
-            for start in range(0, len(frames), MUSIC_CHUNK)
-        ]
+        parts = [self.scorer.encode_music(chunk) for chunk in track_windows(music.features, self.scorer.info.window, MUSIC_CHUNK)]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
     def _track(self, tid: str) -> _Track:
@@ -142,3 +138,11 @@ class LocalRewardModel:
         if not return_embeddings:
             return RewardResult(similarity=similarity)
         return RewardResult(similarity=similarity, z_flow=z_flow, z_music=z_music, h_flow=h_flow, h_music=h_music)
+
+
+def reward_scorer(reward_model: str | None, reward_url: str, api_key: str | None = None) -> RewardClient | LocalRewardModel:
+    """The reward model in ``reward_model`` scored in this process when it is set, else a client of
+    the reward service at ``reward_url``: what ``--reward-model`` / ``--reward-url`` select."""
+    if reward_model:
+        return LocalRewardModel(reward_model)
+    return RewardClient(reward_url, api_key=api_key)

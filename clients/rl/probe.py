@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from clients.rl.dance import frame_similarity
 from clients.rl.envs.cartpole import DancingCartPoleEnv
 from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
@@ -31,8 +32,6 @@ from clients.rl.reward_client import ServiceError, TrackInfo
 from dance.metrics import beat_align_score, beat_f1, kinematic_beats, note_frames
 
 PUSH_FRAMES = 4
-CHUNK = 64
-"""Frame pairs scored per reward call."""
 
 Controller = Callable[[int, np.ndarray, np.random.Generator], int]
 """Action at frame ``t`` from the env's observation ``(x, x_dot, cos, sin, omega)``."""
@@ -103,15 +102,10 @@ def perform(controller: Controller, frames: int, frame_size: int, seed: int = 0)
 
 def score(model: LocalRewardModel, track: TrackInfo, video: np.ndarray, speeds: np.ndarray, restarts: int) -> Scored:
     """The reward model's mean similarity over the dance's frame pairs, and its Table 1 Beat scores."""
-    similarity = []
-    for start in range(0, len(video) - 1, CHUNK):
-        stop = min(start + CHUNK, len(video) - 1)
-        pairs = np.stack([video[start:stop], video[start + 1 : stop + 1]], axis=1)
-        frames = list(range(start + 1, stop + 1))
-        similarity.append(model.reward(frames=pairs, track_ids=[track.track_id] * len(frames), track_frames=frames).similarity)
+    similarity = frame_similarity(model, video, track.track_id)
     motion, music = kinematic_beats(speeds), track.beats[track.beats < len(video)]
     f1 = beat_f1(motion, music, note_frames(track.bpm, 0.25, track.fps))[2] if track.bpm > 0 else 0.0
-    return Scored(float(np.mean(np.concatenate(similarity))), float(f1), float(beat_align_score(motion, music)), restarts)
+    return Scored(float(np.mean(similarity)), float(f1), float(beat_align_score(motion, music)), restarts)
 
 
 def probe(model: LocalRewardModel, songs: Sequence[Path], seconds: float, frame_size: int, progress: bool = True) -> dict[str, list[Scored]]:

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig, load_yaml
 from clients.rl.envs import SHORT_NAMES, make_dance_env
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
-from clients.rl.local_reward import LocalRewardModel
+from clients.rl.local_reward import LocalRewardModel, reward_scorer
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from clients.rl.reward_wrapper import DanceRewardVecEnv
@@ -61,11 +61,9 @@ def algorithm_for(config: TrainConfig, action_space: gym.Space) -> str:
 
 def connect(config: TrainConfig) -> tuple[RewardClient | LocalRewardModel, FlowClient | None]:
     """Clients of the services, once they answer ready (`ServiceUnavailable` otherwise), or the
-    reward model loaded here with ``reward_model``."""
-    if config.reward_model:
-        return LocalRewardModel(config.reward_model), None
+    reward model loaded here with ``reward_model`` (which the config allows only without a flow URL)."""
     api_key = config.api_key or os.environ.get("FLOWDANCE_API_KEY")
-    reward = RewardClient(config.reward_url, api_key=api_key)
+    reward = reward_scorer(config.reward_model, config.reward_url, api_key)
     reward.wait_ready(timeout=config.ready_timeout)
     flow = None
     if config.flow_url:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
 
@@ -22,6 +24,14 @@ def music_windows(features: np.ndarray, frames: np.ndarray, w: int) -> np.ndarra
     windows = np.zeros((len(frames), 2 * w + 1, features.shape[1]), dtype=np.float32)
     windows[inside] = features[rows[inside]]
     return windows
+
+
+def track_windows(features: np.ndarray, w: int, chunk: int) -> Iterator[np.ndarray]:
+    """`music_windows` for every frame of a track ``features (T, F)``, ``chunk`` frames at a time:
+    ``(<= chunk, 2w+1, F)`` arrays in frame order, what a track's per-frame music embedding is made from."""
+    frames = np.arange(len(features))
+    for start in range(0, len(frames), chunk):
+        yield music_windows(features, frames[start : start + chunk], w)
 
 
 # Columns of the AIST++ feature that mark events (onset peaks, beats) rather than sample a signal:

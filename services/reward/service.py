@@ -13,7 +13,7 @@ from clients.rl.reward_client import FlowClient, ServiceError as FlowServiceErro
 from dance.flow import FlowError
 from dance.music import N_FEATURES, MusicError, music_features, tempo_prior
 from dance.reward.preprocess import prepare_flow
-from dance.reward.windows import music_windows
+from dance.reward.windows import track_windows
 from services.common.batcher import MicroBatcher
 from services.common.errors import ServiceError
 from services.common.metrics import ServiceMetrics
@@ -148,11 +148,9 @@ class RewardService:
         if cached is not None:
             return cached
         music = await asyncio.to_thread(_features_of_bytes, audio, filename)
-        frames = np.arange(len(music.features))
         parts = []
         # One max_batch chunk at a time, so per-step requests interleave with a long track.
-        for start in range(0, len(frames), self.settings.max_batch):
-            chunk = music_windows(music.features, frames[start : start + self.settings.max_batch], self.scorer.info.window)
+        for chunk in track_windows(music.features, self.scorer.info.window, self.settings.max_batch):
             parts.append(await self.music_encoder.run(chunk))
         h = np.concatenate([p[0] for p in parts])
         z = np.concatenate([p[1] for p in parts])

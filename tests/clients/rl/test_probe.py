@@ -38,7 +38,7 @@ def test_similarity_is_the_models_mean_over_the_frame_pairs(model_dir, music_dir
         track = model.register_track(song)
         video, speed, restarts = probe.perform(probe.push_controller(track.beats, 0.5), 130, 32)
         scored = probe.score(model, track, video, speed, restarts)
-        # All 129 pairs in one call (the probe scores them in chunks of 64).
+        # All 129 pairs in one call (the probe scores them in chunks of REWARD_CHUNK).
         pairs = np.stack([video[:-1], video[1:]], axis=1)
         direct = model.reward(frames=pairs, track_ids=[track.track_id] * 129, track_frames=list(range(1, 130))).similarity
     assert scored.similarity == pytest.approx(float(direct.mean()), abs=1e-6)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from dance.reward.windows import music_windows, stretched_music_windows
+from dance.reward.windows import music_windows, stretched_music_windows, track_windows
 
 
 def test_windows_hold_the_rows_around_each_frame_and_zeros_outside_the_track():
@@ -52,3 +52,10 @@ def test_stretched_windows_at_rate_one_are_the_plain_windows():
     np.testing.assert_array_equal(stretched_music_windows(features, frames, 6, np.ones(5)), music_windows(features, frames, 6))
     with pytest.raises(ValueError, match="positive rate"):
         stretched_music_windows(features, frames, 6, np.ones(4))
+
+
+def test_track_windows_cover_every_frame_in_order():
+    features = np.random.default_rng(1).standard_normal((70, 35)).astype(np.float32)
+    chunks = list(track_windows(features, 5, 32))
+    assert [len(c) for c in chunks] == [32, 32, 6]
+    np.testing.assert_array_equal(np.concatenate(chunks), music_windows(features, np.arange(70), 5))
