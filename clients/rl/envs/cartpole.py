@@ -7,6 +7,7 @@ The frame is drawn with OpenCV inside `step` and handed over in ``info["frame"]`
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -105,21 +106,42 @@ def draw_cartpole(x: float, theta: float, pole_length: float, height: int, width
     The view spans ``2 * VIEW_HALF_WIDTH`` metres across; the rail sits at mid height so a pole
     hanging down or pointing up stays fully in the frame. Returns ``(height, width, 3)`` uint8 RGB.
     """
-    frame = np.full((height, width, 3), 255, dtype=np.uint8)
+    frame = backdrop(height, width).copy()
     px_per_m = width / (2 * VIEW_HALF_WIDTH)
     rail_y = height / 2
     cart_x = width / 2 + x * px_per_m
     cart_w, cart_h = max(4.0, 0.5 * px_per_m), max(3.0, 0.3 * px_per_m)
     thickness = max(1, round(width / 64))
     cv2.line(frame, (0, round(rail_y)), (width - 1, round(rail_y)), (0, 0, 0), 1)
-    cv2.rectangle(
-        frame,
-        (round(cart_x - cart_w / 2), round(rail_y - cart_h / 2)),
-        (round(cart_x + cart_w / 2), round(rail_y + cart_h / 2)),
-        (40, 40, 40),
-        -1,
-    )
+    # Sub-pixel, anti-aliased drawing: at 64 px a push moves the cart ~0.1 px a frame. Drawn on
+    # whole pixels it would sit still and then jump a pixel, and its optical flow would be zero on
+    # most frames and a spike on the rest, whatever the motion's timing.
+    corners = np.array([[-cart_w, -cart_h], [cart_w, -cart_h], [cart_w, cart_h], [-cart_w, cart_h]]) / 2
+    cv2.fillConvexPoly(frame, _fixed(corners + (cart_x, rail_y)), (40, 40, 40), cv2.LINE_AA, _SHIFT)
     tip = (cart_x + pole_length * px_per_m * math.sin(theta), rail_y - pole_length * px_per_m * math.cos(theta))
-    cv2.line(frame, (round(cart_x), round(rail_y)), (round(tip[0]), round(tip[1])), (202, 152, 101), thickness + 1)
-    cv2.circle(frame, (round(cart_x), round(rail_y)), max(1, thickness), (129, 132, 203), -1)
+    pivot = _fixed(np.array([cart_x, rail_y]))
+    cv2.line(frame, pivot, _fixed(np.array(tip)), (202, 152, 101), thickness + 1, cv2.LINE_AA, _SHIFT)
+    cv2.circle(frame, pivot, max(1, thickness) << _SHIFT, (129, 132, 203), -1, cv2.LINE_AA, _SHIFT)
     return frame
+
+
+@functools.lru_cache(maxsize=8)
+def backdrop(height: int, width: int) -> np.ndarray:
+    """The still scene behind the cart, ``(height, width, 3)`` uint8: light grey with a fixed blotchy
+    texture. Optical flow needs texture to pin a still background at zero: on a flat white frame
+    DIS spreads the cart's motion over the whole image, which looks like a moving camera."""
+    noise = np.random.default_rng(0).normal(0.0, 1.0, (height, width)).astype(np.float32)
+    noise = cv2.GaussianBlur(noise, (0, 0), max(1.0, width / 48))
+    grey = 215.0 + 14.0 * noise / max(float(noise.std()), 1e-6)
+    frame = np.repeat(np.clip(grey, 150, 255)[..., None], 3, axis=2).astype(np.uint8)
+    frame.flags.writeable = False
+    return frame
+
+
+_SHIFT = 4  # fractional bits of the drawing coordinates: 1/16 px
+
+
+def _fixed(points: np.ndarray) -> np.ndarray | tuple[int, int]:
+    """Pixel coordinates as OpenCV's fixed-point integers: an (N, 2) array, or a point tuple."""
+    fixed = np.round(np.asarray(points) * (1 << _SHIFT)).astype(np.int32)
+    return fixed if fixed.ndim > 1 else (int(fixed[0]), int(fixed[1]))
