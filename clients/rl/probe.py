@@ -1,21 +1,24 @@
-"""How a reward model scores scripted CartPole motions: ``python -m clients.rl.probe --reward-model DIR``.
+"""How a reward model scores scripted CartPole dances: ``python -m clients.rl.probe --reward-model DIR``.
 
 Before an hour of RL, this says whether the reward can teach CartPole beat timing at all. Each
-scripted motion is performed to each song and scored frame by frame with the reward model (in this
+scripted dance is performed to each song and scored frame by frame with the reward model (in this
 process, as `LocalRewardModel` scores for ``train --reward-model``), and its kinematic beats are
-scored against the music's as in Table 1. The two push motions are the same motion half a beat
-apart; if the one whose kinematic beats land on the music's beats does not earn clearly more
-similarity, PPO has no timing signal to follow on this agent.
+scored against the music's as in Table 1.
 
-Motions start at rest with the pole hanging down. A push drives the cart ``PUSH_FRAMES`` frames
-one way and as long back, which moves it and stops it again; the direction alternates from beat
-to beat. Between pushes the cart holds still at the centre (each step pushes against its velocity
-and its offset), which is as still as a two-action cart can be.
+The posed dances move the cart and pole the way the synthetic dancers move: from key pose to key
+pose, eased so that the motion stops on each key, alternating sides. Their frames are drawn from
+the scripted state (posed, not pushed), so they ask whether the reward can tell the timing, not
+whether PPO can reach it. Keys on the beats and keys half a beat late are the same motion shifted;
+each is danced starting to either side, since the reward may also care which way the cart moves
+on which beat of the bar (a policy sees the music embedding and can learn that too). If the best
+on-beat dance does not earn clearly more similarity than the best late one, PPO has no timing
+signal to follow on this agent. Holding still and random pushes run through the physics.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -25,16 +28,24 @@ import numpy as np
 from tqdm import tqdm
 
 from clients.rl.dance import frame_similarity
-from clients.rl.envs.cartpole import DancingCartPoleEnv
+from clients.rl.envs.cartpole import FPS, DancingCartPoleEnv, cartpole_speed, draw_cartpole
 from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_client import ServiceError, TrackInfo
+from dance.data.synth_dancer import interpolate_poses
 from dance.metrics import beat_align_score, beat_f1, kinematic_beats, note_frames
 
-PUSH_FRAMES = 4
+KEY_X = 0.3
+"""Metres from the centre to each side's key position of the cart."""
+KEY_SWING = 0.4
+"""Radians the pole swings out from hanging straight down at each key."""
+POLE_LENGTH = 1.0
 
 Controller = Callable[[int, np.ndarray, np.random.Generator], int]
 """Action at frame ``t`` from the env's observation ``(x, x_dot, cos, sin, omega)``."""
+
+Dance = Callable[[int, int], tuple[np.ndarray, np.ndarray, int]]
+"""``(frames, frame_size)`` -> video ``(T, S, S, 3)`` uint8, kinematic speed ``(T,)``, restarts."""
 
 
 def hold_still(state: np.ndarray) -> int:
@@ -43,33 +54,62 @@ def hold_still(state: np.ndarray) -> int:
     return int(-2.0 * state[0] - state[1] + 0.5 * state[4] > 0)
 
 
-def push_controller(beats: np.ndarray, centre: float) -> Controller:
-    """A push and back centred ``centre`` beats after each beat (0 = on the beat, 0.5 = half-way
-    to the next), alternating left and right from beat to beat; `hold_still` in between."""
+def posed_states(beats: np.ndarray, frames: int, delay: float, first: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cart position ``x (T,)`` in metres and pole angle ``theta (T,)`` (pi = hanging) of a dance
+    with one key per beat, ``delay`` beats after it (0 = on the beat), the cart and the pole's swing
+    at side ``first`` (+1 right, -1 left) on the first key and alternating after; cosine-eased
+    from rest at frame 0, so the motion stops on every key."""
     period = float(np.median(np.diff(beats))) if len(beats) > 1 else 30.0
-    first = float(beats[0]) if len(beats) else 0.0
-
-    def act(t: int, state: np.ndarray, rng: np.random.Generator) -> int:
-        # Frames into the push of the nearest push centre (rounded: float steps must not shift a frame).
-        beat, since = divmod(round(t - first - centre * period + PUSH_FRAMES, 6), period)
-        offset = since if since < period / 2 else since - period
-        direction = 1 if int(beat + (since >= period / 2)) % 2 == 0 else 0
-        if 0 <= offset < PUSH_FRAMES:
-            return direction
-        if PUSH_FRAMES <= offset < 2 * PUSH_FRAMES:
-            return 1 - direction
-        return hold_still(state)
-
-    return act
+    keys = np.asarray(beats, dtype=np.float64) + delay * period
+    keys = keys[(keys > 0) & (keys < frames + period)]
+    sides = first * (-1.0) ** np.arange(len(keys))
+    poses = np.concatenate([np.zeros((1, 2)), np.stack([KEY_X * sides, KEY_SWING * sides], axis=1)])
+    state = interpolate_poses(np.concatenate([[0.0], keys]) / FPS, poses, frames, FPS)
+    return state[:, 0], math.pi + state[:, 1]
 
 
-def motions(beats: np.ndarray) -> dict[str, Controller]:
-    """The scripted motions, by the name the report gives them."""
+def posed_dance(beats: np.ndarray, delay: float, first: int) -> Dance:
+    """`posed_states` drawn as the env draws them, with the env's kinematic speed."""
+
+    def perform(frames: int, frame_size: int) -> tuple[np.ndarray, np.ndarray, int]:
+        x, theta = posed_states(beats, frames, delay, first)
+        video = np.stack([draw_cartpole(xi, ti, POLE_LENGTH, frame_size, frame_size) for xi, ti in zip(x, theta)])
+        x_dot, theta_dot = (np.gradient(v) * FPS for v in (x, theta))
+        return video, cartpole_speed(x_dot, theta, theta_dot, POLE_LENGTH), 0
+
+    return perform
+
+
+def pushed_dance(controller: Controller, seed: int = 0) -> Dance:
+    """A dance through the env's physics: the pole starts hanging at rest; leaving the view restarts."""
+
+    def perform(frames: int, frame_size: int) -> tuple[np.ndarray, np.ndarray, int]:
+        env = DancingCartPoleEnv(frame_size=frame_size)
+        rng = np.random.default_rng(seed)
+        state, info = env.reset(seed=seed, options={"pole": "down"})
+        video, speeds, restarts = [info["frame"]], [info["speed"]], 0
+        for t in range(1, frames):
+            state, _, left_view, _, info = env.step(controller(t, state, rng))
+            if left_view:
+                restarts += 1
+                state, info = env.reset(seed=seed + t, options={"pole": "down"})
+            video.append(info["frame"])
+            speeds.append(info["speed"])
+        env.close()
+        return np.stack(video), np.asarray(speeds), restarts
+
+    return perform
+
+
+def dances(beats: np.ndarray) -> dict[str, Dance]:
+    """The scripted dances, by the name the report gives them."""
     return {
-        "push centred between beats": push_controller(beats, 0.5),
-        "push centred on each beat": push_controller(beats, 0.0),
-        "hold still": lambda t, state, rng: hold_still(state),
-        "random push every step": lambda t, state, rng: int(rng.integers(2)),
+        "posed, keys on the beats, first to the left": posed_dance(beats, 0.0, -1),
+        "posed, keys on the beats, first to the right": posed_dance(beats, 0.0, 1),
+        "posed, keys half a beat late, first to the left": posed_dance(beats, 0.5, -1),
+        "posed, keys half a beat late, first to the right": posed_dance(beats, 0.5, 1),
+        "pushed, holding still": pushed_dance(lambda t, state, rng: hold_still(state)),
+        "pushed, a random push every step": pushed_dance(lambda t, state, rng: int(rng.integers(2))),
     }
 
 
@@ -83,23 +123,6 @@ class Scored:
     restarts: int
 
 
-def perform(controller: Controller, frames: int, frame_size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, int]:
-    """Frames ``(T, S, S, 3)`` uint8, speeds ``(T,)`` and restarts of a scripted CartPole dance."""
-    env = DancingCartPoleEnv(frame_size=frame_size)
-    rng = np.random.default_rng(seed)
-    state, info = env.reset(seed=seed, options={"pole": "down"})
-    video, speeds, restarts = [info["frame"]], [info["speed"]], 0
-    for t in range(1, frames):
-        state, _, left_view, _, info = env.step(controller(t, state, rng))
-        if left_view:
-            restarts += 1
-            state, info = env.reset(seed=seed + t, options={"pole": "down"})
-        video.append(info["frame"])
-        speeds.append(info["speed"])
-    env.close()
-    return np.stack(video), np.asarray(speeds), restarts
-
-
 def score(model: LocalRewardModel, track: TrackInfo, video: np.ndarray, speeds: np.ndarray, restarts: int) -> Scored:
     """The reward model's mean similarity over the dance's frame pairs, and its Table 1 Beat scores."""
     similarity = frame_similarity(model, video, track.track_id)
@@ -109,24 +132,38 @@ def score(model: LocalRewardModel, track: TrackInfo, video: np.ndarray, speeds: 
 
 
 def probe(model: LocalRewardModel, songs: Sequence[Path], seconds: float, frame_size: int, progress: bool = True) -> dict[str, list[Scored]]:
-    """Every motion performed to every song: ``{motion name: [Scored per song]}``."""
+    """Every dance performed to every song: ``{dance name: [Scored per song]}``."""
     results: dict[str, list[Scored]] = {}
     for song in tqdm(list(songs), desc="probing", unit="song", disable=not progress):
         track = model.register_track(song)
         frames = min(track.frames, int(seconds * track.fps))
-        for name, controller in motions(track.beats).items():
-            results.setdefault(name, []).append(score(model, track, *perform(controller, frames, frame_size)))
+        for name, perform in dances(track.beats).items():
+            results.setdefault(name, []).append(score(model, track, *perform(frames, frame_size)))
     return results
 
 
 def report(results: dict[str, list[Scored]], songs: Sequence[Path], model_dir: str) -> str:
     """A markdown table of means over the songs."""
-    lines = [f"Scripted CartPole motions scored by {model_dir} on {len(songs)} songs ({', '.join(s.name for s in songs)}):", "",
-             "| motion | similarity | Beat F1@1/16 | BeatAlign | left the view |", "| --- | --- | --- | --- | --- |"]
+    lines = [f"Scripted CartPole dances scored by {model_dir} on {len(songs)} songs ({', '.join(s.name for s in songs)}):", "",
+             "| scripted dance | similarity | Beat F1@1/16 | BeatAlign | left the view |", "| --- | --- | --- | --- | --- |"]
     for name, scored in results.items():
         lines.append(f"| {name} | {np.mean([s.similarity for s in scored]):.3f} | {np.mean([s.f1_16 for s in scored]):.3f} | "
                      f"{np.mean([s.align for s in scored]):.3f} | {np.mean([s.restarts for s in scored]):.1f} |")
+    best = best_side_similarity(results)
+    if best:
+        lines += ["", "Similarity of the better side on each song (what a policy that picks the side can earn): "
+                  + "; ".join(f"{timing}: {value:.3f}" for timing, value in best.items()) + "."]
     return "\n".join(lines) + "\n"
+
+
+def best_side_similarity(results: dict[str, list[Scored]]) -> dict[str, float]:
+    """For each posed timing, the mean over songs of the higher similarity of its two sides."""
+    sides: dict[str, list[list[float]]] = {}
+    for name, scored in results.items():
+        timing, found, _ = name.partition(", first to the ")
+        if found:
+            sides.setdefault(timing, []).append([s.similarity for s in scored])
+    return {timing: float(np.mean(np.max(values, axis=0))) for timing, values in sides.items() if len(values) == 2}
 
 
 def build_parser() -> argparse.ArgumentParser:

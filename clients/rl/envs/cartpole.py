@@ -14,6 +14,7 @@ from typing import Any
 import cv2
 import gymnasium as gym
 import numpy as np
+from numpy.typing import ArrayLike
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 from clients.rl.envs.frames import DEFAULT_FRAME_SIZE
@@ -90,14 +91,20 @@ class DancingCartPoleEnv(gym.Env):
     def _info(self, penalty: float) -> dict[str, Any]:
         x, x_dot, theta, theta_dot = (float(v) for v in self._physics.state)
         self._frame = draw_cartpole(x, theta, self.pole_length, self.frame_height, self.frame_width)
-        tip_vx = x_dot + self.pole_length * theta_dot * math.cos(theta)
-        tip_vy = -self.pole_length * theta_dot * math.sin(theta)
         return {
             "frame": self._frame,
             "penalty": penalty,
             "reward_scale": centre_factor(x),
-            "speed": abs(x_dot) + math.hypot(tip_vx, tip_vy),
+            "speed": float(cartpole_speed(x_dot, theta, theta_dot, self.pole_length)),
         }
+
+
+def cartpole_speed(x_dot: ArrayLike, theta: ArrayLike, theta_dot: ArrayLike, pole_length: float) -> np.ndarray:
+    """Kinematic speed of the dance (m/s): the cart's speed plus the pole tip's, elementwise."""
+    x_dot, theta, theta_dot = (np.asarray(v, dtype=np.float64) for v in (x_dot, theta, theta_dot))
+    tip_vx = x_dot + pole_length * theta_dot * np.cos(theta)
+    tip_vy = -pole_length * theta_dot * np.sin(theta)
+    return np.abs(x_dot) + np.hypot(tip_vx, tip_vy)
 
 
 def draw_cartpole(x: float, theta: float, pole_length: float, height: int, width: int) -> np.ndarray:

@@ -5,7 +5,8 @@ import numpy as np
 from gymnasium.utils.env_checker import check_env
 
 import clients.rl.envs as envs
-from clients.rl.envs.cartpole import VIEW_HALF_WIDTH, DancingCartPoleEnv, centre_factor, draw_cartpole
+from clients.rl.envs.cartpole import VIEW_HALF_WIDTH, DancingCartPoleEnv, backdrop, centre_factor, draw_cartpole
+from dance.flow import get_backend
 
 POLE_BLUE = np.array([202, 152, 101])
 
@@ -98,3 +99,29 @@ def test_reset_can_start_with_the_pole_hanging_at_rest():
     state, info = env.reset(seed=3, options={"pole": "down"})
     np.testing.assert_allclose(state, [0.0, 0.0, -1.0, 0.0, 0.0], atol=1e-6)  # cos(pi) = -1
     assert info["speed"] == 0.0
+
+
+def test_a_sub_pixel_move_shows_in_the_frame():
+    # 1 cm is 0.13 px at 64 px for 4.8 m: drawn on whole pixels the frame would not change.
+    still = draw_cartpole(0.0, math.pi, 1.0, 64, 64)
+    assert (draw_cartpole(0.01, math.pi, 1.0, 64, 64) != still).any()
+    assert (draw_cartpole(0.0, math.pi + 0.01, 1.0, 64, 64) != still).any()
+
+
+def test_the_flow_of_a_moving_cart_stays_on_the_cart():
+    # 10 cm right is 1.33 px at 64 px. On a flat white frame DIS spread it over a quarter of the
+    # pixels more than 20 px from the cart; the textured backdrop keeps them still.
+    flow = get_backend("dis").estimate(draw_cartpole(0.0, math.pi, 1.0, 64, 64)[None], draw_cartpole(0.1, math.pi, 1.0, 64, 64)[None])[0]
+    yy, xx = np.mgrid[0:64, 0:64]
+    far = np.hypot(yy - 32, xx - 32) > 20
+    assert (np.linalg.norm(flow, axis=0)[far] > 0.1).mean() < 0.05
+    assert 0.3 < flow[0, 29:35, 29:36].mean() < 2.0  # the cart itself moves right
+
+
+def test_the_backdrop_is_still_and_shared():
+    assert backdrop(48, 64) is backdrop(48, 64) and not backdrop(48, 64).flags.writeable
+    env = DancingCartPoleEnv(frame_size=64)
+    _, first = env.reset(seed=0)
+    _, _, _, _, second = env.step(1)
+    corner = (slice(0, 8), slice(0, 8))  # far from the cart and the rail
+    np.testing.assert_array_equal(first["frame"][corner], second["frame"][corner])

@@ -1,4 +1,6 @@
-"""The scripted CartPole motions of `clients.rl.probe` and its report, against a real exported model."""
+"""The scripted CartPole dances of `clients.rl.probe` and its report, against a real exported model."""
+
+import math
 
 import numpy as np
 import pytest
@@ -6,37 +8,55 @@ import pytest
 from clients.rl import probe
 from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import audio_files
+from dance.metrics import kinematic_beats
 
 BEATS = np.arange(10, 600, 30)  # 120 BPM at 60 FPS, first beat at frame 10
 
 
-def test_pushes_are_centred_where_asked_and_alternate():
-    still = np.zeros(5)  # at rest at the centre: hold_still pushes left (0)
-    between = probe.push_controller(BEATS, 0.5)
-    actions = [between(t, still, None) for t in range(0, 100)]
-    # Half-way between beats 10 and 40 is frame 25: frames 21-24 one way, 25-28 back.
-    first, second = actions[21:25], actions[25:29]
-    assert len(set(first)) == 1 and len(set(second)) == 1 and first[0] != second[0]
-    # The next push (around frame 55) goes the other way round.
-    assert actions[51:55] == second and actions[55:59] == first
-    assert all(a == probe.hold_still(still) for t, a in enumerate(actions) if not (21 <= t < 29 or 51 <= t < 59 or 81 <= t < 89))
-    on = probe.push_controller(BEATS, 0.0)
-    assert [on(t, still, None) for t in range(6, 14)] in ([1] * 4 + [0] * 4, [0] * 4 + [1] * 4)
+def test_posed_dances_stop_on_their_keys_and_alternate_sides():
+    x, theta = probe.posed_states(BEATS, 200, 0.0, -1)
+    # Keys on frames 10, 40, 70, ...: left, right, left; half-way between two keys the cosine
+    # ease is at the midpoint, the centre.
+    assert x[10] == pytest.approx(-probe.KEY_X) and x[40] == pytest.approx(probe.KEY_X) and x[70] == pytest.approx(-probe.KEY_X)
+    assert x[25] == pytest.approx(0.0, abs=1e-9) and theta[40] == pytest.approx(math.pi + probe.KEY_SWING)
+    assert x[0] == 0.0 and theta[0] == math.pi  # starts at rest, hanging
+    late, _ = probe.posed_states(BEATS, 200, 0.5, 1)
+    assert late[25] == pytest.approx(probe.KEY_X) and late[55] == pytest.approx(-probe.KEY_X) and late[40] == pytest.approx(0.0, abs=1e-9)
 
 
-def test_scripted_dances_stay_in_view_and_holding_still_hardly_moves():
-    controller = probe.push_controller(BEATS, 0.5)
-    video, speed, restarts = probe.perform(controller, 600, 32)
-    assert video.shape == (600, 32, 32, 3) and len(speed) == 600 and restarts == 0
-    _, still, restarts = probe.perform(lambda t, s, rng: probe.hold_still(s), 1200, 32)
-    assert restarts == 0 and still.max() < 0.5  # 20 s in view, hardly moving
+def test_posed_dances_have_their_kinematic_beats_on_their_keys():
+    dance = probe.dances(BEATS)
+    _, on_speed, restarts = dance["posed, keys on the beats, first to the left"](600, 32)
+    _, late_speed, _ = dance["posed, keys half a beat late, first to the right"](600, 32)
+    assert restarts == 0
+    # The speed falls to zero where the motion stops: on each beat, or half a beat later (the
+    # first or last stop may sit too close to the ends to count as a local minimum).
+    on, late = kinematic_beats(on_speed), kinematic_beats(late_speed)
+    assert set(on) <= set(BEATS) and len(on) >= len(BEATS) - 2
+    assert set(late) <= set(BEATS + 15) and len(late) >= len(BEATS) - 2
+
+
+def test_pushed_dances_stay_in_view_and_holding_still_hardly_moves():
+    dance = probe.dances(BEATS)
+    video, speed, restarts = dance["pushed, holding still"](1200, 32)
+    assert video.shape == (1200, 32, 32, 3) and len(speed) == 1200
+    assert restarts == 0 and speed.max() < 0.5  # 20 s in view, hardly moving
+    _, jitter, _ = dance["pushed, a random push every step"](600, 32)
+    assert np.median(jitter) > np.median(speed)
+
+
+def test_better_side_is_taken_per_song():
+    scored = lambda *sims: [probe.Scored(v, 0.0, 0.0, 0) for v in sims]
+    results = {"keys on, first to the left": scored(0.1, 0.5), "keys on, first to the right": scored(0.3, 0.2),
+               "holding still": scored(0.9, 0.9)}
+    assert probe.best_side_similarity(results) == {"keys on": pytest.approx(0.4)}
 
 
 def test_similarity_is_the_models_mean_over_the_frame_pairs(model_dir, music_dir):
     with LocalRewardModel(model_dir) as model:
         song = audio_files(music_dir)[0]
         track = model.register_track(song)
-        video, speed, restarts = probe.perform(probe.push_controller(track.beats, 0.5), 130, 32)
+        video, speed, restarts = probe.posed_dance(track.beats, 0.5, 1)(130, 32)
         scored = probe.score(model, track, video, speed, restarts)
         # All 129 pairs in one call (the probe scores them in chunks of REWARD_CHUNK).
         pairs = np.stack([video[:-1], video[1:]], axis=1)
@@ -52,8 +72,9 @@ def test_cli_prints_a_row_per_motion_and_reports_bad_input(model_dir, music_dir,
     assert probe.main(args) == 0
     text = out.read_text()
     assert text in capsys.readouterr().out
-    for name in probe.motions(BEATS):
+    for name in probe.dances(BEATS):
         assert f"| {name} |" in text
+    assert "Similarity of the better side on each song" in text
     assert probe.main(["--reward-model", str(tmp_path), "--music", str(music_dir)]) == 2
     err = capsys.readouterr().err
     assert "cannot load the reward model" in err and "Traceback" not in err
