@@ -25,6 +25,11 @@ VIEW_HALF_WIDTH = 2.4
 
 OUT_OF_VIEW_PENALTY = -1.0
 
+START_POSES = ("hanging", "upright")
+"""Where episodes start. Hanging (the default) is at rest: a pole dropped from upright swings all
+the way round for ever (the physics has no friction), and PPO then learns to keep it spinning,
+the easiest motion to earn similarity with, instead of stopping on the beats."""
+
 
 def centre_factor(x: float, half_width: float = VIEW_HALF_WIDTH) -> float:
     """Reward scale for a cart at position ``x``: 1 at the centre, falling linearly to 0 at the edge."""
@@ -45,7 +50,10 @@ class DancingCartPoleEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
-    def __init__(self, frame_size: int | tuple[int, int] = DEFAULT_FRAME_SIZE, render_mode: str | None = None):
+    def __init__(self, frame_size: int | tuple[int, int] = DEFAULT_FRAME_SIZE, render_mode: str | None = None, start: str = "hanging"):
+        if start not in START_POSES:
+            raise ValueError(f"start must be one of {', '.join(START_POSES)}, got {start!r}")
+        self.start = start
         self.frame_height, self.frame_width = (frame_size, frame_size) if isinstance(frame_size, int) else frame_size
         if self.frame_height < 16 or self.frame_width < 16:
             raise ValueError(f"frame_size must be at least 16 pixels, got {frame_size}")
@@ -64,11 +72,14 @@ class DancingCartPoleEnv(gym.Env):
         return 2.0 * self._physics.length
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        """gymnasium's random start near upright; ``options={"pole": "down"}`` starts at rest at the
-        centre with the pole hanging straight down instead."""
+        """A random start near the ``start`` pose: each of position, velocity, angle from the pose and
+        angular velocity uniform in +-0.05 (gymnasium's start noise). ``options={"pole": "down"}``
+        starts exactly at rest at the centre with the pole hanging straight down instead."""
         super().reset(seed=seed)
         # The physics draws its initial state from its own generator: seed it from ours.
         self._physics.reset(seed=int(self.np_random.integers(2**31)))
+        if self.start == "hanging":
+            self._physics.state = self._physics.state + np.array([0.0, 0.0, math.pi, 0.0])
         if (options or {}).get("pole") == "down":
             self._physics.state = np.array([0.0, 0.0, math.pi, 0.0])
         return self._observation(), self._info(penalty=0.0)

@@ -2,6 +2,7 @@ import math
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 import clients.rl.envs as envs
@@ -125,3 +126,14 @@ def test_the_backdrop_is_still_and_shared():
     _, _, _, _, second = env.step(1)
     corner = (slice(0, 8), slice(0, 8))  # far from the cart and the rail
     np.testing.assert_array_equal(first["frame"][corner], second["frame"][corner])
+
+
+def test_episodes_start_near_hanging_at_rest_or_upright_when_asked():
+    hanging = DancingCartPoleEnv(frame_size=32)
+    for seed in range(5):
+        x, x_dot, cos, sin, omega = hanging.reset(seed=seed)[0]
+        assert cos < -0.99 and max(abs(x), abs(x_dot), abs(omega)) <= 0.05  # within gymnasium's +-0.05
+    upright = DancingCartPoleEnv(frame_size=32, start="upright")
+    assert upright.reset(seed=0)[0][2] > 0.99
+    with pytest.raises(ValueError, match="hanging, upright"):
+        DancingCartPoleEnv(start="sideways")
