@@ -7,10 +7,10 @@ Stages, each a command a user could run by hand (they are printed as they run):
 3. ``dance.reward.train``    the ``small`` reward model
 4. ``dance.reward.export``   ONNX encoders into ``models/``
 5. ``dance.reward.evaluate`` retrieval / timing report on held-out songs
-6. services                 ``services.flow`` and ``services.reward`` on loopback
-7. ``clients.rl.train``      a CartPole dancer through the services
-8. ``clients.rl.evaluate``   beat metrics on held-out songs against a random policy
-9. ``clients.rl.dance``      a dance video (with sound) + beat plot for a held-out song
+6. ``clients.rl.train``      a CartPole dancer, the reward model in-process (``--reward-model``)
+7. services                 ``services.flow`` and ``services.reward`` on loopback
+8. ``clients.rl.evaluate``   beat metrics on held-out songs against a random policy (through the services)
+9. ``clients.rl.dance``      a dance video (with sound) + beat plot for a held-out song (through the services)
 
 A stage that finished is skipped on the next run as long as its command is unchanged, so a second
 ``make demo`` only redoes what changed. The services it starts are stopped at the end, on failure
@@ -36,7 +36,7 @@ import httpx
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of every stage; the defaults fit in about 30 minutes on 2 CPU cores."""
+    """Sizes of every stage; the defaults take about 35 minutes on 2 CPU cores."""
 
     out: Path = Path("demo-out")
     songs: int = 24
@@ -45,10 +45,12 @@ class DemoConfig:
     video_size: int = 128
     reward_steps: int = 2000
     reward_batch: int = 128
-    rl_steps: int = 40_000
-    rl_envs: int = 4
-    rl_n_steps: int = 512
-    rl_batch: int = 512
+    # PPO with the paper's batch (8 envs x 2048 steps per rollout, batches of 2048). On the
+    # training songs a 2M-step run danced best at 1.25M of its checkpoints up to 1.5M.
+    rl_steps: int = 1_250_000
+    rl_envs: int = 8
+    rl_n_steps: int = 2048
+    rl_batch: int = 2048
     frame_size: int = 64
     eval_seconds: float = 20.0
     seed: int = 0
@@ -177,16 +179,19 @@ class Pipeline:
                                        "--out", str(self.path("reward-report"))],
                    [self.path("reward-report", "metrics.md")])
 
-        flow_url = self.start_service("services.flow", _free_port(), {})
-        reward_url = self.start_service("services.reward", _free_port(),
-                                        {"FLOWDANCE_MODEL_DIR": str(models), "FLOWDANCE_FLOW_URL": flow_url})
         dancer = self.path("cartpole")
+        # The reward model in this process (--reward-model): on 2 CPU cores PPO steps ~10x faster
+        # than through the services, and CartPole needs a few hundred thousand steps to dance.
         self.stage("rl-train", ["clients.rl.train", "cartpole", "--store", str(store), "--music", str(corpus / "music"),
+                                "--reward-model", str(models), "--vec-env", "dummy", "--torch-threads", "1",
                                 "--out", str(dancer),
                                 "--n-envs", str(c.rl_envs), "--total-steps", str(c.rl_steps),
                                 "--ppo-n-steps", str(c.rl_n_steps), "--batch-size", str(c.rl_batch),
                                 "--frame-size", str(c.frame_size), "--seed", str(c.seed)],
-                   [dancer / "model.zip"], ("--reward-url", reward_url))
+                   [dancer / "model.zip"])
+        flow_url = self.start_service("services.flow", _free_port(), {})
+        reward_url = self.start_service("services.reward", _free_port(),
+                                        {"FLOWDANCE_MODEL_DIR": str(models), "FLOWDANCE_FLOW_URL": flow_url})
         self.stage("rl-evaluate", ["clients.rl.evaluate", "--agent", "cartpole", "--policy", f"rm={dancer / 'model.zip'}",
                                    "--data", str(store), "--max-seconds", str(c.eval_seconds),
                                    "--out", str(self.path("evaluation"))],
