@@ -45,8 +45,8 @@ class DemoConfig:
     video_size: int = 128
     reward_steps: int = 2000
     reward_batch: int = 128
-    # PPO with the paper's batch (8 envs x 2048 steps per rollout, batches of 2048). On the
-    # training songs a 2M-step run danced best at 1.25M of its checkpoints up to 1.5M.
+    # PPO with the paper's batch (8 envs x 2048 steps per rollout, batches of 2048). Of a 2M-step
+    # run's checkpoints at 250k, 1M, 1.25M and 1.5M, scored on 5 training songs, 1.25M danced best.
     rl_steps: int = 1_250_000
     rl_envs: int = 8
     rl_n_steps: int = 2048
@@ -181,7 +181,7 @@ class Pipeline:
 
         dancer = self.path("cartpole")
         # The reward model in this process (--reward-model): on 2 CPU cores PPO steps ~10x faster
-        # than through the services, and CartPole needs a few hundred thousand steps to dance.
+        # than through the services, and CartPole needs about a million steps to dance.
         self.stage("rl-train", ["clients.rl.train", "cartpole", "--store", str(store), "--music", str(corpus / "music"),
                                 "--reward-model", str(models), "--vec-env", "dummy", "--torch-threads", "1",
                                 "--out", str(dancer),

@@ -244,11 +244,14 @@ def background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-_SHIFT = 4  # sub-pixel drawing precision: 1/16 px, so slow motion still moves edges smoothly
+SUBPIXEL_SHIFT = 4
+"""Fractional bits of OpenCV drawing coordinates (its ``shift`` argument): 1/16 px, so slow motion
+still moves edges smoothly instead of standing still and jumping a pixel."""
 
 
-def _fixed(points: np.ndarray) -> np.ndarray:
-    return np.round(points * (1 << _SHIFT)).astype(np.int32)
+def subpixel_points(points: np.ndarray) -> np.ndarray:
+    """Pixel coordinates ``(..., 2)`` as OpenCV's fixed-point int32 for ``shift=SUBPIXEL_SHIFT``."""
+    return np.round(np.asarray(points) * (1 << SUBPIXEL_SHIFT)).astype(np.int32)
 
 
 def draw_frame(canvas: np.ndarray, joints: np.ndarray, dancer: Dancer) -> np.ndarray:
@@ -259,24 +262,24 @@ def draw_frame(canvas: np.ndarray, joints: np.ndarray, dancer: Dancer) -> np.nda
     dark = lambda c: tuple(int(v * 0.6) for v in c)
 
     def limb(a: str, b: str, colour, width: int) -> None:
-        p, q = _fixed(joints[_J[a]]), _fixed(joints[_J[b]])
-        cv2.line(img, tuple(p), tuple(q), dark(colour), width + 2, cv2.LINE_AA, _SHIFT)
-        cv2.line(img, tuple(p), tuple(q), colour, width, cv2.LINE_AA, _SHIFT)
+        p, q = subpixel_points(joints[_J[a]]), subpixel_points(joints[_J[b]])
+        cv2.line(img, tuple(p), tuple(q), dark(colour), width + 2, cv2.LINE_AA, SUBPIXEL_SHIFT)
+        cv2.line(img, tuple(p), tuple(q), colour, width, cv2.LINE_AA, SUBPIXEL_SHIFT)
 
     for side in ("l", "r"):
         limb(f"{side}_hip", f"{side}_knee", d.trousers, int(thick * 1.3))
         limb(f"{side}_knee", f"{side}_ankle", d.trousers, thick)
-    torso = _fixed(joints[[_J["l_shoulder"], _J["r_shoulder"], _J["r_hip"], _J["l_hip"]]])
-    cv2.fillConvexPoly(img, torso, d.shirt, cv2.LINE_AA, _SHIFT)
-    cv2.polylines(img, [torso], True, dark(d.shirt), 1, cv2.LINE_AA, _SHIFT)
+    torso = subpixel_points(joints[[_J["l_shoulder"], _J["r_shoulder"], _J["r_hip"], _J["l_hip"]]])
+    cv2.fillConvexPoly(img, torso, d.shirt, cv2.LINE_AA, SUBPIXEL_SHIFT)
+    cv2.polylines(img, [torso], True, dark(d.shirt), 1, cv2.LINE_AA, SUBPIXEL_SHIFT)
     for side in ("l", "r"):
         limb(f"{side}_shoulder", f"{side}_elbow", d.shirt, thick)
         limb(f"{side}_elbow", f"{side}_wrist", d.skin, max(int(thick * 0.8), 1))
     head, neck = joints[_J["head"]], joints[_J["neck"]]
-    radius = int(round(d.head * (1 << _SHIFT)))
+    radius = int(round(d.head * (1 << SUBPIXEL_SHIFT)))
     hair_at = head + (head - neck) / max(np.linalg.norm(head - neck), 1e-6) * d.head * 0.25
-    cv2.circle(img, tuple(_fixed(hair_at)), radius, d.hair, -1, cv2.LINE_AA, _SHIFT)
-    cv2.circle(img, tuple(_fixed(head)), int(radius * 0.9), d.skin, -1, cv2.LINE_AA, _SHIFT)
+    cv2.circle(img, tuple(subpixel_points(hair_at)), radius, d.hair, -1, cv2.LINE_AA, SUBPIXEL_SHIFT)
+    cv2.circle(img, tuple(subpixel_points(head)), int(radius * 0.9), d.skin, -1, cv2.LINE_AA, SUBPIXEL_SHIFT)
     return img
 
 

@@ -18,6 +18,7 @@ from numpy.typing import ArrayLike
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 from clients.rl.envs.frames import DEFAULT_FRAME_SIZE
+from dance.data.synth_dancer import SUBPIXEL_SHIFT, subpixel_points
 
 FPS = 60
 VIEW_HALF_WIDTH = 2.4
@@ -135,11 +136,11 @@ def draw_cartpole(x: float, theta: float, pole_length: float, height: int, width
     # whole pixels it would sit still and then jump a pixel, and its optical flow would be zero on
     # most frames and a spike on the rest, whatever the motion's timing.
     corners = np.array([[-cart_w, -cart_h], [cart_w, -cart_h], [cart_w, cart_h], [-cart_w, cart_h]]) / 2
-    cv2.fillConvexPoly(frame, _fixed(corners + (cart_x, rail_y)), (40, 40, 40), cv2.LINE_AA, _SHIFT)
+    cv2.fillConvexPoly(frame, subpixel_points(corners + (cart_x, rail_y)), (40, 40, 40), cv2.LINE_AA, SUBPIXEL_SHIFT)
     tip = (cart_x + pole_length * px_per_m * math.sin(theta), rail_y - pole_length * px_per_m * math.cos(theta))
-    pivot = _fixed(np.array([cart_x, rail_y]))
-    cv2.line(frame, pivot, _fixed(np.array(tip)), (202, 152, 101), thickness + 1, cv2.LINE_AA, _SHIFT)
-    cv2.circle(frame, pivot, max(1, thickness) << _SHIFT, (129, 132, 203), -1, cv2.LINE_AA, _SHIFT)
+    pivot = tuple(subpixel_points([cart_x, rail_y]).tolist())
+    cv2.line(frame, pivot, tuple(subpixel_points(tip).tolist()), (202, 152, 101), thickness + 1, cv2.LINE_AA, SUBPIXEL_SHIFT)
+    cv2.circle(frame, pivot, max(1, thickness) << SUBPIXEL_SHIFT, (129, 132, 203), -1, cv2.LINE_AA, SUBPIXEL_SHIFT)
     return frame
 
 
@@ -154,12 +155,3 @@ def backdrop(height: int, width: int) -> np.ndarray:
     frame = np.repeat(np.clip(grey, 150, 255)[..., None], 3, axis=2).astype(np.uint8)
     frame.flags.writeable = False
     return frame
-
-
-_SHIFT = 4  # fractional bits of the drawing coordinates: 1/16 px
-
-
-def _fixed(points: np.ndarray) -> np.ndarray | tuple[int, int]:
-    """Pixel coordinates as OpenCV's fixed-point integers: an (N, 2) array, or a point tuple."""
-    fixed = np.round(np.asarray(points) * (1 << _SHIFT)).astype(np.int32)
-    return fixed if fixed.ndim > 1 else (int(fixed[0]), int(fixed[1]))
