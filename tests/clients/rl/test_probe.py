@@ -1,4 +1,4 @@
-"""The scripted CartPole dances of `clients.rl.probe` and its report, against a real exported model."""
+"""The scripted CartPole and UR5e arm dances of `clients.rl.probe` and its report, against a real exported model."""
 
 import math
 
@@ -11,6 +11,7 @@ from clients.rl.music_library import audio_files
 from dance.metrics import kinematic_beats
 
 BEATS = np.arange(10, 600, 30)  # 120 BPM at 60 FPS, first beat at frame 10
+ARM_FRAMES = 300  # 5 s, ten of the beats: the arm is drawn frame by frame
 
 
 def test_posed_dances_stop_on_their_keys_and_alternate_sides():
@@ -25,7 +26,7 @@ def test_posed_dances_stop_on_their_keys_and_alternate_sides():
 
 
 def test_posed_dances_have_their_kinematic_beats_on_their_keys():
-    dance = probe.dances(BEATS)
+    dance = probe.dances(BEATS, "cartpole")
     _, on_speed, restarts = dance["posed, keys on the beats, first to the left"](600, 32)
     _, late_speed, _ = dance["posed, keys half a beat late, first to the right"](600, 32)
     assert restarts == 0
@@ -37,7 +38,7 @@ def test_posed_dances_have_their_kinematic_beats_on_their_keys():
 
 
 def test_pushed_dances_stay_in_view_and_holding_still_hardly_moves():
-    dance = probe.dances(BEATS)
+    dance = probe.dances(BEATS, "cartpole")
     video, speed, restarts = dance["pushed, holding still"](1200, 32)
     assert video.shape == (1200, 32, 32, 3) and len(speed) == 1200
     assert restarts == 0 and speed.max() < 0.5  # 20 s in view, hardly moving
@@ -72,9 +73,64 @@ def test_cli_prints_a_row_per_motion_and_reports_bad_input(model_dir, music_dir,
     assert probe.main(args) == 0
     text = out.read_text()
     assert text in capsys.readouterr().out
-    for name in probe.dances(BEATS):
+    assert text.startswith("Scripted CartPole dances") and "| left the view |" in text  # the default agent
+    for name in probe.dances(BEATS, "cartpole"):
         assert f"| {name} |" in text
     assert "Similarity of the better side on each song" in text
     assert probe.main(["--reward-model", str(tmp_path), "--music", str(music_dir)]) == 2
     err = capsys.readouterr().err
     assert "cannot load the reward model" in err and "Traceback" not in err
+
+
+@pytest.mark.robosuite
+def test_posed_arm_dances_have_their_kinematic_beats_on_their_keys():
+    dance = probe.dances(BEATS, "ur5")
+    _, on_speed, _ = dance["posed, keys on the beats, first to the right"](ARM_FRAMES, 32)
+    _, late_speed, _ = dance["posed, keys half a beat late, first to the left"](ARM_FRAMES, 32)
+    beats = BEATS[BEATS < ARM_FRAMES]
+    on, late = kinematic_beats(on_speed), kinematic_beats(late_speed)
+    assert set(on) <= set(beats) and len(on) >= len(beats) - 2
+    assert set(late) <= set(beats + 15) and len(late) >= len(beats) - 2
+
+
+@pytest.mark.robosuite
+def test_posed_arm_dances_stay_above_the_base_and_move_visibly():
+    for name, perform in probe.dances(BEATS, "ur5").items():
+        video, speed, below = perform(ARM_FRAMES, 32)
+        assert video.shape == (ARM_FRAMES, 32, 32, 3) and speed.shape == (ARM_FRAMES,)
+        assert below == 0, name  # env.lowest_link_height() >= 0 in every frame
+        changed = np.abs(np.diff(video.astype(np.int16), axis=0)).max(axis=(1, 2, 3)) > 0
+        if name == "posed, holding still":
+            assert not changed.any() and not speed.any()
+        else:
+            assert changed.all(), name  # even at the keys, where the eased motion slows to a stop
+    # From one key to the next the arm sweeps across the frame, not a pixel or two.
+    video, _, _ = probe.dances(BEATS, "ur5")["posed, keys on the beats, first to the left"](50, 32)
+    assert (np.abs(video[10].astype(np.int16) - video[40]).max(axis=2) > 40).sum() > 30
+    # The count is real: the shoulder lowered 0.4 rad alone takes the forearm below the base.
+    assert probe.arm_dance(lambda frames: np.tile([0.0, 0.4, 0.0, 0.0, 0.0, 0.0], (frames, 1)))(3, 32)[2] == 3
+
+
+@pytest.mark.robosuite
+def test_arm_keys_to_the_right_sway_the_gripper_to_the_right_of_the_image():
+    env = probe.posing_env(32)
+    sim = env._stage.sim
+    grip = sim.model.site_name2id("gripper0_right_grip_site")
+    sideways = {}
+    for side in (-1, 1):
+        env.draw_pose(probe.arm_rest_pose(env) + side * probe.ARM_KEY)
+        sideways[side] = sim.data.site_xpos[grip][1]  # the front camera looks along -x: image right is +y
+    assert sideways[1] > 0.05 and sideways[-1] < -0.05
+
+
+@pytest.mark.robosuite
+def test_cli_probes_the_arm(model_dir, music_dir, tmp_path, capsys):
+    assert "{cartpole,ur5}" in probe.build_parser().format_help()
+    args = ["--agent", "ur5", "--reward-model", str(model_dir), "--music", str(music_dir), "--store", str(tmp_path / "none"),
+            "--songs", "1", "--seconds", "2", "--frame-size", "32"]
+    assert probe.main(args) == 0
+    text = capsys.readouterr().out
+    assert "Scripted UR5e arm dances" in text and "| frames below the base |" in text
+    for name in probe.dances(BEATS, "ur5"):
+        assert f"| {name} | " in text and text.split(f"| {name} | ")[1].split("\n")[0].endswith("| 0.0 |")
+    assert "Similarity of the better side on each song" in text
