@@ -7,7 +7,6 @@ The frame is drawn with OpenCV inside `step` and handed over in ``info["frame"]`
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any
 
@@ -17,7 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
-from clients.rl.envs.frames import DEFAULT_FRAME_SIZE
+from clients.rl.envs.frames import DEFAULT_FRAME_SIZE, backdrop
 from dance.data.synth_dancer import SUBPIXEL_SHIFT, subpixel_points
 
 FPS = 60
@@ -141,17 +140,4 @@ def draw_cartpole(x: float, theta: float, pole_length: float, height: int, width
     pivot = tuple(subpixel_points([cart_x, rail_y]).tolist())
     cv2.line(frame, pivot, tuple(subpixel_points(tip).tolist()), (202, 152, 101), thickness + 1, cv2.LINE_AA, SUBPIXEL_SHIFT)
     cv2.circle(frame, pivot, max(1, thickness) << SUBPIXEL_SHIFT, (129, 132, 203), -1, cv2.LINE_AA, SUBPIXEL_SHIFT)
-    return frame
-
-
-@functools.lru_cache(maxsize=8)
-def backdrop(height: int, width: int) -> np.ndarray:
-    """The still scene behind the cart, ``(height, width, 3)`` uint8: light grey with a fixed blotchy
-    texture. Optical flow needs texture to pin a still background at zero: on a flat white frame
-    DIS spreads the cart's motion over the whole image, which looks like a moving camera."""
-    noise = np.random.default_rng(0).normal(0.0, 1.0, (height, width)).astype(np.float32)
-    noise = cv2.GaussianBlur(noise, (0, 0), max(1.0, width / 48))
-    grey = 215.0 + 14.0 * noise / max(float(noise.std()), 1e-6)
-    frame = np.repeat(np.clip(grey, 150, 255)[..., None], 3, axis=2).astype(np.uint8)
-    frame.flags.writeable = False
     return frame

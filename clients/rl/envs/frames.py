@@ -7,6 +7,7 @@ frame (DESIGN.md pitfalls).
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import cv2
@@ -15,6 +16,19 @@ import numpy as np
 
 DEFAULT_FRAME_SIZE = 64
 """Side of the square frames sent to the reward model; the model resizes flows anyway."""
+
+
+@functools.lru_cache(maxsize=8)
+def backdrop(height: int, width: int) -> np.ndarray:
+    """The still scene behind a drawn agent, ``(height, width, 3)`` uint8: light grey with a fixed blotchy
+    texture. Optical flow needs texture to pin a still background at zero: on a flat white frame
+    DIS spreads the agent's motion over the whole image, which looks like a moving camera."""
+    noise = np.random.default_rng(0).normal(0.0, 1.0, (height, width)).astype(np.float32)
+    noise = cv2.GaussianBlur(noise, (0, 0), max(1.0, width / 48))
+    grey = 215.0 + 14.0 * noise / max(float(noise.std()), 1e-6)
+    frame = np.repeat(np.clip(grey, 150, 255)[..., None], 3, axis=2).astype(np.uint8)
+    frame.flags.writeable = False
+    return frame
 
 
 def resize_frame(frame: np.ndarray, height: int, width: int) -> np.ndarray:

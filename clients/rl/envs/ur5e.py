@@ -6,6 +6,11 @@ of the maximum 1.0), random initial joints, -1 on every step where any link of t
 gripper is lower than the arm's base. DESIGN.md pitfalls: the light EmptyArena scene, offscreen
 images drawn upright, and robosuite's own horizon disabled (``ignore_done``) so that time
 limits are gymnasium truncations.
+
+Frames are drawn from the arm's geom poses by default (`SilhouetteRenderer`: the convex hulls of
+its collision geoms, projected through the camera, in well under a millisecond); ``renderer="mujoco"``
+renders robosuite's visual meshes with MuJoCo instead, photoreal but ~100 ms a frame in software
+EGL. Both look through the same camera.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from clients.rl.envs.frames import DEFAULT_FRAME_SIZE
+from clients.rl.envs.silhouettes import Part, SilhouetteRenderer, shape_points
 
 FPS = 60
 TORQUE_FRACTION = 0.9
@@ -25,8 +31,16 @@ BELOW_BASE_PENALTY = -1.0
 INITIAL_JOINT_NOISE = 0.5
 """Half-width in radians of the uniform noise added to robosuite's default arm pose on reset."""
 CAMERA = "dance_front"
-CAMERA_POSE = ((1.5, 0.0, 1.3), (0.5, 0.5, 0.5, 0.5))
-"""Level view along -x from 2.1 m in front of the base: the arm's whole reach fits the frame."""
+CAMERA_POSE = ((0.85, 0.0, 1.35), (0.5, 0.5, 0.5, 0.5))
+"""Level view along -x from 1.45 m in front of the base, 1.2 m of the scene high: the base sits near
+the bottom edge and the space above it, where the arm dances without penalty, fills the frame, as
+the dancers of the corpus fill theirs. An arm stretched out sideways leaves it, as a dancer's
+arm can."""
+RENDERERS = ("silhouettes", "mujoco")
+ARM_COLOUR = (96, 128, 176)
+"""Steel blue: the arm links stand out from the light grey backdrop in brightness as well as hue."""
+GRIPPER_COLOUR = (52, 52, 58)
+MOUNT_COLOUR = (40, 40, 40)
 STATE_KEYS = ("robot0_joint_pos_cos", "robot0_joint_pos_sin", "robot0_joint_vel", "robot0_eef_pos", "robot0_gripper_qpos")
 """Proprioceptive observation s_t: 6 + 6 + 6 + 3 + 6 = 27 values."""
 
@@ -71,7 +85,12 @@ class DancingUR5eEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
-    def __init__(self, frame_size: int | tuple[int, int] = DEFAULT_FRAME_SIZE, render_mode: str | None = None):
+    def __init__(
+        self, frame_size: int | tuple[int, int] = DEFAULT_FRAME_SIZE, render_mode: str | None = None, renderer: str = "silhouettes"
+    ):
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}, got {renderer!r}")
+        self.renderer = renderer
         self.frame_height, self.frame_width = (frame_size, frame_size) if isinstance(frame_size, int) else frame_size
         self.render_mode = render_mode
         self._stage = _make_stage(
@@ -86,7 +105,7 @@ class DancingUR5eEnv(gym.Env):
             initialization_noise={"type": "uniform", "magnitude": INITIAL_JOINT_NOISE},
         )
         self._robot = self._stage.robots[0]
-        self._renderer = self._make_renderer()
+        self._renderer = self._make_renderer() if renderer == "mujoco" else self._make_silhouettes()
         low, high = self._stage.action_spec
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(27,), dtype=np.float32)
@@ -97,6 +116,21 @@ class DancingUR5eEnv(gym.Env):
         below_check += list(self._robot.gripper["right"].bodies)
         self._link_bodies = np.array([model.body_name2id(b) for b in below_check])
         self._frame: np.ndarray | None = None
+
+    def _make_silhouettes(self) -> SilhouetteRenderer:
+        # Group 0 holds robosuite's collision geoms: convex, low-poly, and the shape the physics uses.
+        model = self._stage.sim.model._model
+        robot = self._robot.robot_model
+        colours = {robot.naming_prefix: ARM_COLOUR, self._robot.gripper["right"].naming_prefix: GRIPPER_COLOUR,
+                   robot.base.naming_prefix: MOUNT_COLOUR}
+        parts = []
+        for geom in range(model.ngeom):
+            name = self._stage.sim.model.geom_id2name(geom) or ""
+            prefix = next((p for p in colours if name.startswith(p)), None)
+            if model.geom_group[geom] == 0 and prefix is not None:
+                parts.append(Part(geom, shape_points(model, geom), colours[prefix]))
+        camera = self._stage.sim.model.camera_name2id(CAMERA)
+        return SilhouetteRenderer(model, parts, camera, self.frame_height, self.frame_width)
 
     def _make_renderer(self):
         import mujoco
@@ -141,6 +175,12 @@ class DancingUR5eEnv(gym.Env):
         self._renderer.close()
         self._stage.close()
 
+    def draw_pose(self, joint_positions: np.ndarray) -> np.ndarray:
+        """The frame ``(H, W, 3)`` uint8 of the arm posed at ``joint_positions`` ``(6,)`` (radians),
+        without physics: for scripted dances. The next `reset` restores a simulated state."""
+        self._robot.set_robot_joint_positions(np.asarray(joint_positions, dtype=np.float64))
+        return self._draw()
+
     def lowest_link_height(self) -> float:
         """Height in metres of the lowest arm/gripper link above the base (negative: below it)."""
         z = self._stage.sim.data.body_xpos[:, 2]
@@ -149,10 +189,16 @@ class DancingUR5eEnv(gym.Env):
     def _state(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([observation[key] for key in STATE_KEYS]).astype(np.float32)
 
-    def _info(self) -> dict[str, Any]:
+    def _draw(self) -> np.ndarray:
+        data = self._stage.sim.data._data
+        if self.renderer == "silhouettes":
+            return self._renderer.render(data)
         # mujoco.Renderer already flips OpenGL's bottom-up rows (robosuite's sim.render does not).
-        self._renderer.update_scene(self._stage.sim.data._data, camera=CAMERA, scene_option=self._scene_option)
-        self._frame = self._renderer.render().copy()
+        self._renderer.update_scene(data, camera=CAMERA, scene_option=self._scene_option)
+        return self._renderer.render().copy()
+
+    def _info(self) -> dict[str, Any]:
+        self._frame = self._draw()
         joint_velocities = np.array(self._robot._joint_velocities, dtype=np.float32)
         return {
             "frame": self._frame,

@@ -6,7 +6,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import clients.rl.envs as envs
-from clients.rl.envs.cartpole import VIEW_HALF_WIDTH, DancingCartPoleEnv, backdrop, centre_factor, draw_cartpole
+from clients.rl.envs.cartpole import VIEW_HALF_WIDTH, DancingCartPoleEnv, centre_factor, draw_cartpole
+from clients.rl.envs.frames import backdrop
 from dance.flow import get_backend
 
 POLE_BLUE = np.array([202, 152, 101])
