@@ -188,7 +188,9 @@ class Pipeline:
                                 "--n-envs", str(c.rl_envs), "--total-steps", str(c.rl_steps),
                                 "--ppo-n-steps", str(c.rl_n_steps), "--batch-size", str(c.rl_batch),
                                 "--frame-size", str(c.frame_size), "--seed", str(c.seed)],
-                   [dancer / "model.zip"])
+                   [dancer / "model.zip"],
+                   # A run stopped part-way continues from its checkpoint (train refuses to start over it).
+                   ("--resume",) if (dancer / "checkpoints").is_dir() and any((dancer / "checkpoints").glob("model_*_steps.zip")) else ())
         flow_url = self.start_service("services.flow", _free_port(), {})
         reward_url = self.start_service("services.reward", _free_port(),
                                         {"FLOWDANCE_MODEL_DIR": str(models), "FLOWDANCE_FLOW_URL": flow_url})

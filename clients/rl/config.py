@@ -18,6 +18,18 @@ import yaml
 from dance.data.store import SPLITS
 
 ALGORITHMS = ("auto", "ppo", "sac")
+PRESETS: dict[str, dict[str, Any]] = {
+    # The paper's SAC (supplement): what the dataclass defaults are.
+    "paper": dict(batch_size=2048, learning_rate=1e-4, sac_buffer_size=3_000_000, sac_learning_starts=30_000,
+                  sac_train_freq=1, sac_gradient_steps=1),
+    # SAC that trains a UR5e dance on 2 CPU cores in about an hour: one gradient step at batch 256
+    # (~22 ms on one thread) per vectorised step of 4 envs instead of one at batch 2048 (~300 ms)
+    # per env step, learning from 5k steps on, and a buffer that holds the whole run (~0.9 GB).
+    "cpu": dict(batch_size=256, learning_rate=3e-4, sac_buffer_size=300_000, sac_learning_starts=5_000,
+                sac_train_freq=1, sac_gradient_steps=1, n_envs=4, vec_env="dummy", total_steps=300_000),
+}
+"""SAC recipes by machine, applied to the keys a run does not set itself (PPO keeps the defaults,
+which train CartPole on a CPU). ``auto`` picks ``paper`` when CUDA is available, else ``cpu``."""
 VEC_ENVS = ("subproc", "dummy")
 REWARDS = ("rm", "l1-flow")
 CONFIG_FILE = "config.yaml"
@@ -36,6 +48,7 @@ class TrainConfig:
     """Everything one training run depends on; saved as ``config.yaml`` in its output folder."""
 
     env: str = field(default="cartpole", metadata=_help("agent: cartpole, ur5, or any gymnasium env id that renders rgb_array frames"))
+    preset: str = field(default="auto", metadata=_help("SAC recipe: paper (batch 2048, lr 1e-4, buffer 3M, 30k warm-up, an update per env step; for a GPU), cpu (batch 256, lr 3e-4, buffer 300k, 5k warm-up, an update per step of 4 dummy envs, 300k steps; ~1 h for a UR5e dance on 2 cores) or auto (paper with CUDA, else cpu); flags and YAML keys given win"))
     algo: str = field(default="auto", metadata=_help("ppo, sac, or auto: PPO for discrete actions, SAC for continuous ones"))
     music: str = field(default="demo-out/corpus/music", metadata=_help("folder of audio files to dance to"))
     store: str = field(default="demo-out/store", metadata=_help("extracted store whose manifest says which songs are train/test (used when it exists)"))
@@ -65,7 +78,7 @@ class TrainConfig:
     sac_learning_starts: int = field(default=30_000, metadata=_help("SAC: env steps before learning starts"))
     sac_train_freq: int = field(default=1, metadata=_help("SAC: env steps between updates"))
     sac_gradient_steps: int = field(default=1, metadata=_help("SAC: gradient steps per update"))
-    save_replay_buffer: bool = field(default=True, metadata=_help("SAC: save the replay buffer with each checkpoint so that --resume continues exactly"))
+    save_replay_buffer: bool = field(default=False, metadata=_help("SAC: save the replay buffer with the checkpoints (only the newest is kept; the whole buffer's size, 1.3 GB at 300k, 13 GB at 3M) so that --resume continues exactly; without it a resumed run refills the buffer"))
     torch_threads: int = field(default=1, metadata=_help("torch CPU threads of the learner"))
     device: str = field(default="auto", metadata=_help("torch device of the learner: auto, cpu or cuda"))
 
@@ -74,6 +87,8 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise `ConfigError` naming the first bad field."""
+        if self.preset not in ("auto", *PRESETS):
+            raise ConfigError(f"preset must be one of auto, {', '.join(PRESETS)}, got {self.preset!r}")
         if self.algo not in ALGORITHMS:
             raise ConfigError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
         if self.vec_env not in VEC_ENVS:
@@ -134,6 +149,21 @@ class TrainConfig:
     def load(cls, path: str | Path) -> TrainConfig:
         """Read a YAML file of config keys (a subset is fine: the rest keep their defaults)."""
         return cls.from_dict(load_yaml(path))
+
+
+def resolve_preset(values: dict[str, Any], algo: str, cuda: bool) -> dict[str, Any]:
+    """``values`` (the keys a run set itself) with its preset's SAC settings filled in where unset,
+    and ``preset`` resolved from ``auto`` to the one used. ``algo`` is the run's algorithm."""
+    name = values.get("preset", "auto")
+    if name == "auto":
+        name = "paper" if cuda else "cpu"
+    if name not in PRESETS:
+        raise ConfigError(f"preset must be one of auto, {', '.join(PRESETS)}, got {name!r}")
+    filled = dict(values, preset=name)
+    if algo == "sac":
+        for key, value in PRESETS[name].items():
+            filled.setdefault(key, value)
+    return filled
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:

@@ -32,8 +32,8 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 from tqdm import tqdm
 
-from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig, load_yaml
-from clients.rl.envs import SHORT_NAMES, make_dance_env
+from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig, load_yaml, resolve_preset
+from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
 from clients.rl.local_reward import LocalRewardModel, reward_scorer
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
@@ -170,9 +170,48 @@ class DanceProgress(BaseCallback):
         self._bar.close()
 
 
+class KeepLatestReplayBuffer(CheckpointCallback):
+    """SB3's checkpoints, keeping only the newest replay buffer: each copy of a full SAC buffer
+    takes gigabytes (3M transitions of a 539-d observation: ~13 GB), and --resume reads only the newest."""
+
+    def _on_step(self) -> bool:
+        keep = super()._on_step()
+        if self.save_replay_buffer and self.n_calls % self.save_freq == 0:
+            newest = self._checkpoint_path("replay_buffer_", extension="pkl")
+            for old in Path(self.save_path).glob("model_replay_buffer_*_steps.pkl"):
+                if old.name != Path(newest).name:
+                    old.unlink()
+        return keep
+
+
+def check_out_folder(out: Path, resume: bool) -> None:
+    """Refuse to start a new run over an earlier one's files (it would mix their checkpoints)."""
+    if resume or not out.exists():
+        return
+    earlier = [name for name in (CONFIG_FILE, "model.zip", "checkpoints") if (out / name).exists()]
+    if earlier:
+        raise TrainError(f"{out} already holds a run ({', '.join(earlier)}): continue it with --resume, "
+                         "or give another --out")
+
+
+def save_interrupted(model: BaseAlgorithm, out: Path, algo: str, with_buffer: bool) -> Path:
+    """A checkpoint of the model where Ctrl-C stopped it (and its replay buffer), for --resume."""
+    path = out / "checkpoints" / f"model_{model.num_timesteps}_steps.zip"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    if algo == "sac" and with_buffer:
+        for old in path.parent.glob("model_replay_buffer_*_steps.pkl"):
+            old.unlink()
+        model.save_replay_buffer(path.parent / f"model_replay_buffer_{model.num_timesteps}_steps.pkl")
+    return path
+
+
 def train(config: TrainConfig, resume: bool = False) -> Path:
-    """Train (or continue) the run in ``config.out_dir``; returns the final model's path."""
+    """Train (or continue) the run in ``config.out_dir``; returns the final model's path.
+
+    Ctrl-C saves a checkpoint at the step it stopped (then raises `KeyboardInterrupt`)."""
     out = config.out_dir
+    check_out_folder(out, resume)
     checkpoint = latest_checkpoint(out) if resume else None
     if resume and checkpoint is None:
         raise TrainError(f"nothing to resume: no checkpoints in {out / 'checkpoints'}")
@@ -192,19 +231,25 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
             model = make_model(config, venv, algo)
         config.save(out)
         remaining = config.total_steps - model.num_timesteps
+        with_buffer = algo == "sac" and config.save_replay_buffer
         if remaining > 0:
-            checkpoints = CheckpointCallback(
+            checkpoints = KeepLatestReplayBuffer(
                 save_freq=max(config.checkpoint_every // config.n_envs, 1),
                 save_path=str(out / "checkpoints"),
                 name_prefix="model",
-                save_replay_buffer=algo == "sac" and config.save_replay_buffer,
+                save_replay_buffer=with_buffer,
             )
-            model.learn(
-                total_timesteps=remaining,
-                callback=CallbackList([checkpoints, DanceProgress(config.total_steps)]),
-                reset_num_timesteps=checkpoint is None,
-                tb_log_name=algo,
-            )
+            try:
+                model.learn(
+                    total_timesteps=remaining,
+                    callback=CallbackList([checkpoints, DanceProgress(config.total_steps)]),
+                    reset_num_timesteps=checkpoint is None,
+                    tb_log_name=algo,
+                )
+            except KeyboardInterrupt:
+                saved = save_interrupted(model, out, algo, with_buffer)
+                tqdm.write(f"interrupted at step {model.num_timesteps}: saved {saved}")
+                raise
         final = out / "model.zip"
         model.save(final)
         return final
@@ -213,6 +258,16 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         client.close()
         if flow is not None:
             flow.close()
+
+
+def parse_bool(text: str) -> bool:
+    """``1/true/yes/on`` or ``0/false/no/off`` (any case); anything else is an error, not False."""
+    word = text.strip().lower()
+    if word in ("1", "true", "yes", "on"):
+        return True
+    if word in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
 def _flag_type(annotation: Any):
@@ -240,7 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
         shown = ",".join(map(str, default)) if isinstance(default, list) else default
         if hints[f.name] is bool:
-            kind = dict(type=lambda t: t.lower() in ("1", "true", "yes"), metavar="BOOL")
+            kind = dict(type=parse_bool, metavar="BOOL")
         else:
             kind = dict(type=_flag_type(hints[f.name]))
         # SUPPRESS: only flags actually given reach the namespace, so "--flow-url none" can clear a YAML value.
@@ -266,7 +321,23 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if args.config:
         values.update(load_yaml(args.config))
     values.update(cli)
-    return TrainConfig.from_dict(values)
+    return TrainConfig.from_dict(resolve_preset(values, algorithm_hint(values), torch.cuda.is_available()))
+
+
+def algorithm_hint(values: dict[str, Any]) -> str:
+    """The algorithm a run of these config keys will use, known before its envs are made: the
+    ``algo`` key, or for ``auto`` the one its env's action space picks (unknown envs: ``auto``)."""
+    algo = values.get("algo", "auto")
+    if algo != "auto":
+        return algo
+    try:
+        env = gym.make(resolve_env_id(values.get("env", TrainConfig.env)))
+    except Exception:  # an env that cannot be made is reported, with its reason, when the run makes it
+        return "auto"
+    try:
+        return algorithm_for(TrainConfig(algo="auto"), env.action_space)
+    finally:
+        env.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -279,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted; continue with --resume from the last checkpoint", file=sys.stderr)
+        print("interrupted; continue with --resume (the same --out)", file=sys.stderr)
         return 130
     print(f"wrote {final}")
     return 0

@@ -114,7 +114,7 @@ def test_reward_model_in_process_trains_without_any_service(model_dir, music_dir
     assert TrainConfig.load(out / "config.yaml").reward_model == str(model_dir)
     assert "dance/similarity" in tensorboard_tags(out / "tb")
 
-    assert train.main(["cartpole", "--reward-model", str(tmp_path / "missing"), "--music", str(music_dir), "--out", str(out)]) == 2
+    assert train.main(["cartpole", "--reward-model", str(tmp_path / "missing"), "--music", str(music_dir), "--out", str(tmp_path / "other")]) == 2
     err = capsys.readouterr().err
     assert "cannot load the reward model" in err and "Traceback" not in err
     with pytest.raises(ConfigError, match="reward_model"):
@@ -125,11 +125,14 @@ def test_any_gym_env_trains_with_sac_through_the_services(reward_url, music_dir,
     out = tmp_path / "pendulum"
     args = ["--env", "Pendulum-v1", "--reward-url", reward_url, "--music", str(music_dir), "--out", str(out), "--n-envs", "2",
             "--vec-env", "dummy", "--frame-size", "32", "--total-steps", "200", "--sac-learning-starts", "100",
-            "--batch-size", "32", "--sac-buffer-size", "1000", "--net-arch", "32,32", "--checkpoint-every", "100"]
+            "--batch-size", "32", "--sac-buffer-size", "1000", "--net-arch", "32,32", "--checkpoint-every", "100",
+            "--save-replay-buffer", "yes"]
     assert train.main(args) == 0
     model = SAC.load(out / "model.zip")
     assert model.num_timesteps == 200 and model.observation_space.shape == (512 + 3,)
-    assert (out / "checkpoints" / "model_replay_buffer_200_steps.pkl").is_file()
+    # Checkpoints at 100 and 200 steps; only the newest replay buffer is kept (each is the whole buffer).
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
+        "model_100_steps.zip", "model_200_steps.zip", "model_replay_buffer_200_steps.pkl"]
 
 
 @pytest.mark.robosuite
