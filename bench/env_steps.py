@@ -67,7 +67,7 @@ class EnvStepsConfig:
     quick: bool = False
 
 
-def make_venv(agent: str, config: EnvStepsConfig, tracks: list[tuple[str, int]]):
+def make_venv(agent: str, config: EnvStepsConfig, tracks: list[tuple[str, int]], env_options: dict | None = None):
     """The agent's VecEnv, as clients.rl.train makes it."""
     import functools
 
@@ -76,7 +76,7 @@ def make_venv(agent: str, config: EnvStepsConfig, tracks: list[tuple[str, int]])
     from clients.rl.envs import make_dance_env
 
     n = config.cartpole_envs if agent == "cartpole" else config.ur5_envs
-    make = functools.partial(make_dance_env, agent, tracks=tracks, frame_size=config.frame_size)
+    make = functools.partial(make_dance_env, agent, tracks=tracks, frame_size=config.frame_size, env_options=env_options)
     vec_cls = SubprocVecEnv if config.vec_env == "subproc" and n > 1 else DummyVecEnv
     venv = vec_cls([make] * n)
     venv.seed(0)
@@ -126,6 +126,8 @@ def agent_rows(agent: str, config: EnvStepsConfig, urls: tuple[str, str], local:
         }
         rows, alone = [], None
         try:
+            if agent == "ur5":
+                rows += ur5_reference_rows(config, library.episodes(), progress)
             for mode in MODES:
                 progress(f"{agent}: {mode}")
                 measured = steps_per_second(wrappers[mode](), config.timing)
@@ -136,6 +138,43 @@ def agent_rows(agent: str, config: EnvStepsConfig, urls: tuple[str, str], local:
                 ])
         finally:
             venv.close()
+    return rows
+
+
+def ur5_reference_rows(config: EnvStepsConfig, tracks: list[tuple[str, int]], progress: Callable[[str], None]) -> list[list[str]]:
+    """Where a UR5e step's time goes: robosuite's step with no frame (physics, 8 substeps of
+    0.002 s, and its Python controller), and the step with MuJoCo's photoreal frame."""
+    rows = []
+    venv = make_venv("ur5", config, tracks, {"renderer": "mujoco"})
+    try:
+        progress("ur5: MuJoCo renderer")
+        measured = steps_per_second(venv, config.timing)
+        rows.append(["ur5", str(venv.num_envs), f"{config.frame_size}px", "simulator, MuJoCo renderer (renderer=mujoco)",
+                     fmt(measured.rate), fmt(1e3 * venv.num_envs / measured.rate, 2), "-", measured.describe()])
+    finally:
+        venv.close()
+    from clients.rl.envs.ur5e import DancingUR5eEnv
+
+    env = DancingUR5eEnv(frame_size=config.frame_size)
+    try:
+        env.reset(seed=0)
+        stage, rng = env._stage, np.random.default_rng(0)
+        low, high = stage.action_spec
+
+        def window(seconds: float) -> float:
+            import time
+
+            steps, start = 0, time.perf_counter()
+            while (elapsed := time.perf_counter() - start) < seconds:
+                stage.step(rng.uniform(low, high))
+                steps += 1
+            return steps / elapsed
+
+        progress("ur5: robosuite step, no frame")
+        measured = windows_until_stable(window, config.timing)
+        rows.append(["ur5", "1", "-", "robosuite step alone, no frame", fmt(measured.rate), fmt(1e3 / measured.rate, 2), "-", measured.describe()])
+    finally:
+        env.close()
     return rows
 
 
@@ -150,7 +189,7 @@ def run(config: EnvStepsConfig, out: Path | None, command: str) -> None:
         local = LocalRewardModel(model_dir)
         with ServiceProcess("services.reward", {"model_dir": str(model_dir)}, workdir / "reward.log") as reward_url, \
                 ServiceProcess("services.flow", {}, workdir / "flow.log") as flow_url, \
-                tqdm(total=len(config.agents) * len(MODES), desc="env steps", unit="row", file=sys.stderr) as bar:
+                tqdm(total=len(config.agents) * len(MODES) + 2 * ("ur5" in config.agents), desc="env steps", unit="row", file=sys.stderr) as bar:
 
             def progress(label: str) -> None:
                 bar.set_postfix_str(label)
@@ -162,7 +201,8 @@ def run(config: EnvStepsConfig, out: Path | None, command: str) -> None:
         report_header("Training env steps per second: reward path through the services vs in-process vs simulator alone", command, config, machine),
         f"Random actions; every dancer draws its {config.frame_size}x{config.frame_size} frame inside `step` (part of the simulator "
         f"figure). VecEnv: {config.vec_env} (clients.rl.train defaults to subproc). Services: default settings, each its own process on "
-        "loopback, protobuf. `vs alone`: steps/s divided by the simulator-alone steps/s.\n",
+        "loopback, protobuf. `vs alone`: steps/s divided by the simulator-alone steps/s. The UR5e draws its frames from its "
+        "geom poses (renderer=silhouettes) unless the row says otherwise.\n",
         markdown_table(["agent", "envs", "frame", "mode", "env steps/s", "ms per vector step", "vs alone", "windows"], rows),
     ])
     write_report(text, out, config, machine, command)
@@ -175,7 +215,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[EnvStepsConfig, Path | None]
     parser.add_argument("--agents", type=lambda text: tuple(a for a in text.split(",") if a), default=defaults.agents,
                         help=f"comma-separated agents from {', '.join(AGENTS)} (default %(default)s; ur5 needs robosuite with EGL)")
     parser.add_argument("--cartpole-envs", type=int, default=defaults.cartpole_envs, help="CartPole envs in the VecEnv (default %(default)s)")
-    parser.add_argument("--ur5-envs", type=int, default=defaults.ur5_envs, help="UR5e envs in the VecEnv (default %(default)s; each renders with software EGL)")
+    parser.add_argument("--ur5-envs", type=int, default=defaults.ur5_envs, help="UR5e envs in the VecEnv (default %(default)s)")
     parser.add_argument("--vec-env", choices=("subproc", "dummy"), default=defaults.vec_env, help="one process per env, or all in this one (default %(default)s, as training)")
     parser.add_argument("--frame-size", type=int, default=defaults.frame_size, help="side of the dancers' frames, px (default %(default)s)")
     add_timing_flags(parser, defaults.timing)

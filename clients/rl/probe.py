@@ -136,17 +136,12 @@ def posing_env(frame_size: int) -> DancingUR5eEnv:
     return env
 
 
-def arm_rest_pose(env: DancingUR5eEnv) -> np.ndarray:
-    """robosuite's default UR5e arm pose ``(6,)`` radians, which the env's resets add noise to."""
-    return np.asarray(env._robot.init_qpos, dtype=np.float64)
-
-
 def arm_dance(offsets: Callable[[int], np.ndarray]) -> Dance:
     """The arm posed at the default pose plus ``offsets(frames)`` ``(T, 6)`` radians, drawn without physics."""
 
     def perform(frames: int, frame_size: int) -> tuple[np.ndarray, np.ndarray, int]:
         env = posing_env(frame_size)
-        joints = arm_rest_pose(env) + offsets(frames)
+        joints = env.rest_pose + offsets(frames)
         video, below = [], 0
         for pose in joints:
             video.append(env.draw_pose(pose))

@@ -8,7 +8,8 @@ Every dancer renders its frame inside `step` (``info["frame"]``), reports ``pena
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 # triton, which torch imports lazily (e.g. when SB3 builds its optimizers), segfaults when its
 # native libraries load after those of software EGL (MuJoCo rendering; both bring LLVM). Load it
@@ -41,16 +42,18 @@ def make_dance_env(
     tracks: Sequence[tuple[str, int]] | None = None,
     frame_size: int | tuple[int, int] = DEFAULT_FRAME_SIZE,
     max_steps: int = MAX_EPISODE_STEPS,
+    env_options: Mapping[str, Any] | None = None,
 ) -> gym.Env:
     """Make ``env_id`` (a flowdance id, a short name, or any gymnasium id that renders ``rgb_array``)
     as a dancer to ``tracks`` (``(track_id, frames)`` pairs), episodes of at most ``max_steps``.
 
-    Raises ``gymnasium.error.Error`` for an unknown id and ``ValueError`` for an env that cannot
+    ``env_options`` go to a flowdance env's constructor (e.g. ``{"renderer": "mujoco"}`` for the
+    UR5e's photoreal frames). Raises ``gymnasium.error.Error`` for an unknown id and ``ValueError`` for an env that cannot
     render frames.
     """
     env_id = resolve_env_id(env_id)
     if env_id in (CARTPOLE_ID, UR5E_ID):
-        env = gym.make(env_id, frame_size=frame_size, max_episode_steps=max_steps)
+        env = gym.make(env_id, frame_size=frame_size, max_episode_steps=max_steps, **(env_options or {}))
     else:
         env = FramesInInfo(gym.make(env_id, render_mode="rgb_array", max_episode_steps=max_steps), frame_size)
     return MusicEpisodes(env, tracks, max_steps)

@@ -175,6 +175,11 @@ class DancingUR5eEnv(gym.Env):
         self._renderer.close()
         self._stage.close()
 
+    @property
+    def rest_pose(self) -> np.ndarray:
+        """robosuite's default arm pose ``(6,)`` in radians, which `reset` adds noise to."""
+        return np.asarray(self._robot.init_qpos, dtype=np.float64).copy()
+
     def draw_pose(self, joint_positions: np.ndarray) -> np.ndarray:
         """The frame ``(H, W, 3)`` uint8 of the arm posed at ``joint_positions`` ``(6,)`` (radians),
         without physics: for scripted dances. The next `reset` restores a simulated state."""

@@ -118,7 +118,7 @@ def test_arm_keys_to_the_right_sway_the_gripper_to_the_right_of_the_image():
     grip = sim.model.site_name2id("gripper0_right_grip_site")
     sideways = {}
     for side in (-1, 1):
-        env.draw_pose(probe.arm_rest_pose(env) + side * probe.ARM_KEY)
+        env.draw_pose(env.rest_pose + side * probe.ARM_KEY)
         sideways[side] = sim.data.site_xpos[grip][1]  # the front camera looks along -x: image right is +y
     assert sideways[1] > 0.05 and sideways[-1] < -0.05
 

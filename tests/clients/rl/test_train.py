@@ -55,6 +55,51 @@ def test_yaml_overrides_defaults_and_the_command_line_overrides_yaml(tmp_path):
         train.config_from_args(train.build_parser().parse_args(["--config", str(path)]))
 
 
+def _config(*argv):
+    return train.config_from_args(train.build_parser().parse_args(list(argv)))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the preset picked on a machine without CUDA")
+def test_sac_runs_take_the_cpu_preset_without_a_gpu_and_flags_win():
+    config = _config("ur5")
+    assert config.preset == "cpu"
+    assert (config.batch_size, config.learning_rate, config.sac_buffer_size, config.sac_learning_starts) == (256, 3e-4, 300_000, 5_000)
+    assert (config.n_envs, config.vec_env, config.total_steps) == (4, "dummy", 300_000)
+    flagged = _config("ur5", "--batch-size", "512", "--n-envs", "2")
+    assert (flagged.batch_size, flagged.n_envs, flagged.sac_buffer_size) == (512, 2, 300_000)
+    # PPO keeps the defaults (the paper's batch trains CartPole on a CPU); the preset is still recorded.
+    cartpole = _config("cartpole")
+    assert (cartpole.preset, cartpole.batch_size, cartpole.n_envs, cartpole.total_steps) == ("cpu", 2048, 4, 1_000_000)
+
+
+def test_the_paper_preset_is_the_papers_sac():
+    config = _config("ur5", "--preset", "paper")
+    assert (config.batch_size, config.learning_rate, config.sac_buffer_size, config.sac_learning_starts) == (2048, 1e-4, 3_000_000, 30_000)
+    assert (config.sac_train_freq, config.sac_gradient_steps, config.preset) == (1, 1, "paper")
+    from clients.rl.config import resolve_preset
+
+    assert resolve_preset({"env": "ur5"}, "sac", cuda=True)["batch_size"] == 2048
+    assert resolve_preset({"env": "ur5"}, "sac", cuda=False)["batch_size"] == 256
+    with pytest.raises(ConfigError, match="preset must be one of auto, paper, cpu"):
+        _config("ur5", "--preset", "gpu")
+
+
+def test_unclear_booleans_are_refused(capsys):
+    assert _config("ur5", "--save-replay-buffer", "on").save_replay_buffer is True
+    assert _config("ur5", "--save-replay-buffer", "No").save_replay_buffer is False
+    with pytest.raises(SystemExit):
+        _config("ur5", "--save-replay-buffer", "maybe")
+    assert "expected true or false, got 'maybe'" in capsys.readouterr().err
+
+
+def test_a_new_run_refuses_a_folder_that_holds_one(tmp_path, capsys):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.yaml").write_text("env: cartpole\n")
+    assert train.main(["cartpole", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "already holds a run (config.yaml)" in err and "--resume" in err
+
+
 def test_bad_values_are_reported_without_a_traceback(capsys, tmp_path):
     assert train.main(["cartpole", "--n-envs", "0"]) == 2
     assert "n_envs must be >= 1" in capsys.readouterr().err
@@ -145,3 +190,34 @@ def test_ur5_trains_end_to_end_with_sac(reward_url, music_dir, tmp_path):
     model = SAC.load(out / "model.zip")
     assert model.num_timesteps == 120 and model.action_space.shape == (7,)
     assert model.observation_space.shape == (512 + 27,)
+
+
+def test_ctrl_c_saves_a_checkpoint_and_resume_continues_from_it(model_dir, music_dir, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "stopped"
+    # A real process and a real SIGINT (what Ctrl-C sends), part-way through a run too long to finish.
+    args = [sys.executable, "-m", "clients.rl.train", "--env", "Pendulum-v1", "--reward-model", str(model_dir),
+            "--music", str(music_dir), "--out", str(out), "--n-envs", "2", "--frame-size", "32",
+            "--total-steps", "1000000", "--sac-learning-starts", "50", "--batch-size", "16", "--sac-buffer-size", "2000",
+            "--net-arch", "16,16", "--checkpoint-every", "1000000", "--save-replay-buffer", "true"]
+    process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    deadline = time.monotonic() + 120
+    while not (out / "config.yaml").exists() and time.monotonic() < deadline:  # written just before learning starts
+        time.sleep(0.2)
+    time.sleep(3.0)
+    process.send_signal(signal.SIGINT)
+    printed, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err[-2000:]
+    assert "interrupted at step" in printed and "--resume" in err
+    saved = train.latest_checkpoint(out)
+    steps = int(saved.stem.split("_")[1])
+    assert steps > 50 and steps % 2 == 0  # a vector step of 2 envs at a time, well past the warm-up
+    assert (out / "checkpoints" / f"model_replay_buffer_{steps}_steps.pkl").is_file()
+    assert not (out / "model.zip").exists()
+    assert train.main(["--resume", "--out", str(out), "--reward-model", str(model_dir), "--total-steps", str(steps + 20)]) == 0
+    assert SAC.load(out / "model.zip").num_timesteps == steps + 20
