@@ -54,7 +54,8 @@ class Performance:
     ``info["speed"]`` (UR5e joint-velocity norm, CartPole cart + pole-tip speed, MuJoCo joint
     velocities; ``speed_source`` "env kinematics"), else the mean flow magnitude in px/frame; similarity ``(T - 1,)`` reward-model similarity of each step's frame pair;
     ``restarts``: frames at which the agent's episode ended early (e.g. CartPole left the view)
-    and it was put back to continue the song.
+    and it was put back to continue the song; ``penalised``: steps on which the env gave its
+    penalty (UR5e: a link below the base; CartPole: leaving the view).
     """
 
     frames: np.ndarray
@@ -64,6 +65,7 @@ class Performance:
     similarity: np.ndarray
     restarts: list[int]
     audio: Path
+    penalised: int = 0
     fps: float = FPS
 
     def kinematic_beats(self) -> np.ndarray:
@@ -84,6 +86,8 @@ class Performance:
             "speed_source": self.speed_source,
             "similarity_mean": float(np.mean(self.similarity)) if len(self.similarity) else float("nan"),
             "restarts": list(self.restarts),
+            "penalised_steps": int(self.penalised),
+            "penalised_fraction": self.penalised / max(len(self.frames) - 1, 1),
         }
 
 
@@ -113,7 +117,7 @@ def perform(
     if frames_total < 2:
         raise DanceError(f"{audio} is too short to dance to ({frames_total} music frames)")
     env = make_dance_env(env_id, tracks=[(info.track_id, frames_total)], frame_size=video_size, max_steps=frames_total - 1)
-    frames, speeds, restarts = [], [], []
+    frames, speeds, restarts, penalised = [], [], [], 0
     try:
         state, step_info = env.reset(seed=seed, options={"track_id": info.track_id, "start": 0})
         frames.append(step_info["frame"])
@@ -124,6 +128,7 @@ def perform(
             state, _, terminated, truncated, step_info = env.step(action[0])
             frames.append(step_info["frame"])
             speeds.append(step_info.get("speed"))
+            penalised += step_info.get("penalty", 0.0) < 0
             if terminated and music_frame < frames_total - 1:
                 restarts.append(music_frame)
                 state, _ = env.reset(options={"track_id": info.track_id, "start": music_frame})
@@ -135,7 +140,8 @@ def perform(
         speed, source = np.asarray(speeds, dtype=np.float64), "env kinematics"
     else:
         speed, source = flow_speed(small), "mean flow magnitude (px/frame)"
-    return Performance(video, speed, source, _trimmed(music, frames_total), frame_similarity(client, small, info.track_id), restarts, audio)
+    return Performance(video, speed, source, _trimmed(music, frames_total), frame_similarity(client, small, info.track_id), restarts, audio,
+                       penalised)
 
 
 def flow_speed(frames: np.ndarray) -> np.ndarray:

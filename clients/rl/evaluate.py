@@ -399,6 +399,11 @@ def method_rows(method: Method, records: Sequence[dict[str, Any]], songs: Sequen
         r["l1_to_human_mean"] = float(np.mean(l1)) if own_row and l1 else None
         if own_row and r["status"] == "ok":
             extra = f"RM similarity {r['similarity_mean']:.3f}" + (f", L1 to human flow {r['l1_to_human_mean']:.3f} px/frame" if l1 else "")
+            # Results cached by an older version did not count penalties: leave them out, not as zeros.
+            penalised = [x["penalised_fraction"] for x in records if "penalised_fraction" in x]
+            if penalised:
+                r["penalised_fraction"] = float(np.mean(penalised))
+                extra += f", penalty on {100 * r['penalised_fraction']:.1f}% of steps"
             restarts = np.mean([len(x["restarts"]) for x in records])
             if restarts:
                 # Each restart puts the agent back at rest: a speed minimum the policy did not dance.

@@ -113,3 +113,20 @@ def test_video_and_plot_writers_on_a_known_performance(music_dir, tmp_path):
     decoded = np.frombuffer(first, np.uint8).reshape(16, 16, 3)
     assert abs(int(decoded[8, 8, 0]) - 200) < 20 and decoded[0, 0, 0] < 20
     assert plot_speed(performance, tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_penalised_steps_are_the_steps_the_env_punished(reward_client, music_dir):
+    class PushRight:
+        """Always pushes the cart right: it leaves the view (-1, episode over) again and again."""
+
+        def predict(self, observation, deterministic=True):
+            return np.ones(len(observation), dtype=np.int64), None
+
+    performance = dance.perform(PushRight(), "cartpole", music_dir / "mBR0.wav", client=reward_client,
+                                frame_size=32, video_size=32, progress=False)
+    scores = performance.scores()
+    # From rest, 1 s of pushing takes the cart 2.4 m to the edge: several restarts in the song.
+    assert len(performance.restarts) >= 2
+    # Every restart followed a step that left the view; the song's last step may leave it too.
+    assert len(performance.restarts) <= scores["penalised_steps"] <= len(performance.restarts) + 1
+    assert scores["penalised_fraction"] == pytest.approx(scores["penalised_steps"] / (len(performance.frames) - 1))

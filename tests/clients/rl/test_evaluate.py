@@ -249,3 +249,8 @@ def test_ur5_table_reports_the_bpm_control_scored_on_joint_velocities(store, mus
     # Its speed dips where the command changes, on its own song's beats: another song's fit worse.
     own, other = rows["BPM-based control"], rows["BPM-based control vs other song"]
     assert own["scores"]["beat"]["align"]["mean"] > other["scores"]["beat"]["align"]["mean"]
+    # Each dance counts the steps the env penalised (a link below the base), as a share of its steps.
+    for r in records:
+        assert 0 <= r["penalised_steps"] <= r["frames"] - 1
+        assert r["penalised_fraction"] == pytest.approx(r["penalised_steps"] / (r["frames"] - 1))
+    assert 0.0 <= own["penalised_fraction"] <= 1.0 and "% of steps" in own["note"]
