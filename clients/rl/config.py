@@ -20,16 +20,21 @@ from dance.data.store import SPLITS
 ALGORITHMS = ("auto", "ppo", "sac")
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's SAC (supplement): what the dataclass defaults are.
-    "paper": dict(batch_size=2048, learning_rate=1e-4, sac_buffer_size=3_000_000, sac_learning_starts=30_000,
+    "paper": dict(algo="sac", batch_size=2048, learning_rate=1e-4, sac_buffer_size=3_000_000, sac_learning_starts=30_000,
                   sac_train_freq=1, sac_gradient_steps=1),
-    # SAC that trains a UR5e dance on 2 CPU cores in about an hour: one gradient step at batch 256
-    # (~22 ms on one thread) per vectorised step of 4 envs instead of one at batch 2048 (~300 ms)
-    # per env step, learning from 5k steps on, and a buffer that holds the whole run (~0.9 GB).
-    "cpu": dict(batch_size=256, learning_rate=3e-4, sac_buffer_size=300_000, sac_learning_starts=5_000,
-                sac_train_freq=1, sac_gradient_steps=1, n_envs=4, vec_env="dummy", total_steps=300_000),
+    # What trained a UR5e dance on 2 CPU cores fastest: PPO over 8 envs in one process (~180 env
+    # steps/s with the reward model in-process), short rollouts so the policy updates every 2k steps.
+    # SAC at batch 256 with one update per 4 env steps ran ~80 steps/s and at 100k steps still
+    # spent a fifth of its steps below the base (see the README's results).
+    "cpu": dict(algo="ppo", n_envs=8, vec_env="dummy", ppo_n_steps=256, batch_size=256, learning_rate=3e-4,
+                total_steps=300_000,
+                # For a run that asks for --algo sac: a buffer the run fits in (1.3 GB), not 3M (13 GB).
+                sac_buffer_size=300_000, sac_learning_starts=5_000),
 }
-"""SAC recipes by machine, applied to the keys a run does not set itself (PPO keeps the defaults,
-which train CartPole on a CPU). ``auto`` picks ``paper`` when CUDA is available, else ``cpu``."""
+"""Training recipes for agents with continuous actions (the paper trains those with SAC), applied
+to the keys a run does not set itself. Agents with discrete actions (CartPole) keep the defaults:
+the paper's PPO, which trains them on a CPU. ``auto`` picks ``paper`` when CUDA is available, else
+``cpu``."""
 VEC_ENVS = ("subproc", "dummy")
 REWARDS = ("rm", "l1-flow")
 CONFIG_FILE = "config.yaml"
@@ -48,7 +53,7 @@ class TrainConfig:
     """Everything one training run depends on; saved as ``config.yaml`` in its output folder."""
 
     env: str = field(default="cartpole", metadata=_help("agent: cartpole, ur5, or any gymnasium env id that renders rgb_array frames"))
-    preset: str = field(default="auto", metadata=_help("SAC recipe: paper (batch 2048, lr 1e-4, buffer 3M, 30k warm-up, an update per env step; for a GPU), cpu (batch 256, lr 3e-4, buffer 300k, 5k warm-up, an update per step of 4 dummy envs, 300k steps; ~1 h for a UR5e dance on 2 cores) or auto (paper with CUDA, else cpu); flags and YAML keys given win"))
+    preset: str = field(default="auto", metadata=_help("recipe for continuous-action agents (UR5e): paper (SAC, batch 2048, lr 1e-4, buffer 3M, 30k warm-up, an update per env step; for a GPU), cpu (PPO, 8 envs in this process, rollouts of 256 steps, batch 256, lr 3e-4, 300k steps: ~30 min for a UR5e dance on 2 cores) or auto (paper with CUDA, else cpu); flags and YAML keys given win; discrete-action agents (CartPole) keep the PPO defaults"))
     algo: str = field(default="auto", metadata=_help("ppo, sac, or auto: PPO for discrete actions, SAC for continuous ones"))
     music: str = field(default="demo-out/corpus/music", metadata=_help("folder of audio files to dance to"))
     store: str = field(default="demo-out/store", metadata=_help("extracted store whose manifest says which songs are train/test (used when it exists)"))
@@ -151,16 +156,16 @@ class TrainConfig:
         return cls.from_dict(load_yaml(path))
 
 
-def resolve_preset(values: dict[str, Any], algo: str, cuda: bool) -> dict[str, Any]:
-    """``values`` (the keys a run set itself) with its preset's SAC settings filled in where unset,
-    and ``preset`` resolved from ``auto`` to the one used. ``algo`` is the run's algorithm."""
+def resolve_preset(values: dict[str, Any], continuous: bool, cuda: bool) -> dict[str, Any]:
+    """``values`` (the keys a run set itself) with its preset's settings filled in where unset, for
+    an agent with ``continuous`` actions, and ``preset`` resolved from ``auto`` to the one used."""
     name = values.get("preset", "auto")
     if name == "auto":
         name = "paper" if cuda else "cpu"
     if name not in PRESETS:
         raise ConfigError(f"preset must be one of auto, {', '.join(PRESETS)}, got {name!r}")
     filled = dict(values, preset=name)
-    if algo == "sac":
+    if continuous:
         for key, value in PRESETS[name].items():
             filled.setdefault(key, value)
     return filled

@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import os
 import re
+import signal
 import sys
 import time
 import types
@@ -321,28 +322,28 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if args.config:
         values.update(load_yaml(args.config))
     values.update(cli)
-    return TrainConfig.from_dict(resolve_preset(values, algorithm_hint(values), torch.cuda.is_available()))
+    continuous = bool(has_continuous_actions(values.get("env", TrainConfig.env)))
+    return TrainConfig.from_dict(resolve_preset(values, continuous, torch.cuda.is_available()))
 
 
-def algorithm_hint(values: dict[str, Any]) -> str:
-    """The algorithm a run of these config keys will use, known before its envs are made: the
-    ``algo`` key, or for ``auto`` the one its env's action space picks (unknown envs: ``auto``)."""
-    algo = values.get("algo", "auto")
-    if algo != "auto":
-        return algo
+def has_continuous_actions(env: str) -> bool | None:
+    """Whether the agent ``env`` (a short name or gymnasium id) acts in a Box space; None when it
+    cannot be made here (the run reports why when it makes its envs)."""
     try:
-        env = gym.make(resolve_env_id(values.get("env", TrainConfig.env)))
-    except Exception:  # an env that cannot be made is reported, with its reason, when the run makes it
-        return "auto"
+        made = gym.make(resolve_env_id(env))
+    except Exception:  # noqa: BLE001 - reported, with its reason, when the run makes the env
+        return None
     try:
-        return algorithm_for(TrainConfig(algo="auto"), env.action_space)
+        return isinstance(made.action_space, gym.spaces.Box)
     finally:
-        env.close()
+        made.close()
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # SIGTERM (a scheduler or `kill`) stops like Ctrl-C: with a checkpoint to --resume from.
+    previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     try:
         config = config_from_args(args)
         final = train(config, resume=args.resume)
@@ -352,6 +353,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; continue with --resume (the same --out)", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(f"wrote {final}")
     return 0
 

@@ -60,26 +60,32 @@ def _config(*argv):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the preset picked on a machine without CUDA")
-def test_sac_runs_take_the_cpu_preset_without_a_gpu_and_flags_win():
+def test_continuous_agents_take_the_cpu_preset_without_a_gpu_and_flags_win():
     config = _config("ur5")
-    assert config.preset == "cpu"
-    assert (config.batch_size, config.learning_rate, config.sac_buffer_size, config.sac_learning_starts) == (256, 3e-4, 300_000, 5_000)
-    assert (config.n_envs, config.vec_env, config.total_steps) == (4, "dummy", 300_000)
+    assert (config.preset, config.algo, config.n_envs, config.vec_env) == ("cpu", "ppo", 8, "dummy")
+    assert (config.ppo_n_steps, config.batch_size, config.learning_rate, config.total_steps) == (256, 256, 3e-4, 300_000)
     flagged = _config("ur5", "--batch-size", "512", "--n-envs", "2")
-    assert (flagged.batch_size, flagged.n_envs, flagged.sac_buffer_size) == (512, 2, 300_000)
-    # PPO keeps the defaults (the paper's batch trains CartPole on a CPU); the preset is still recorded.
+    assert (flagged.batch_size, flagged.n_envs, flagged.ppo_n_steps) == (512, 2, 256)
+    # SAC asked for on a CPU: the preset's small buffer, not the paper's 3M transitions (13 GB).
+    sac = _config("ur5", "--algo", "sac")
+    assert (sac.algo, sac.sac_buffer_size, sac.sac_learning_starts) == ("sac", 300_000, 5_000)
+    # Any gymnasium env with continuous actions is a continuous agent too.
+    assert _config("--env", "Pendulum-v1").algo == "ppo"
+    # Discrete actions keep the defaults (the paper's PPO trains CartPole on a CPU); the preset is still recorded.
     cartpole = _config("cartpole")
-    assert (cartpole.preset, cartpole.batch_size, cartpole.n_envs, cartpole.total_steps) == ("cpu", 2048, 4, 1_000_000)
+    assert (cartpole.preset, cartpole.algo, cartpole.batch_size, cartpole.n_envs, cartpole.total_steps) == ("cpu", "auto", 2048, 4, 1_000_000)
 
 
 def test_the_paper_preset_is_the_papers_sac():
     config = _config("ur5", "--preset", "paper")
-    assert (config.batch_size, config.learning_rate, config.sac_buffer_size, config.sac_learning_starts) == (2048, 1e-4, 3_000_000, 30_000)
+    assert (config.algo, config.batch_size, config.learning_rate, config.sac_buffer_size, config.sac_learning_starts) == (
+        "sac", 2048, 1e-4, 3_000_000, 30_000)
     assert (config.sac_train_freq, config.sac_gradient_steps, config.preset) == (1, 1, "paper")
     from clients.rl.config import resolve_preset
 
-    assert resolve_preset({"env": "ur5"}, "sac", cuda=True)["batch_size"] == 2048
-    assert resolve_preset({"env": "ur5"}, "sac", cuda=False)["batch_size"] == 256
+    assert resolve_preset({"env": "ur5"}, continuous=True, cuda=True)["algo"] == "sac"
+    assert resolve_preset({"env": "ur5"}, continuous=True, cuda=False)["algo"] == "ppo"
+    assert "algo" not in resolve_preset({"env": "cartpole"}, continuous=False, cuda=False)
     with pytest.raises(ConfigError, match="preset must be one of auto, paper, cpu"):
         _config("ur5", "--preset", "gpu")
 
@@ -168,7 +174,7 @@ def test_reward_model_in_process_trains_without_any_service(model_dir, music_dir
 
 def test_any_gym_env_trains_with_sac_through_the_services(reward_url, music_dir, tmp_path):
     out = tmp_path / "pendulum"
-    args = ["--env", "Pendulum-v1", "--reward-url", reward_url, "--music", str(music_dir), "--out", str(out), "--n-envs", "2",
+    args = ["--env", "Pendulum-v1", "--algo", "sac", "--reward-url", reward_url, "--music", str(music_dir), "--out", str(out), "--n-envs", "2",
             "--vec-env", "dummy", "--frame-size", "32", "--total-steps", "200", "--sac-learning-starts", "100",
             "--batch-size", "32", "--sac-buffer-size", "1000", "--net-arch", "32,32", "--checkpoint-every", "100",
             "--save-replay-buffer", "yes"]
@@ -183,7 +189,7 @@ def test_any_gym_env_trains_with_sac_through_the_services(reward_url, music_dir,
 @pytest.mark.robosuite
 def test_ur5_trains_end_to_end_with_sac(reward_url, music_dir, tmp_path):
     out = tmp_path / "ur5"
-    args = ["ur5", "--reward-url", reward_url, "--music", str(music_dir), "--out", str(out), "--n-envs", "2",
+    args = ["ur5", "--preset", "paper", "--reward-url", reward_url, "--music", str(music_dir), "--out", str(out), "--n-envs", "2",
             "--frame-size", "32", "--total-steps", "120", "--sac-learning-starts", "60", "--batch-size", "32",
             "--sac-buffer-size", "1000", "--net-arch", "32,32", "--checkpoint-every", "60"]
     assert train.main(args) == 0
@@ -201,7 +207,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues_from_it(model_dir, music
 
     out = tmp_path / "stopped"
     # A real process and a real SIGINT (what Ctrl-C sends), part-way through a run too long to finish.
-    args = [sys.executable, "-m", "clients.rl.train", "--env", "Pendulum-v1", "--reward-model", str(model_dir),
+    args = [sys.executable, "-m", "clients.rl.train", "--env", "Pendulum-v1", "--algo", "sac", "--reward-model", str(model_dir),
             "--music", str(music_dir), "--out", str(out), "--n-envs", "2", "--frame-size", "32",
             "--total-steps", "1000000", "--sac-learning-starts", "50", "--batch-size", "16", "--sac-buffer-size", "2000",
             "--net-arch", "16,16", "--checkpoint-every", "1000000", "--save-replay-buffer", "true"]
@@ -221,3 +227,16 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues_from_it(model_dir, music
     assert not (out / "model.zip").exists()
     assert train.main(["--resume", "--out", str(out), "--reward-model", str(model_dir), "--total-steps", str(steps + 20)]) == 0
     assert SAC.load(out / "model.zip").num_timesteps == steps + 20
+
+
+@pytest.mark.robosuite
+def test_ur5_trains_with_the_cpu_preset(model_dir, music_dir, tmp_path):
+    out = tmp_path / "ur5-cpu"
+    args = ["ur5", "--preset", "cpu", "--reward-model", str(model_dir), "--music", str(music_dir), "--out", str(out),
+            "--n-envs", "2", "--frame-size", "32", "--total-steps", "128", "--ppo-n-steps", "32", "--batch-size", "32",
+            "--net-arch", "16,16"]
+    assert train.main(args) == 0
+    model = PPO.load(out / "model.zip")
+    assert model.num_timesteps == 128 and model.action_space.shape == (7,)
+    saved = TrainConfig.load(out / "config.yaml")
+    assert (saved.preset, saved.algo, saved.learning_rate, saved.vec_env) == ("cpu", "ppo", 3e-4, "dummy")
