@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import shlex
+import shutil
 import signal
 import socket
 import subprocess
@@ -92,10 +93,9 @@ class Pipeline:
         """
         command = [sys.executable, "-m", *args, *service_args]
         marker = self.stages_dir / f"{name}.json"
-        if marker.exists() and all(p.exists() for p in outputs):
-            if json.loads(marker.read_text()).get("command") == args:
-                print(f"[demo] {name}: done before, skipped", flush=True)
-                return
+        if self.done(name, args, outputs):
+            print(f"[demo] {name}: done before, skipped", flush=True)
+            return
         print(f"[demo] {name}: {shlex.join(['python', '-m', *args, *service_args])}", flush=True)
         started = time.monotonic()
         # Progress bars go straight to the terminal; the exit code decides.
@@ -107,6 +107,24 @@ class Pipeline:
         if missing:
             raise DemoError(f"stage '{name}' finished but did not write {', '.join(missing)}")
         marker.write_text(json.dumps({"command": args, "seconds": round(time.monotonic() - started, 1)}))
+
+    def done(self, name: str, args: list[str], outputs: list[Path]) -> bool:
+        """Whether stage ``name`` already ran ``args`` and its outputs are still there."""
+        marker = self.stages_dir / f"{name}.json"
+        return (marker.exists() and all(p.exists() for p in outputs)
+                and json.loads(marker.read_text()).get("command") == args)
+
+    def continue_training(self, name: str, args: list[str], run: Path) -> tuple[str, ...]:
+        """Extra arguments for training stage ``name`` into ``run``: train refuses to start over an
+        earlier run, so one stopped part-way continues from its checkpoint (``--resume``) and one
+        that left no checkpoint is removed to start afresh. A finished stage is left alone."""
+        if self.done(name, args, [run / "model.zip"]):
+            return ()
+        if any((run / "checkpoints").glob("model_*_steps.zip")):
+            return ("--resume",)
+        if run.exists():
+            shutil.rmtree(run)
+        return ()
 
     def start_service(self, module: str, port: int, env: dict[str, str]) -> str:
         url = f"http://127.0.0.1:{port}"
@@ -182,15 +200,13 @@ class Pipeline:
         dancer = self.path("cartpole")
         # The reward model in this process (--reward-model): on 2 CPU cores PPO steps ~10x faster
         # than through the services, and CartPole needs about a million steps to dance.
-        self.stage("rl-train", ["clients.rl.train", "cartpole", "--store", str(store), "--music", str(corpus / "music"),
-                                "--reward-model", str(models), "--vec-env", "dummy", "--torch-threads", "1",
-                                "--out", str(dancer),
-                                "--n-envs", str(c.rl_envs), "--total-steps", str(c.rl_steps),
-                                "--ppo-n-steps", str(c.rl_n_steps), "--batch-size", str(c.rl_batch),
-                                "--frame-size", str(c.frame_size), "--seed", str(c.seed)],
-                   [dancer / "model.zip"],
-                   # A run stopped part-way continues from its checkpoint (train refuses to start over it).
-                   ("--resume",) if (dancer / "checkpoints").is_dir() and any((dancer / "checkpoints").glob("model_*_steps.zip")) else ())
+        train_args = ["clients.rl.train", "cartpole", "--store", str(store), "--music", str(corpus / "music"),
+                      "--reward-model", str(models), "--vec-env", "dummy", "--torch-threads", "1",
+                      "--out", str(dancer),
+                      "--n-envs", str(c.rl_envs), "--total-steps", str(c.rl_steps),
+                      "--ppo-n-steps", str(c.rl_n_steps), "--batch-size", str(c.rl_batch),
+                      "--frame-size", str(c.frame_size), "--seed", str(c.seed)]
+        self.stage("rl-train", train_args, [dancer / "model.zip"], self.continue_training("rl-train", train_args, dancer))
         flow_url = self.start_service("services.flow", _free_port(), {})
         reward_url = self.start_service("services.reward", _free_port(),
                                         {"FLOWDANCE_MODEL_DIR": str(models), "FLOWDANCE_FLOW_URL": flow_url})
