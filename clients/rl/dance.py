@@ -26,7 +26,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from tqdm import tqdm
 
 from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig
-from clients.rl.envs import make_dance_env
+from clients.rl.envs import UR5E_ID, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy
 from clients.rl.music_library import LibraryTrack, MusicLibrary
@@ -102,12 +102,14 @@ def perform(
     seed: int = 0,
     deterministic: bool = True,
     progress: bool = True,
+    env_options: dict[str, Any] | None = None,
 ) -> Performance:
     """Dance ``policy`` (trained on ``env_id``) to the whole of ``audio``.
 
     The song is registered with the reward service for its h^m; the env renders at
     ``video_size`` for the video and frames are scaled to ``frame_size`` (the training size)
-    for the similarity and the flow-based speed.
+    for the similarity and the flow-based speed. ``env_options`` go to the env's constructor
+    (`make_dance_env`).
     """
     audio = Path(audio)
     music = music_features(audio)
@@ -116,7 +118,8 @@ def perform(
     frames_total = min(library.tracks[info.track_id].frames, len(music.features))
     if frames_total < 2:
         raise DanceError(f"{audio} is too short to dance to ({frames_total} music frames)")
-    env = make_dance_env(env_id, tracks=[(info.track_id, frames_total)], frame_size=video_size, max_steps=frames_total - 1)
+    env = make_dance_env(env_id, tracks=[(info.track_id, frames_total)], frame_size=video_size, max_steps=frames_total - 1,
+                         env_options=env_options)
     frames, speeds, restarts, penalised = [], [], [], 0
     try:
         state, step_info = env.reset(seed=seed, options={"track_id": info.track_id, "start": 0})
@@ -240,6 +243,7 @@ class DanceConfig:
     seed: int = 0
     deterministic: bool = True
     ready_timeout: float = 60.0
+    photoreal: bool = False
 
 
 def find_run_config(policy: Path) -> TrainConfig | None:
@@ -280,6 +284,8 @@ def dance(config: DanceConfig) -> dict[str, Any]:
         except MusicError as exc:
             raise DanceError(str(exc)) from exc
     frame_size = config.frame_size or (run.frame_size if run else 64)
+    if config.photoreal and resolve_env_id(env_id) != UR5E_ID:
+        raise DanceError(f"--photoreal renders the UR5e's meshes; {env_id} has no other renderer")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     with reward_scorer(config.reward_model, config.reward_url, config.api_key) as client:
@@ -287,6 +293,7 @@ def dance(config: DanceConfig) -> dict[str, Any]:
         performance = perform(
             policy, env_id, config.audio, client=client, frame_size=frame_size, video_size=config.video_size,
             seed=config.seed, deterministic=config.deterministic,
+            env_options={"renderer": "mujoco"} if config.photoreal else None,
         )
     write_video(performance, out / "dance.mp4")
     plot_speed(performance, out / "speed.png", title=f"{env_id} dancing to {Path(config.audio).name}")
@@ -310,6 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of the env's initial state (default: %(default)s)")
     parser.add_argument("--stochastic", action="store_true", help="sample actions from the policy instead of taking its most likely one")
     parser.add_argument("--ready-timeout", type=float, default=DanceConfig.ready_timeout, help="seconds to wait for the reward service (default: %(default)s)")
+    parser.add_argument("--photoreal", action="store_true",
+                        help="UR5e: film the dance with robosuite's visual meshes (MuJoCo, MUJOCO_GL=egl; ~0.1 s a frame in "
+                             "software) instead of the drawn frames it trained on; the similarity is then scored on those frames")
     return parser
 
 
@@ -318,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
     config = DanceConfig(
         policy=args.policy, audio=args.audio, out=args.out, env=args.env, reward_url=args.reward_url, reward_model=args.reward_model,
         api_key=args.api_key, frame_size=args.frame_size, video_size=args.video_size, seed=args.seed, deterministic=not args.stochastic,
-        ready_timeout=args.ready_timeout,
+        ready_timeout=args.ready_timeout, photoreal=args.photoreal,
     )
     if config.video_size < 16 or (config.frame_size is not None and config.frame_size < 16):
         print("error: --video-size and --frame-size must be at least 16", file=sys.stderr)

@@ -130,3 +130,30 @@ def test_penalised_steps_are_the_steps_the_env_punished(reward_client, music_dir
     # Every restart followed a step that left the view; the song's last step may leave it too.
     assert len(performance.restarts) <= scores["penalised_steps"] <= len(performance.restarts) + 1
     assert scores["penalised_fraction"] == pytest.approx(scores["penalised_steps"] / (len(performance.frames) - 1))
+
+
+def test_photoreal_is_for_the_ur5e_only(policy, reward_url, music_dir, tmp_path, capsys):
+    assert dance.main(["--policy", str(policy), "--audio", str(music_dir / "mBR0.wav"), "--out", str(tmp_path),
+                       "--reward-url", reward_url, "--photoreal"]) == 2
+    assert "--photoreal renders the UR5e's meshes" in capsys.readouterr().err
+
+
+@pytest.mark.robosuite
+def test_a_photoreal_ur5e_dance_is_filmed_with_mujoco(reward_client, music_dir):
+    from clients.rl.envs.ur5e import DancingUR5eEnv
+
+    class HoldStill:
+        def predict(self, observation, deterministic=True):
+            return np.zeros((len(observation), 7), dtype=np.float32), None
+
+    performance = dance.perform(HoldStill(), "ur5", music_dir / "mBR0.wav", client=reward_client, frame_size=32,
+                                video_size=32, progress=False, env_options={"renderer": "mujoco"})
+    # The first frame is MuJoCo's render of the reset pose, not the drawn silhouettes.
+    photoreal, drawn = DancingUR5eEnv(frame_size=32, renderer="mujoco"), DancingUR5eEnv(frame_size=32)
+    try:
+        expected, silhouettes = photoreal.reset(seed=0)[1]["frame"], drawn.reset(seed=0)[1]["frame"]
+    finally:
+        photoreal.close()
+        drawn.close()
+    first = performance.frames[0].astype(int)
+    assert np.abs(first - expected).mean() < 2 < np.abs(first - silhouettes).mean()
