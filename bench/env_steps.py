@@ -200,7 +200,7 @@ def run(config: EnvStepsConfig, out: Path | None, command: str) -> None:
     text = "\n".join([
         report_header("Training env steps per second: reward path through the services vs in-process vs simulator alone", command, config, machine),
         f"Random actions; every dancer draws its {config.frame_size}x{config.frame_size} frame inside `step` (part of the simulator "
-        f"figure). VecEnv: {config.vec_env} (clients.rl.train defaults to subproc). Services: default settings, each its own process on "
+        f"figure). VecEnv: {config.vec_env} (clients.rl.train: subproc by default, dummy in the cpu preset). Services: default settings, each its own process on "
         "loopback, protobuf. `vs alone`: steps/s divided by the simulator-alone steps/s. The UR5e draws its frames from its "
         "geom poses (renderer=silhouettes) unless the row says otherwise.\n",
         markdown_table(["agent", "envs", "frame", "mode", "env steps/s", "ms per vector step", "vs alone", "windows"], rows),
