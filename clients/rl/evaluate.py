@@ -124,8 +124,11 @@ class Method:
         """Cache folder name: the method, plus which checkpoint (several may be pooled in one row)."""
         if self.checkpoint is None:
             return self.name
-        digest = hashlib.sha1(str(self.checkpoint.resolve()).encode()).hexdigest()[:8]
-        return f"{self.name}-{self.checkpoint.stem}-{digest}"
+        # The file's bytes too: a run trained further into the same model.zip must not reuse old dances.
+        digest = hashlib.sha1(str(self.checkpoint.resolve()).encode())
+        if self.checkpoint.is_file():
+            digest.update(self.checkpoint.read_bytes())
+        return f"{self.name}-{self.checkpoint.stem}-{digest.hexdigest()[:8]}"
 
 
 @dataclass(frozen=True)

@@ -254,3 +254,15 @@ def test_ur5_table_reports_the_bpm_control_scored_on_joint_velocities(store, mus
         assert 0 <= r["penalised_steps"] <= r["frames"] - 1
         assert r["penalised_fraction"] == pytest.approx(r["penalised_steps"] / (r["frames"] - 1))
     assert 0.0 <= own["penalised_fraction"] <= 1.0 and "% of steps" in own["note"]
+
+
+def test_a_checkpoint_trained_further_at_the_same_path_is_danced_again(tmp_path):
+    from clients.rl.evaluate import Method
+
+    checkpoint = tmp_path / "model.zip"
+    checkpoint.write_bytes(b"weights after 300k steps")
+    before = Method("rm", checkpoint).tag
+    assert Method("rm", checkpoint).tag == before  # unchanged file: its cached dances are reused
+    checkpoint.write_bytes(b"weights after 450k steps")
+    assert Method("rm", checkpoint).tag != before
+    assert Method("rm", checkpoint).tag.startswith("rm-model-")
