@@ -255,9 +255,18 @@ def find_run_config(policy: Path) -> TrainConfig | None:
 
 
 def load_policy(policy: Path, env_id: str, run: TrainConfig | None) -> BaseAlgorithm:
-    """Load a PPO/SAC zip, choosing the algorithm from the run's config or the env's action space."""
+    """Load a PPO/SAC zip. The algorithm is the one whose policy class the zip names, so a policy
+    copied away from its run's config.yaml loads too; a zip that names neither falls back to the
+    run's config or the env's action space."""
     if not policy.is_file():
         raise DanceError(f"policy {policy} does not exist")
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    saved = load_from_zip_file(policy, load_data=True, device="cpu")[0] or {}
+    policy_class = saved.get("policy_class")
+    for cls in ALGORITHM_CLASSES.values():
+        if isinstance(policy_class, type) and issubclass(policy_class, cls.policy_aliases["MlpPolicy"]):
+            return cls.load(policy, device="cpu")
     probe = make_dance_env(env_id)
     try:
         algo = algorithm_for(run or TrainConfig(env=env_id), probe.action_space)

@@ -157,3 +157,14 @@ def test_a_photoreal_ur5e_dance_is_filmed_with_mujoco(reward_client, music_dir):
         drawn.close()
     first = performance.frames[0].astype(int)
     assert np.abs(first - expected).mean() < 2 < np.abs(first - silhouettes).mean()
+
+
+def test_a_policy_away_from_its_run_folder_loads_with_its_own_algorithm(tmp_path):
+    # Continuous actions without a config.yaml used to be taken for SAC; the zip names its policy class.
+    from stable_baselines3 import PPO, SAC
+
+    ppo, sac = tmp_path / "ppo.zip", tmp_path / "sac.zip"
+    PPO("MlpPolicy", "Pendulum-v1", n_steps=16, batch_size=16, device="cpu").save(ppo)
+    SAC("MlpPolicy", "Pendulum-v1", buffer_size=100, device="cpu").save(sac)
+    assert type(dance.load_policy(ppo, "Pendulum-v1", None)) is PPO
+    assert type(dance.load_policy(sac, "Pendulum-v1", None)) is SAC
