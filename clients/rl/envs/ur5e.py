@@ -95,7 +95,7 @@ class DancingUR5eEnv(gym.Env):
         self.render_mode = render_mode
         self._stage = _make_stage(
             has_renderer=False,
-            # Frames come from our own renderer (see `_make_renderer`), so robosuite needs none.
+            # Frames come from our own renderers (`_make_silhouettes`, `_make_renderer`), so robosuite needs none.
             has_offscreen_renderer=False,
             use_camera_obs=False,
             control_freq=FPS,

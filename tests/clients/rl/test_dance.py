@@ -138,25 +138,40 @@ def test_photoreal_is_for_the_ur5e_only(policy, reward_url, music_dir, tmp_path,
     assert "--photoreal renders the UR5e's meshes" in capsys.readouterr().err
 
 
+PHOTOREAL_CHECK = """
+import sys
+import numpy as np
+from clients.rl import dance
+from clients.rl.envs.ur5e import DancingUR5eEnv
+from clients.rl.local_reward import LocalRewardModel
+
+class HoldStill:
+    def predict(self, observation, deterministic=True):
+        return np.zeros((len(observation), 7), dtype=np.float32), None
+
+with LocalRewardModel(sys.argv[1]) as model:
+    performance = dance.perform(HoldStill(), "ur5", sys.argv[2], client=model, frame_size=32, video_size=32,
+                                progress=False, env_options={"renderer": "mujoco"})
+photoreal, drawn = DancingUR5eEnv(frame_size=32, renderer="mujoco"), DancingUR5eEnv(frame_size=32)
+expected, silhouettes = photoreal.reset(seed=0)[1]["frame"], drawn.reset(seed=0)[1]["frame"]
+first = performance.frames[0].astype(int)
+print(np.abs(first - expected).mean(), np.abs(first - silhouettes).mean())
+"""
+
+
 @pytest.mark.robosuite
-def test_a_photoreal_ur5e_dance_is_filmed_with_mujoco(reward_client, music_dir):
-    from clients.rl.envs.ur5e import DancingUR5eEnv
+def test_a_photoreal_ur5e_dance_is_filmed_with_mujoco(model_dir, music_dir):
+    # In its own process: MuJoCo's EGL display is process-wide, and the renderers this test makes and
+    # closes left it unusable for later tests in the same process (EGL_NOT_INITIALIZED).
+    import os
+    import sys
 
-    class HoldStill:
-        def predict(self, observation, deterministic=True):
-            return np.zeros((len(observation), 7), dtype=np.float32), None
-
-    performance = dance.perform(HoldStill(), "ur5", music_dir / "mBR0.wav", client=reward_client, frame_size=32,
-                                video_size=32, progress=False, env_options={"renderer": "mujoco"})
+    result = subprocess.run([sys.executable, "-c", PHOTOREAL_CHECK, str(model_dir), str(music_dir / "mBR0.wav")],
+                            capture_output=True, text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
+    assert result.returncode == 0, result.stderr[-2000:]
+    to_photoreal, to_drawn = (float(v) for v in result.stdout.split()[-2:])
     # The first frame is MuJoCo's render of the reset pose, not the drawn silhouettes.
-    photoreal, drawn = DancingUR5eEnv(frame_size=32, renderer="mujoco"), DancingUR5eEnv(frame_size=32)
-    try:
-        expected, silhouettes = photoreal.reset(seed=0)[1]["frame"], drawn.reset(seed=0)[1]["frame"]
-    finally:
-        photoreal.close()
-        drawn.close()
-    first = performance.frames[0].astype(int)
-    assert np.abs(first - expected).mean() < 2 < np.abs(first - silhouettes).mean()
+    assert to_photoreal < 2 < to_drawn
 
 
 def test_a_policy_away_from_its_run_folder_loads_with_its_own_algorithm(tmp_path):
