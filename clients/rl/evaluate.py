@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import hashlib
 import json
 import subprocess
@@ -119,9 +120,10 @@ class Method:
     def label(self) -> str:
         return METHOD_LABELS.get(self.name, self.name)
 
-    @property
+    @functools.cached_property
     def tag(self) -> str:
-        """Cache folder name: the method, plus which checkpoint (several may be pooled in one row)."""
+        """Cache folder name: the method, plus which checkpoint (several may be pooled in one row).
+        Computed once: it reads the whole checkpoint, and every (song, seed) asks for it."""
         if self.checkpoint is None:
             return self.name
         # The file's bytes too: a run trained further into the same model.zip must not reuse old dances.

@@ -33,7 +33,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 from tqdm import tqdm
 
-from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig, load_yaml, resolve_preset
+from clients.rl.config import CONFIG_FILE, PRESETS, ConfigError, TrainConfig, load_yaml, resolve_preset
 from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
 from clients.rl.local_reward import LocalRewardModel, reward_scorer
@@ -178,11 +178,15 @@ class KeepLatestReplayBuffer(CheckpointCallback):
     def _on_step(self) -> bool:
         keep = super()._on_step()
         if self.save_replay_buffer and self.n_calls % self.save_freq == 0:
-            newest = self._checkpoint_path("replay_buffer_", extension="pkl")
-            for old in Path(self.save_path).glob("model_replay_buffer_*_steps.pkl"):
-                if old.name != Path(newest).name:
-                    old.unlink()
+            remove_replay_buffers(Path(self.save_path), keep=Path(self._checkpoint_path("replay_buffer_", extension="pkl")).name)
         return keep
+
+
+def remove_replay_buffers(folder: Path, keep: str | None = None) -> None:
+    """Delete the replay buffers saved in ``folder`` but the one named ``keep``."""
+    for old in folder.glob("model_replay_buffer_*_steps.pkl"):
+        if old.name != keep:
+            old.unlink()
 
 
 def check_out_folder(out: Path, resume: bool) -> None:
@@ -201,8 +205,7 @@ def save_interrupted(model: BaseAlgorithm, out: Path, algo: str, with_buffer: bo
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
     if algo == "sac" and with_buffer:
-        for old in path.parent.glob("model_replay_buffer_*_steps.pkl"):
-            old.unlink()
+        remove_replay_buffers(path.parent)
         model.save_replay_buffer(path.parent / f"model_replay_buffer_{model.num_timesteps}_steps.pkl")
     return path
 
@@ -322,7 +325,10 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if args.config:
         values.update(load_yaml(args.config))
     values.update(cli)
-    continuous = bool(has_continuous_actions(values.get("env", TrainConfig.env)))
+    # Making the env to read its action space takes seconds for the UR5e: skip it when the run
+    # already sets every key a preset could fill (a --resume reads them all from config.yaml).
+    unset = any(key not in values for preset in PRESETS.values() for key in preset)
+    continuous = unset and bool(has_continuous_actions(values.get("env", TrainConfig.env)))
     return TrainConfig.from_dict(resolve_preset(values, continuous, torch.cuda.is_available()))
 
 

@@ -5,10 +5,10 @@ backdrop.
 Why not MuJoCo's own renderer: with software EGL (llvmpipe, the only GL on a CPU machine) the
 UR5e's visual meshes (390k vertices) cost 90-160 ms a frame even at 64x64, which leaves SAC two
 env steps a second. The convex hulls of the collision geoms (a few thousand vertices in all) are
-projected with one matrix product per geom and drawn in well under a millisecond. What the reward
-model needs of a frame is where the moving parts are, drawn smoothly enough that a slow motion
-makes a steady flow (see ``docs/internals.md``, "What agents' frames need"); it does not need
-shading.
+placed and projected with one product for all of them and drawn in about a millisecond. What the
+reward model needs of a frame is where the moving parts are, drawn smoothly enough that a slow
+motion makes a steady flow (see ``docs/internals.md``, "Agents' frames and the reward"); it does
+not need shading.
 """
 
 from __future__ import annotations
