@@ -21,7 +21,7 @@ ALGORITHMS = ("auto", "ppo", "sac")
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's SAC (supplement): what the dataclass defaults are.
     "paper": dict(algo="sac", batch_size=2048, learning_rate=1e-4, sac_buffer_size=3_000_000, sac_learning_starts=30_000,
-                  sac_train_freq=1, sac_gradient_steps=1),
+                  sac_train_freq=1, sac_gradient_steps=1, validate_every=50_000),
     # What trained a UR5e dance on 2 CPU cores fastest: PPO over 8 envs in one process (~180 env
     # steps/s with the reward model in-process), short rollouts so the policy updates every 2k steps.
     # SAC at batch 256 with one update per 4 env steps ran ~80 steps/s and at 100k steps still
@@ -29,7 +29,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(algo="ppo", n_envs=8, vec_env="dummy", ppo_n_steps=256, batch_size=256, learning_rate=3e-4,
                 total_steps=300_000,
                 # For a run that asks for --algo sac: a buffer the run fits in (1.3 GB), not 3M (13 GB).
-                sac_buffer_size=300_000, sac_learning_starts=5_000),
+                sac_buffer_size=300_000, sac_learning_starts=5_000,
+                # Checkpoints of one run differ by 0.07 BeatAlign on training songs: keep the best one.
+                validate_every=25_000),
 }
 """Training recipes for agents with continuous actions (the paper trains those with SAC), applied
 to the keys a run does not set itself. Agents with discrete actions (CartPole) keep the defaults:
@@ -53,7 +55,7 @@ class TrainConfig:
     """Everything one training run depends on; saved as ``config.yaml`` in its output folder."""
 
     env: str = field(default="cartpole", metadata=_help("agent: cartpole, ur5, or any gymnasium env id that renders rgb_array frames"))
-    preset: str = field(default="auto", metadata=_help("recipe for continuous-action agents (UR5e): paper (SAC, batch 2048, lr 1e-4, buffer 3M, 30k warm-up, an update per env step; for a GPU), cpu (PPO, 8 envs in this process, rollouts of 256 steps, batch 256, lr 3e-4, 300k steps: ~30 min for a UR5e dance on 2 cores) or auto (paper with CUDA, else cpu); flags and YAML keys given win; discrete-action agents (CartPole) keep the PPO defaults"))
+    preset: str = field(default="auto", metadata=_help("recipe for continuous-action agents (UR5e): paper (SAC, batch 2048, lr 1e-4, buffer 3M, 30k warm-up, an update per env step, validation every 50k steps; for a GPU), cpu (PPO, 8 envs in this process, rollouts of 256 steps, batch 256, lr 3e-4, 300k steps, best_model.zip by validation every 25k steps: ~35 min for a UR5e dance on 2 cores) or auto (paper with CUDA, else cpu); flags and YAML keys given win; discrete-action agents (CartPole) keep the PPO defaults"))
     algo: str = field(default="auto", metadata=_help("ppo, sac, or auto: PPO for discrete actions, SAC for continuous ones"))
     music: str = field(default="demo-out/corpus/music", metadata=_help("folder of audio files to dance to"))
     store: str = field(default="demo-out/store", metadata=_help("extracted store whose manifest says which songs are train/test (used when it exists)"))
@@ -83,6 +85,10 @@ class TrainConfig:
     sac_learning_starts: int = field(default=30_000, metadata=_help("SAC: env steps before learning starts"))
     sac_train_freq: int = field(default=1, metadata=_help("SAC: env steps between updates"))
     sac_gradient_steps: int = field(default=1, metadata=_help("SAC: gradient steps per update"))
+    validate_every: int = field(default=0, metadata=_help("env steps between validation rounds, 0 for none: the policy dances --validate-songs training songs and the best checkpoint (highest BeatAlign within --validate-penalty-limit) is kept as best_model.zip, each round logged in validation.jsonl"))
+    validate_songs: int = field(default=5, metadata=_help("training songs each validation round dances (spread over the songs sorted by name)"))
+    validate_seconds: float = field(default=20.0, metadata=_help("seconds of each validation song danced, from its start"))
+    validate_penalty_limit: float = field(default=0.05, metadata=_help("largest fraction of penalised steps (UR5e: a link below the base) a best_model.zip may have"))
     save_replay_buffer: bool = field(default=False, metadata=_help("SAC: save the replay buffer with the checkpoints (only the newest is kept; the whole buffer's size, 1.3 GB at 300k, 13 GB at 3M) so that --resume continues exactly; without it a resumed run refills the buffer"))
     torch_threads: int = field(default=1, metadata=_help("torch CPU threads of the learner"))
     device: str = field(default="auto", metadata=_help("torch device of the learner: auto, cpu or cuda"))
@@ -111,6 +117,11 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.validate_every < 0 or self.validate_songs < 1 or not self.validate_seconds > 0:
+            raise ConfigError("validate_every must be >= 0, validate_songs >= 1 and validate_seconds > 0, got "
+                              f"{self.validate_every}, {self.validate_songs} and {self.validate_seconds}")
+        if not 0 <= self.validate_penalty_limit <= 1:
+            raise ConfigError(f"validate_penalty_limit is a fraction of steps in [0, 1], got {self.validate_penalty_limit}")
         if self.frame_size < 16:
             raise ConfigError(f"frame_size must be >= 16, got {self.frame_size}")
         if not self.ready_timeout > 0:

@@ -25,6 +25,7 @@ import yaml
 from stable_baselines3.common.base_class import BaseAlgorithm
 from tqdm import tqdm
 
+from clients.rl.algorithms import ALGORITHM_CLASSES, algorithm_for
 from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig
 from clients.rl.envs import UR5E_ID, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
@@ -33,7 +34,6 @@ from clients.rl.music_library import LibraryTrack, MusicLibrary
 from clients.rl.local_reward import reward_scorer
 from clients.rl.reward_client import RewardClient, ServiceError
 from clients.rl.reward_wrapper import dancer_observation
-from clients.rl.train import ALGORITHM_CLASSES, algorithm_for
 from dance.flow import get_backend
 from dance.metrics import kinematic_beats, motion_music_scores
 from dance.music import FPS, MusicError, MusicFeatures, music_features
@@ -120,31 +120,57 @@ def perform(
         raise DanceError(f"{audio} is too short to dance to ({frames_total} music frames)")
     env = make_dance_env(env_id, tracks=[(info.track_id, frames_total)], frame_size=video_size, max_steps=frames_total - 1,
                          env_options=env_options)
-    frames, speeds, restarts, penalised = [], [], [], 0
     try:
-        state, step_info = env.reset(seed=seed, options={"track_id": info.track_id, "start": 0})
-        frames.append(step_info["frame"])
-        speeds.append(step_info.get("speed"))
-        for music_frame in tqdm(range(1, frames_total), desc="dancing", unit="frame", disable=not progress):
-            obs = dancer_observation(library.music_observation([info.track_id], [music_frame - 1]), state[None])
-            action, _ = policy.predict(obs, deterministic=deterministic)
-            state, _, terminated, truncated, step_info = env.step(action[0])
-            frames.append(step_info["frame"])
-            speeds.append(step_info.get("speed"))
-            penalised += step_info.get("penalty", 0.0) < 0
-            if terminated and music_frame < frames_total - 1:
-                restarts.append(music_frame)
-                state, _ = env.reset(options={"track_id": info.track_id, "start": music_frame})
+        run = rollout(policy, env, library, info.track_id, frames_total, seed=seed, deterministic=deterministic, progress=progress)
     finally:
         env.close()
-    video = np.stack(frames)
+    video = np.stack(run.frames)
     small = np.stack([resize_frame(f, frame_size, frame_size) for f in video])
-    if all(s is not None for s in speeds):
-        speed, source = np.asarray(speeds, dtype=np.float64), "env kinematics"
-    else:
-        speed, source = flow_speed(small), "mean flow magnitude (px/frame)"
-    return Performance(video, speed, source, _trimmed(music, frames_total), frame_similarity(client, small, info.track_id), restarts, audio,
-                       penalised)
+    speed, source = run.speed(small)
+    return Performance(video, speed, source, _trimmed(music, frames_total), frame_similarity(client, small, info.track_id), run.restarts,
+                       audio, run.penalised)
+
+
+@dataclass
+class Rollout:
+    """What one dance of a song left: ``frames`` (T of ``(H, W, 3)`` uint8), ``speeds`` (T of the
+    env's ``info["speed"]``, None where it gives none), ``restarts`` and ``penalised`` as in `Performance`."""
+
+    frames: list[np.ndarray]
+    speeds: list[float | None]
+    restarts: list[int]
+    penalised: int
+
+    def speed(self, frames: np.ndarray) -> tuple[np.ndarray, str]:
+        """Kinematic speed ``(T,)`` and where it came from: the env's speeds, else the mean flow
+        magnitude of ``frames`` ``(T, H, W, 3)`` (the rollout's frames at the training size)."""
+        if all(s is not None for s in self.speeds):
+            return np.asarray(self.speeds, dtype=np.float64), "env kinematics"
+        return flow_speed(frames), "mean flow magnitude (px/frame)"
+
+
+def rollout(
+    policy: BaseAlgorithm, env: gym.Env, library: MusicLibrary, track_id: str, frames_total: int, *, seed: int = 0,
+    deterministic: bool = True, progress: bool = False,
+) -> Rollout:
+    """Dance ``policy`` in ``env`` (`make_dance_env` with ``track_id`` among its tracks) from the
+    song's first music frame to frame ``frames_total - 1``, putting the agent back where its
+    episode ends early."""
+    frames, speeds, restarts, penalised = [], [], [], 0
+    state, step_info = env.reset(seed=seed, options={"track_id": track_id, "start": 0})
+    frames.append(step_info["frame"])
+    speeds.append(step_info.get("speed"))
+    for music_frame in tqdm(range(1, frames_total), desc="dancing", unit="frame", disable=not progress):
+        obs = dancer_observation(library.music_observation([track_id], [music_frame - 1]), state[None])
+        action, _ = policy.predict(obs, deterministic=deterministic)
+        state, _, terminated, truncated, step_info = env.step(action[0])
+        frames.append(step_info["frame"])
+        speeds.append(step_info.get("speed"))
+        penalised += step_info.get("penalty", 0.0) < 0
+        if terminated and music_frame < frames_total - 1:
+            restarts.append(music_frame)
+            state, _ = env.reset(options={"track_id": track_id, "start": music_frame})
+    return Rollout(frames, speeds, restarts, int(penalised))
 
 
 def flow_speed(frames: np.ndarray) -> np.ndarray:

@@ -33,6 +33,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 from tqdm import tqdm
 
+from clients.rl.algorithms import ALGORITHM_CLASSES, algorithm_for
 from clients.rl.config import CONFIG_FILE, PRESETS, ConfigError, TrainConfig, load_yaml, resolve_preset
 from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
@@ -40,10 +41,10 @@ from clients.rl.local_reward import LocalRewardModel, reward_scorer
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from clients.rl.reward_wrapper import DanceRewardVecEnv
+from clients.rl.validation import ValidationCallback, validation_tracks
 from dance.data.store import StoreError
 
 ACTIVATIONS = {"gelu": torch.nn.GELU, "relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
-ALGORITHM_CLASSES = {"ppo": PPO, "sac": SAC}
 CHECKPOINT = re.compile(r"^model_(\d+)_steps\.zip$")
 RECENT = 1000
 """Steps the logged similarity and penalty are averaged over."""
@@ -51,13 +52,6 @@ RECENT = 1000
 
 class TrainError(RuntimeError):
     """A problem the user can fix (bad env, nothing to resume); reported without a traceback."""
-
-
-def algorithm_for(config: TrainConfig, action_space: gym.Space) -> str:
-    """``config.algo``, or for ``auto`` PPO with discrete actions and SAC with continuous ones."""
-    if config.algo != "auto":
-        return config.algo
-    return "sac" if isinstance(action_space, gym.spaces.Box) else "ppo"
 
 
 def connect(config: TrainConfig) -> tuple[RewardClient | LocalRewardModel, FlowClient | None]:
@@ -243,10 +237,17 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
                 name_prefix="model",
                 save_replay_buffer=with_buffer,
             )
+            callbacks = [checkpoints, DanceProgress(config.total_steps)]
+            if config.validate_every and config.reward == "l1-flow":
+                tqdm.write("note: no validation rounds: a w/o RM policy hears raw music features, which they do not give it")
+            elif config.validate_every:
+                callbacks.append(ValidationCallback(
+                    library, validation_tracks(library, config.validate_songs), config.env, config.frame_size, config.validate_every,
+                    config.validate_seconds, config.validate_penalty_limit, out))
             try:
                 model.learn(
                     total_timesteps=remaining,
-                    callback=CallbackList([checkpoints, DanceProgress(config.total_steps)]),
+                    callback=CallbackList(callbacks),
                     reset_num_timesteps=checkpoint is None,
                     tb_log_name=algo,
                 )

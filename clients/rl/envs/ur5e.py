@@ -28,8 +28,13 @@ from clients.rl.envs.silhouettes import Part, SilhouetteRenderer, shape_points
 FPS = 60
 TORQUE_FRACTION = 0.9
 BELOW_BASE_PENALTY = -1.0
+REST_POSE = (0.0, -1.57, 1.2, -1.2, -1.57, 0.0)
+"""The arm standing up (radians, base to wrist), the pose `reset` adds noise to. robosuite's
+default hangs the gripper at the height of a table top, which in the empty arena is the height of
+the base: a quarter of its noisy starts began below the base, in the penalty, before the policy
+acted. From this pose the lowest link starts at least 9 cm above the base (200 seeds)."""
 INITIAL_JOINT_NOISE = 0.5
-"""Half-width in radians of the uniform noise added to robosuite's default arm pose on reset."""
+"""Half-width in radians of the uniform noise added to `REST_POSE` on reset."""
 CAMERA = "dance_front"
 CAMERA_POSE = ((0.85, 0.0, 1.35), (0.5, 0.5, 0.5, 0.5))
 """Level view along -x from 1.45 m in front of the base, 1.2 m of the scene high: the base sits near
@@ -105,6 +110,7 @@ class DancingUR5eEnv(gym.Env):
             initialization_noise={"type": "uniform", "magnitude": INITIAL_JOINT_NOISE},
         )
         self._robot = self._stage.robots[0]
+        self._robot.init_qpos = np.array(REST_POSE)
         self._renderer = self._make_renderer() if renderer == "mujoco" else self._make_silhouettes()
         low, high = self._stage.action_spec
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
@@ -177,7 +183,7 @@ class DancingUR5eEnv(gym.Env):
 
     @property
     def rest_pose(self) -> np.ndarray:
-        """robosuite's default arm pose ``(6,)`` in radians, which `reset` adds noise to."""
+        """`REST_POSE` ``(6,)`` in radians, which `reset` adds noise to."""
         return np.asarray(self._robot.init_qpos, dtype=np.float64).copy()
 
     def draw_pose(self, joint_positions: np.ndarray) -> np.ndarray:

@@ -9,6 +9,7 @@ from stable_baselines3 import PPO, SAC
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from clients.rl import train
+from clients.rl.algorithms import algorithm_for
 from clients.rl.config import ConfigError, TrainConfig
 
 
@@ -64,6 +65,7 @@ def test_continuous_agents_take_the_cpu_preset_without_a_gpu_and_flags_win():
     config = _config("ur5")
     assert (config.preset, config.algo, config.n_envs, config.vec_env) == ("cpu", "ppo", 8, "dummy")
     assert (config.ppo_n_steps, config.batch_size, config.learning_rate, config.total_steps) == (256, 256, 3e-4, 300_000)
+    assert (config.validate_every, config.validate_songs, config.validate_penalty_limit) == (25_000, 5, 0.05)
     flagged = _config("ur5", "--batch-size", "512", "--n-envs", "2")
     assert (flagged.batch_size, flagged.n_envs, flagged.ppo_n_steps) == (512, 2, 256)
     # SAC asked for on a CPU: the preset's small buffer, not the paper's 3M transitions (13 GB).
@@ -124,9 +126,9 @@ def test_unreachable_reward_service_gives_a_clear_message(capsys, music_dir, tmp
 
 def test_algorithm_follows_the_action_space():
     auto = TrainConfig()
-    assert train.algorithm_for(auto, gym.spaces.Discrete(2)) == "ppo"
-    assert train.algorithm_for(auto, gym.spaces.Box(-1, 1, (7,))) == "sac"
-    assert train.algorithm_for(TrainConfig(algo="ppo"), gym.spaces.Box(-1, 1, (7,))) == "ppo"
+    assert algorithm_for(auto, gym.spaces.Discrete(2)) == "ppo"
+    assert algorithm_for(auto, gym.spaces.Box(-1, 1, (7,))) == "sac"
+    assert algorithm_for(TrainConfig(algo="ppo"), gym.spaces.Box(-1, 1, (7,))) == "ppo"
 
 
 def test_short_ppo_run_checkpoints_logs_and_resumes(reward_url, music_dir, tmp_path):

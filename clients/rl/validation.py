@@ -1,0 +1,130 @@
+"""Keep the checkpoint that dances best on validation songs: ``best_model.zip`` beside ``model.zip``.
+
+A dance run's later checkpoints are not always its best (a UR5e run's BeatAlign on training songs
+went 0.277, 0.349, 0.338, 0.314 over 250k-400k steps), so, as RL Zoo keeps ``best_model.zip``,
+every ``validate_every`` env steps the policy dances the first ``validate_seconds`` of
+``validate_songs`` of its training songs, deterministically from the same start, and the
+checkpoint with the highest mean BeatAlign among those that keep the penalised fraction of steps
+(UR5e: a link below the base) within ``validate_penalty_limit`` is saved. The held-out songs are
+never danced here, so `clients.rl.evaluate`'s table on them stays a test.
+
+Each round is a line of ``validation.jsonl`` in the run folder; a resumed run reads it back so a
+worse checkpoint never replaces the best one.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from tqdm import tqdm
+
+from clients.rl.dance import rollout
+from clients.rl.envs import make_dance_env
+from clients.rl.evaluate import score_record
+from clients.rl.music_library import LibraryTrack, MusicLibrary
+from dance.metrics import kinematic_beats
+from dance.music import FPS, MusicFeatures, music_features
+
+BEST_MODEL = "best_model.zip"
+LOG = "validation.jsonl"
+
+
+def validation_tracks(library: MusicLibrary, count: int) -> list[LibraryTrack]:
+    """``count`` tracks spread evenly over the library's tracks sorted by file name (all when fewer)."""
+    tracks = sorted(library.tracks.values(), key=lambda track: track.path.name)
+    if count >= len(tracks):
+        return tracks
+    return [tracks[i] for i in np.linspace(0, len(tracks) - 1, count).round().astype(int)]
+
+
+@dataclass(frozen=True)
+class ValidationRound:
+    """One round: mean BeatAlign and penalised fraction over the validation songs at ``steps``."""
+
+    steps: int
+    beat_align: float
+    penalised_fraction: float
+    qualified: bool
+
+    def better_than(self, other: ValidationRound | None) -> bool:
+        """Qualified rounds beat unqualified ones; then higher BeatAlign, or (both unqualified) fewer penalties."""
+        if other is None:
+            return True
+        if self.qualified != other.qualified:
+            return self.qualified
+        if self.qualified:
+            return self.beat_align > other.beat_align
+        return self.penalised_fraction < other.penalised_fraction
+
+
+class ValidationCallback(BaseCallback):
+    """Dances the validation songs every ``every`` env steps and saves the best policy in ``out``.
+
+    ``tracks``: validation tracks of the training library (`validation_tracks`); ``env_id`` and
+    ``frame_size`` as the run's envs; ``seconds`` of each song from its start; ``penalty_limit``
+    the largest penalised fraction of steps a saved checkpoint may have.
+    """
+
+    def __init__(self, library: MusicLibrary, tracks: list[LibraryTrack], env_id: str, frame_size: int, every: int,
+                 seconds: float, penalty_limit: float, out: Path, env_options: dict[str, Any] | None = None):
+        super().__init__()
+        self.library, self.every, self.penalty_limit, self.out = library, every, penalty_limit, out
+        self.songs = [(track, min(track.frames, int(seconds * FPS) + 1)) for track in tracks]
+        self.env_id, self.frame_size, self.env_options = env_id, frame_size, env_options
+        self.best: ValidationRound | None = None
+        self._music: dict[str, MusicFeatures] = {}
+        self._env: gym.Env | None = None
+        self._last = 0
+
+    def _on_training_start(self) -> None:
+        self._last = self.num_timesteps
+        log = self.out / LOG
+        if log.is_file() and (self.out / BEST_MODEL).is_file():
+            for line in log.read_text().splitlines():
+                row = json.loads(line)
+                done = ValidationRound(row["steps"], row["beat_align"], row["penalised_fraction"], row["qualified"])
+                if done.better_than(self.best):
+                    self.best = done
+        for track, _ in self.songs:
+            self._music[track.info.track_id] = music_features(track.path)
+        self._env = make_dance_env(self.env_id, tracks=[(track.info.track_id, frames) for track, frames in self.songs],
+                                   frame_size=self.frame_size, env_options=self.env_options)
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps - self._last >= self.every:
+            self._last = self.num_timesteps
+            self.validate()
+        return True
+
+    def validate(self) -> ValidationRound:
+        """Dance every validation song now; save the policy as `BEST_MODEL` if it is the best yet."""
+        beat_aligns, penalised, steps = [], 0, 0
+        for track, frames in self.songs:
+            track_id = track.info.track_id
+            run = rollout(self.model, self._env, self.library, track_id, frames, seed=0)
+            speed, _ = run.speed(np.stack(run.frames))
+            beat_aligns.append(score_record(kinematic_beats(speed), self._music[track_id], frames)["beat"]["align"])
+            penalised, steps = penalised + run.penalised, steps + frames - 1
+        fraction = penalised / max(steps, 1)
+        done = ValidationRound(int(self.num_timesteps), float(np.mean(beat_aligns)), fraction, fraction <= self.penalty_limit)
+        saved = done.better_than(self.best)
+        if saved:
+            self.best = done
+            self.model.save(self.out / BEST_MODEL)
+        with (self.out / LOG).open("a") as log:
+            log.write(json.dumps({**done.__dict__, "saved": saved, "songs": [t.path.name for t, _ in self.songs]}) + "\n")
+        self.logger.record("validation/beat_align", done.beat_align)
+        self.logger.record("validation/penalised_fraction", fraction)
+        tqdm.write(f"validation at {done.steps} steps: BeatAlign {done.beat_align:.3f}, {100 * fraction:.1f} % of steps "
+                   f"penalised{' -> ' + BEST_MODEL if saved else ''}")
+        return done
+
+    def _on_training_end(self) -> None:
+        if self._env is not None:
+            self._env.close()

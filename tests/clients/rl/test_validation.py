@@ -1,0 +1,93 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from clients.rl import train
+from clients.rl.config import ConfigError, TrainConfig
+from clients.rl.music_library import LibraryTrack, MusicLibrary
+from clients.rl.reward_client import TrackInfo
+from clients.rl.validation import BEST_MODEL, LOG, ValidationRound, validation_tracks
+
+SHORT = ["--n-envs", "4", "--vec-env", "dummy", "--frame-size", "32", "--ppo-n-steps", "64", "--batch-size", "256",
+         "--ppo-n-epochs", "1", "--net-arch", "16,16", "--checkpoint-every", "256", "--validate-every", "256",
+         "--validate-seconds", "2", "--validate-songs", "2"]
+
+
+def _library(names):
+    tracks = [LibraryTrack(TrackInfo(f"id-{name}", 100, 120.0, np.array([]), 60.0, np.array([])), Path(f"/music/{name}.wav"),
+                           np.zeros((100, 4), np.float32)) for name in names]
+    return MusicLibrary(tracks)
+
+
+def test_validation_songs_spread_over_the_songs_sorted_by_name():
+    library = _library([f"s{i:02d}" for i in reversed(range(10))])
+    # linspace(0, 9, 4) = 0, 3, 6, 9
+    assert [t.path.stem for t in validation_tracks(library, 4)] == ["s00", "s03", "s06", "s09"]
+    assert len(validation_tracks(library, 50)) == 10
+
+
+def test_a_round_within_the_penalty_limit_beats_any_round_outside_it():
+    clean_low = ValidationRound(1, beat_align=0.2, penalised_fraction=0.01, qualified=True)
+    clean_high = ValidationRound(2, beat_align=0.3, penalised_fraction=0.04, qualified=True)
+    dirty_high = ValidationRound(3, beat_align=0.9, penalised_fraction=0.30, qualified=False)
+    dirty_less = ValidationRound(4, beat_align=0.1, penalised_fraction=0.10, qualified=False)
+    assert clean_low.better_than(None) and clean_low.better_than(dirty_high)
+    assert not dirty_high.better_than(clean_low)
+    assert clean_high.better_than(clean_low) and not clean_low.better_than(clean_high)
+    assert dirty_less.better_than(dirty_high) and not dirty_high.better_than(dirty_less)
+
+
+def test_bad_validation_settings_are_refused():
+    with pytest.raises(ConfigError, match="validate_penalty_limit"):
+        TrainConfig(validate_penalty_limit=1.5)
+    with pytest.raises(ConfigError, match="validate_every"):
+        TrainConfig(validate_every=-1)
+
+
+def _weights(path):
+    return PPO.load(path, device="cpu").policy.state_dict()
+
+
+def _same(a, b):
+    return all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_best_model_is_the_checkpoint_of_the_best_round_and_a_resume_keeps_a_better_one(model_dir, music_dir, tmp_path):
+    out = tmp_path / "run"
+    args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), "--out", str(out), *SHORT]
+    assert train.main([*args, "--total-steps", "1024"]) == 0
+    rows = [json.loads(line) for line in (out / LOG).read_text().splitlines()]
+    assert [r["steps"] for r in rows] == [256, 512, 768, 1024]
+    assert all(0 <= r["beat_align"] <= 1 and 0 <= r["penalised_fraction"] <= 1 for r in rows)
+    assert all(len(r["songs"]) == 2 for r in rows)
+    # Worked out here from the logged scores: a round is saved when it beats every earlier one.
+    best = None
+    for r in rows:
+        this = ValidationRound(r["steps"], r["beat_align"], r["penalised_fraction"], r["penalised_fraction"] <= 0.05)
+        assert r["qualified"] == this.qualified
+        assert r["saved"] == this.better_than(best)
+        best = this if r["saved"] else best
+    # The checkpoint callback saved the same step's weights: best_model.zip must be exactly those.
+    assert _same(_weights(out / BEST_MODEL), _weights(out / "checkpoints" / f"model_{best.steps}_steps.zip"))
+
+    # A resumed run reads the log back: a best round it cannot beat keeps its model.
+    unbeatable = dict(rows[-1], steps=1024, beat_align=2.0, penalised_fraction=0.0, qualified=True, saved=True)
+    with (out / LOG).open("a") as log:
+        log.write(json.dumps(unbeatable) + "\n")
+    kept = (out / BEST_MODEL).read_bytes()
+    assert train.main(["cartpole", "--resume", "--out", str(out), "--total-steps", "1536"]) == 0
+    later = [json.loads(line) for line in (out / LOG).read_text().splitlines()][len(rows) + 1:]
+    assert [r["steps"] for r in later] == [1280, 1536] and not any(r["saved"] for r in later)
+    assert (out / BEST_MODEL).read_bytes() == kept
+
+
+def test_a_run_without_validation_writes_no_best_model(model_dir, music_dir, tmp_path):
+    out = tmp_path / "plain"
+    args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), "--out", str(out), *SHORT[:-6],
+            "--total-steps", "256"]
+    assert train.main(args) == 0
+    assert not (out / BEST_MODEL).exists() and not (out / LOG).exists()
