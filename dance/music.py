@@ -29,6 +29,8 @@ HOP = 512
 FPS = 60
 N_FEATURES = 35
 FEATURE_VERSION = "aist35-v1"
+AUDIO_SUFFIXES = (".wav", ".mp3", ".flac", ".ogg", ".m4a")
+"""File suffixes read as audio where a folder of songs is given."""
 
 N_MFCC = 20
 N_CHROMA = 12

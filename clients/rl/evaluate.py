@@ -42,12 +42,12 @@ from clients.rl.dance import DanceError, Performance, find_run_config, load_poli
 from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance
-from clients.rl.music_library import AUDIO_SUFFIXES, MusicLibraryError, audio_files, keep_split
+from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
 from clients.rl.local_reward import reward_scorer
 from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
 from dance.metrics import kinematic_beats, motion_music_scores
-from dance.music import FPS, N_FEATURES, MusicError, MusicFeatures, music_features
+from dance.music import AUDIO_SUFFIXES, FPS, N_FEATURES, MusicError, MusicFeatures, music_features
 from dance.reward.preprocess import prepare_flow
 
 CONFIG_FILE = "evaluate_config.json"

@@ -16,8 +16,8 @@ from tqdm import tqdm
 
 from clients.rl.reward_client import RewardClient, TrackInfo
 from dance.data.store import MANIFEST
+from dance.music import AUDIO_SUFFIXES
 
-AUDIO_SUFFIXES = (".wav", ".mp3", ".flac", ".ogg", ".m4a")
 
 
 class MusicLibraryError(ValueError):
