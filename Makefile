@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all demo clean
+.PHONY: setup test test-all demo real-music clean
 
 setup: $(STAMP)
 
@@ -25,6 +25,18 @@ test-all: setup
 # The whole pipeline on the embedded default (synthetic corpus, CPU); writes demo-out/.
 demo: setup
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m clients.demo
+
+# Real songs with reference beats (Debian's Frets on Fire song packages: song stems + tempo maps),
+# fetched with apt only by this explicit target, never by the tests; 60-s excerpts in demo-out/real-music/.
+FOF_PACKAGES := fretsonfire-songs-sectoid fretsonfire-songs-muldjord
+real-music: setup
+	@mkdir -p data/fof
+	@cd data/fof && for p in $(FOF_PACKAGES); do \
+		ls $${p}_*.deb >/dev/null 2>&1 || apt-get download $$p || { echo "error: could not download $$p with apt-get; put its .deb in data/fof/"; exit 1; }; \
+		dpkg-deb -x $${p}_*.deb root; \
+	done
+	$(PY) -m dance.data.real_music --songs data/fof/root/usr/share/games/fretsonfire/data/songs/sectoid --out demo-out/real-music/sectoid
+	$(PY) -m dance.data.real_music --songs data/fof/root/usr/share/games/fretsonfire/data/songs/muldjord --out demo-out/real-music/muldjord
 
 clean:
 	rm -rf demo-out .pytest_cache

@@ -45,6 +45,7 @@ from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
 from clients.rl.local_reward import reward_scorer
 from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
+from dance.data.real_music import RealMusicError, beats_file_for, read_beats_file
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
 from dance.metrics import kinematic_beats, motion_music_scores
 from dance.music import AUDIO_SUFFIXES, FPS, N_FEATURES, MusicError, MusicFeatures, music_features
@@ -135,11 +136,25 @@ class Method:
 
 @dataclass(frozen=True)
 class Song:
-    """A held-out song as danced: ``audio`` cut to ``--max-seconds``, its features and its name."""
+    """A held-out song as danced: ``audio`` cut to ``--max-seconds``, its features and its name.
+    ``beats``: where ``music.beats`` came from, "tracked" (`music_features`) or "reference" (a
+    beats file beside the song)."""
 
     name: str
     audio: Path
     music: MusicFeatures
+    beats: str = "tracked"
+
+
+def with_reference_beats(music: MusicFeatures, beats_file: Path) -> MusicFeatures:
+    """``music`` with its beats replaced by the times ``(B,)`` in seconds of ``beats_file``, as
+    frames inside the features."""
+    try:
+        times = read_beats_file(beats_file)
+    except (RealMusicError, OSError) as exc:
+        raise EvaluateError(f"reference beats {beats_file}: {exc}") from exc
+    frames = np.unique(np.round(times * music.fps).astype(np.int64))
+    return dataclasses.replace(music, beats=frames[(frames >= 0) & (frames < len(music.features))])
 
 
 def parse_policies(specs: Sequence[str]) -> list[Method]:
@@ -246,7 +261,11 @@ class Evaluation:
                 cut = cut_song(audio, self.out / "songs", self.config.max_seconds)
             except (sf.LibsndfileError, RuntimeError) as exc:
                 raise EvaluateError(f"{audio}: cannot read the song ({exc})") from exc
-            songs.append(Song(audio.stem, cut, music_features(cut)))
+            music, beats = music_features(cut), beats_file_for(audio)
+            if beats is None:
+                songs.append(Song(audio.stem, cut, music))
+            else:
+                songs.append(Song(audio.stem, cut, with_reference_beats(music, beats), "reference"))
         return songs
 
     def run(self, methods: Sequence[Method], songs: Sequence[Song]) -> dict[Method, list[dict[str, Any]]]:
@@ -379,7 +398,9 @@ def method_rows(method: Method, records: Sequence[dict[str, Any]], songs: Sequen
     """The method's own row and its other-song control row."""
     by_name = {s.name: s for s in songs}
     records = [r for r in records if r["song"] in by_name]
-    own = [{kind: r[kind] for kind in KINDS} for r in records]
+    # Scored here from the dance's kinematic beats, not from the cached scores: the song's beats may
+    # be reference beats added since the dance was cached.
+    own = [score_record(np.asarray(r["kinematic_beat_frames"]), by_name[r["song"]].music, r["frames"]) for r in records]
     controls = []
     for r in records:
         other = other_song(songs, r["song"])
@@ -513,10 +534,14 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     videos = evaluation.side_by_side(methods, songs) if config.videos else []
     table = {
         "agent": config.agent, "env": evaluation.env_id, "songs": [s.name for s in songs], "seeds": config.seeds,
+        "beats": {s.name: s.beats for s in songs},
         "max_seconds": config.max_seconds, "rows": rows, "videos": [str(v) for v in videos],
     }
     save_json(out / "table.json", table)
     title = f"{config.agent}: {len(songs)} held-out songs x {len(config.seeds)} seeds, up to {config.max_seconds:g} s each"
+    referenced = sum(s.beats == "reference" for s in songs)
+    if referenced:
+        title += f"; scored against reference beats for {referenced} of them"
     (out / "table.md").write_text(markdown_table(rows, title))
     return table
 
@@ -539,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--agent", default=default.agent, help=f"the dancer: {', '.join(sorted(SHORT_NAMES))} or a gymnasium env id (default: %(default)s)")
     parser.add_argument("--policy", action="append", default=[], metavar="METHOD=CKPT", help="a trained policy zip for METHOD (rm, no-rm or any name); repeatable")
     parser.add_argument("--data", default=default.data, help="extracted store: its test songs are danced to and its test dancers are the reference row (default: %(default)s)")
-    parser.add_argument("--music", help="folder of songs to dance to instead of the store's test songs (the store's train songs are left out)")
+    parser.add_argument("--music", help="folder of songs to dance to instead of the store's test songs (the store's train songs are left out); a song with a beats file beside it (same stem, .beats or .txt: one time in seconds per line, as `python -m dance.data.real_music` writes) is scored against those reference beats instead of the tracked ones")
     parser.add_argument("--reward-url", default=default.reward_url, help="reward service URL (default: %(default)s)")
     parser.add_argument("--reward-model", help="exported reward model folder to score with in this process instead of the reward service")
     parser.add_argument("--flow-url", help="flow service URL: when set, each dance's mean L1 flow distance to the song's human video (the w/o RM objective) is reported too")

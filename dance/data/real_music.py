@@ -134,6 +134,12 @@ def _load_mono(path: Path) -> tuple[np.ndarray, int]:
     return data.mean(axis=1), int(sr)
 
 
+def beats_file_for(audio: str | Path) -> Path | None:
+    """The beats file beside ``audio`` (same stem, `BEATS_SUFFIXES`), or None."""
+    audio = Path(audio)
+    return next((audio.with_suffix(s) for s in BEATS_SUFFIXES if audio.with_suffix(s).is_file()), None)
+
+
 def fof_reference(folder: Path) -> Reference:
     """A Frets on Fire song folder: its stems mixed, its tempo map shifted by ``song.ini``'s delay."""
     stems = [folder / f"{stem}.ogg" for stem in STEMS if (folder / f"{stem}.ogg").is_file()]
@@ -173,7 +179,7 @@ def find_references(songs: Path) -> list[Reference]:
     for audio in sorted(p for p in songs.rglob("*") if p.suffix.lower() in AUDIO_SUFFIXES):
         if (audio.parent / "notes.mid").is_file():
             continue
-        beats = next((audio.with_suffix(s) for s in BEATS_SUFFIXES if audio.with_suffix(s).is_file()), None)
+        beats = beats_file_for(audio)
         if beats is not None:
             found.append(file_reference(audio, beats))
     if not found:

@@ -1,4 +1,6 @@
+import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -266,3 +268,31 @@ def test_a_checkpoint_trained_further_at_the_same_path_is_danced_again(tmp_path)
     checkpoint.write_bytes(b"weights after 450k steps")
     assert Method("rm", checkpoint).tag != before
     assert Method("rm", checkpoint).tag.startswith("rm-model-")
+
+
+def test_reference_beats_beside_a_song_replace_the_tracked_ones(evaluated, tmp_path):
+    config, table = evaluated
+    songs = tmp_path / "songs"
+    songs.mkdir()
+    for wav in sorted(Path(config.music).glob("*.wav")):
+        (songs / wav.name).write_bytes(wav.read_bytes())
+        record = json.loads((config.out_dir / "results" / "random" / f"{wav.stem}_seed0.json").read_text())
+        # Reference beats exactly where the random dance's own kinematic beats fell: it must score perfectly.
+        (songs / f"{wav.stem}.beats").write_text("# beat times in seconds\n" + "".join(f"{f / 60:.6f}\n" for f in record["kinematic_beat_frames"]))
+    rerun = evaluate(dataclasses.replace(config, music=str(songs), seeds=[0], videos=False), progress=False)
+    assert set(rerun["beats"].values()) == {"reference"}
+    assert set(table["beats"].values()) == {"tracked"}
+    beat = rows_by_label(rerun)["Random policy"]["scores"]["beat"]
+    assert beat["f1_16"]["mean"] == pytest.approx(1.0) and beat["align"]["mean"] == pytest.approx(1.0)
+    assert rows_by_label(table)["Random policy"]["scores"]["beat"]["f1_16"]["mean"] < 1.0
+
+
+def test_reference_beats_become_frames_inside_the_song(tmp_path):
+    music = music_features(np.sin(np.linspace(0, 2000, 30720 * 2)).astype(np.float32) * 0.5, sr=30720)
+    path = tmp_path / "song.beats"
+    path.write_text("0.5 1\n1.0 2\n1.0 2\n1.51\n99.0\n")
+    # 0.5 s -> frame 30, 1.0 -> 60 (once), 1.51 -> 90.6 -> 91, 99 s lies past the song's end.
+    assert evaluate_module.with_reference_beats(music, path).beats.tolist() == [30, 60, 91]
+    path.write_text("half past one\n")
+    with pytest.raises(evaluate_module.EvaluateError, match="song.beats:1"):
+        evaluate_module.with_reference_beats(music, path)
