@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import re
+import subprocess
 import tempfile
 import warnings
 import zipfile
@@ -154,7 +155,7 @@ def music_features(audio: str | os.PathLike | np.ndarray, sr: int | None = None,
         content = _file_digest(path)
 
         def decoded() -> np.ndarray:
-            return _resampled(*_read(path), source)
+            return _resampled(*read_audio(path), source)
     else:
         source = "audio array"
         start_bpm = float(bpm) if bpm is not None else None
@@ -240,14 +241,37 @@ def _cache_key(content: str, start_bpm: float | None) -> str:
     return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:32]
 
 
-def _read(path: Path) -> tuple[np.ndarray, int]:
-    """Decode ``path`` to mono float32 (N,) and its sample rate."""
+def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
+    """Decode ``path`` to mono float32 ``(N,)`` and its sample rate: libsndfile (wav, flac, ogg, mp3),
+    else ffmpeg (m4a/AAC and whatever else it reads, at `SR`). Raises MusicError when neither can."""
+    path = Path(path)
     try:
         data, file_sr = sf.read(str(path), dtype="float32", always_2d=True)
+        return data.mean(axis=1), int(file_sr)
     except (sf.LibsndfileError, RuntimeError, OSError) as e:
-        raise MusicError(f"{path}: cannot decode audio (unreadable or corrupt; "
-                         f"wav, flac, ogg and mp3 are supported): {e}") from e
-    return data.mean(axis=1), int(file_sr)
+        error = e
+    decoded = _ffmpeg_decode(path)
+    if decoded is None:
+        raise MusicError(f"{path}: cannot decode audio (unreadable or corrupt; wav, flac, ogg, mp3 and what "
+                         f"ffmpeg reads, such as m4a, are supported): {error}") from error
+    return decoded, SR
+
+
+def _ffmpeg_decode(path: Path) -> np.ndarray | None:
+    """Mono float32 samples at SR from imageio-ffmpeg's binary, or None when it cannot read ``path``."""
+    import imageio_ffmpeg
+
+    # Two channels averaged here, as libsndfile's files are: ffmpeg's own mono downmix weighs each
+    # channel by 0.707, not 0.5. (A mono file comes out as two equal channels.)
+    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-nostdin", "-v", "error", "-i", str(path), "-f", "f32le", "-ac", "2", "-ar", str(SR), "-"]
+    try:
+        result = subprocess.run(command, capture_output=True, check=False)
+    except OSError:
+        return None
+    if result.returncode != 0 or not result.stdout:
+        return None
+    stereo = np.frombuffer(result.stdout, dtype=np.float32)
+    return stereo[: len(stereo) // 2 * 2].reshape(-1, 2).mean(axis=1)
 
 
 def _checked_array(audio: object, sr: float | None) -> tuple[np.ndarray, int]:

@@ -48,7 +48,7 @@ from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from dance.data.real_music import RealMusicError, beats_file_for, read_beats_file
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
 from dance.metrics import kinematic_beats, motion_music_scores
-from dance.music import AUDIO_SUFFIXES, FPS, N_FEATURES, MusicError, MusicFeatures, music_features
+from dance.music import AUDIO_SUFFIXES, FPS, N_FEATURES, MusicError, MusicFeatures, music_features, read_audio
 from dance.reward.preprocess import prepare_flow
 
 CONFIG_FILE = "evaluate_config.json"
@@ -202,14 +202,13 @@ def held_out_audio(config: EvaluateConfig) -> list[Path]:
 
 
 def cut_song(audio: Path, out: Path, max_seconds: float) -> Path:
-    """``audio``'s first ``max_seconds`` as a 16-bit wav in ``out`` (kept from an earlier run)."""
+    """``audio``'s first ``max_seconds`` as a mono 16-bit wav in ``out`` (kept from an earlier run)."""
     path = out / f"{audio.stem}.wav"
     if not path.is_file():
-        info = sf.info(str(audio))
-        samples, rate = sf.read(str(audio), frames=int(round(max_seconds * info.samplerate)), dtype="float32")
+        samples, rate = read_audio(audio)
         out.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp.wav")
-        sf.write(str(tmp), samples, rate, subtype="PCM_16")
+        sf.write(str(tmp), samples[: int(round(max_seconds * rate))], rate, subtype="PCM_16")
         tmp.replace(path)
     return path
 
@@ -259,7 +258,7 @@ class Evaluation:
         for audio in held_out_audio(self.config):
             try:
                 cut = cut_song(audio, self.out / "songs", self.config.max_seconds)
-            except (sf.LibsndfileError, RuntimeError) as exc:
+            except MusicError as exc:
                 raise EvaluateError(f"{audio}: cannot read the song ({exc})") from exc
             music, beats = music_features(cut), beats_file_for(audio)
             if beats is None:

@@ -33,7 +33,7 @@ import numpy as np
 import soundfile as sf
 
 from dance.data.store import atomic_write, save_json
-from dance.music import AUDIO_SUFFIXES
+from dance.music import AUDIO_SUFFIXES, MusicError, read_audio
 
 STEMS = ("song", "guitar", "rhythm", "drums")
 BEATS_SUFFIXES = (".beats", ".txt")
@@ -128,10 +128,9 @@ def read_beats_file(path: str | Path) -> np.ndarray:
 
 def _load_mono(path: Path) -> tuple[np.ndarray, int]:
     try:
-        data, sr = sf.read(str(path), dtype="float32", always_2d=True)
-    except (sf.LibsndfileError, RuntimeError, OSError) as exc:
-        raise RealMusicError(f"{path}: cannot decode audio ({exc})") from exc
-    return data.mean(axis=1), int(sr)
+        return read_audio(path)
+    except MusicError as exc:
+        raise RealMusicError(str(exc)) from exc
 
 
 def beats_file_for(audio: str | Path) -> Path | None:
