@@ -90,6 +90,7 @@ class TrainConfig:
     validate_seconds: float = field(default=20.0, metadata=_help("seconds of each validation song danced, from its start"))
     validate_penalty_limit: float = field(default=0.05, metadata=_help("largest fraction of penalised steps (UR5e: a link below the base) a best_model.zip may have"))
     save_replay_buffer: bool = field(default=False, metadata=_help("SAC: save the replay buffer with the checkpoints (only the newest is kept; the whole buffer's size, 1.3 GB at 300k, 13 GB at 3M) so that --resume continues exactly; without it a resumed run refills the buffer"))
+    hyperparams: dict[str, Any] = field(default_factory=dict, metadata=_help("other arguments of the SB3 algorithm, as RL Zoo takes them: --hyperparams ent_coef:0.01 gae_lambda:0.9 (values read as YAML); they win over the fields above"))
     torch_threads: int = field(default=1, metadata=_help("torch CPU threads of the learner"))
     device: str = field(default="auto", metadata=_help("torch device of the learner: auto, cpu or cuda"))
 
@@ -132,6 +133,8 @@ class TrainConfig:
             raise ConfigError(f"net_arch needs positive layer sizes, got {self.net_arch}")
         if not (self.learning_rate > 0 and 0 < self.gamma <= 1):
             raise ConfigError(f"learning_rate must be > 0 and gamma in (0, 1], got {self.learning_rate} and {self.gamma}")
+        if not isinstance(self.hyperparams, dict) or not all(isinstance(k, str) and k.isidentifier() for k in self.hyperparams):
+            raise ConfigError(f"hyperparams must map SB3 argument names to values, got {self.hyperparams!r}")
         if self.music_split is not None and self.music_split not in SPLITS:
             raise ConfigError(f"music_split must be one of {', '.join(SPLITS)} or none, got {self.music_split!r}")
 

@@ -27,6 +27,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+import yaml
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
@@ -111,14 +112,15 @@ def make_model(config: TrainConfig, venv: VecEnv, algo: str) -> BaseAlgorithm:
         verbose=0,
     )
     if algo == "ppo":
-        return PPO(n_steps=config.ppo_n_steps, n_epochs=config.ppo_n_epochs, **common)
-    return SAC(
-        buffer_size=config.sac_buffer_size,
-        learning_starts=config.sac_learning_starts,
-        train_freq=config.sac_train_freq,
-        gradient_steps=config.sac_gradient_steps,
-        **common,
-    )
+        cls, own = PPO, dict(n_steps=config.ppo_n_steps, n_epochs=config.ppo_n_epochs)
+    else:
+        cls, own = SAC, dict(buffer_size=config.sac_buffer_size, learning_starts=config.sac_learning_starts,
+                             train_freq=config.sac_train_freq, gradient_steps=config.sac_gradient_steps)
+    arguments = {**common, **own, **config.hyperparams}
+    try:
+        return cls(**arguments)
+    except TypeError as exc:
+        raise TrainError(f"--hyperparams: {cls.__name__} does not take them as given ({exc})") from exc
 
 
 def latest_checkpoint(out: Path) -> Path | None:
@@ -275,6 +277,17 @@ def parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
+def parse_hyperparam(text: str) -> tuple[str, Any]:
+    """``name:value`` with the value read as YAML (``ent_coef:0.01``, ``normalize_advantage:false``)."""
+    name, sep, value = text.partition(":")
+    if not sep or not name.strip().isidentifier():
+        raise argparse.ArgumentTypeError(f"expected NAME:VALUE such as ent_coef:0.01, got {text!r}")
+    try:
+        return name.strip(), yaml.safe_load(value)
+    except yaml.YAMLError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: the value is not valid YAML ({exc})") from None
+
+
 def _flag_type(annotation: Any):
     """argparse ``type`` for a config field annotation (``list[int]`` takes ``256,256``)."""
     if typing.get_origin(annotation) is list:
@@ -301,6 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
         shown = ",".join(map(str, default)) if isinstance(default, list) else default
         if hints[f.name] is bool:
             kind = dict(type=parse_bool, metavar="BOOL")
+        elif typing.get_origin(hints[f.name]) is dict:
+            kind = dict(type=parse_hyperparam, nargs="+", metavar="NAME:VALUE")
+            shown = "none"
         else:
             kind = dict(type=_flag_type(hints[f.name]))
         # SUPPRESS: only flags actually given reach the namespace, so "--flow-url none" can clear a YAML value.
@@ -325,6 +341,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         values.update(load_yaml(saved))
     if args.config:
         values.update(load_yaml(args.config))
+    if "hyperparams" in cli:  # NAME:VALUE pairs on the command line add to (and win over) the YAML's
+        cli["hyperparams"] = {**values.get("hyperparams", {}), **dict(cli["hyperparams"])}
     values.update(cli)
     # Making the env to read its action space takes seconds for the UR5e: skip it when the run
     # already sets every key a preset could fill (a --resume reads them all from config.yaml).

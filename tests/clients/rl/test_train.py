@@ -242,3 +242,22 @@ def test_ur5_trains_with_the_cpu_preset(model_dir, music_dir, tmp_path):
     assert model.num_timesteps == 128 and model.action_space.shape == (7,)
     saved = TrainConfig.load(out / "config.yaml")
     assert (saved.preset, saved.algo, saved.learning_rate, saved.vec_env) == ("cpu", "ppo", 3e-4, "dummy")
+
+
+def test_hyperparams_reach_the_algorithm_and_the_saved_config(model_dir, music_dir, tmp_path, capsys):
+    out = tmp_path / "hp"
+    args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), "--out", str(out), *SHORT_PPO,
+            "--total-steps", "512", "--hyperparams", "ent_coef:0.05", "gae_lambda:0.9", "normalize_advantage:false"]
+    assert train.main(args) == 0
+    model = PPO.load(out / "model.zip")
+    assert (model.ent_coef, model.gae_lambda, model.normalize_advantage) == (0.05, 0.9, False)
+    assert TrainConfig.load(out / "config.yaml").hyperparams == {"ent_coef": 0.05, "gae_lambda": 0.9, "normalize_advantage": False}
+    # YAML hyperparams and the command line's merge, the command line winning.
+    (tmp_path / "run.yaml").write_text("hyperparams: {ent_coef: 0.1, vf_coef: 0.3}\n")
+    config = _config("cartpole", "--config", str(tmp_path / "run.yaml"), "--hyperparams", "ent_coef:0.2")
+    assert config.hyperparams == {"ent_coef": 0.2, "vf_coef": 0.3}
+    assert train.main([*args[:5], "--out", str(tmp_path / "bad"), *SHORT_PPO, "--hyperparams", "no_such_argument:1"]) == 2
+    assert "PPO does not take them" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train.build_parser().parse_args(["cartpole", "--hyperparams", "ent_coef=0.01"])
+    assert "NAME:VALUE" in capsys.readouterr().err
