@@ -102,7 +102,8 @@ def test_the_flow_of_a_moving_arm_stays_on_the_arm(env):
         small.reset(seed=0)
         pose = np.array(small._robot._joint_positions)
         first = small.draw_pose(pose)
-        second = small.draw_pose(pose + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0]))  # shoulder pan: the arm turns sideways
+        # Shoulder lift: the standing arm leans, every link above the shoulder moves.
+        second = small.draw_pose(pose + np.array([0.0, 0.05, 0.0, 0.0, 0.0, 0.0]))
         arm = _changed_from_backdrop(first) | _changed_from_backdrop(second)
         # DIS works on 8 px patches at 64 px: motion may bleed into the backdrop that far, not farther.
         near = cv2.dilate(arm.astype(np.uint8), np.ones((17, 17), np.uint8)) > 0

@@ -107,8 +107,8 @@ def test_posed_arm_dances_stay_above_the_base_and_move_visibly():
     # From one key to the next the arm sweeps across the frame, not a pixel or two.
     video, _, _ = probe.dances(BEATS, "ur5")["posed, keys on the beats, first to the left"](50, 32)
     assert (np.abs(video[10].astype(np.int16) - video[40]).max(axis=2) > 40).sum() > 30
-    # The count is real: the shoulder lowered 0.4 rad alone takes the forearm below the base.
-    assert probe.arm_dance(lambda frames: np.tile([0.0, 0.4, 0.0, 0.0, 0.0, 0.0], (frames, 1)))(3, 32)[2] == 3
+    # The count is real: the standing arm leant forward 1 rad at the shoulder takes the gripper below the base.
+    assert probe.arm_dance(lambda frames: np.tile([0.0, 1.0, 0.0, 0.0, 0.0, 0.0], (frames, 1)))(3, 32)[2] == 3
 
 
 @pytest.mark.robosuite
@@ -117,10 +117,10 @@ def test_arm_keys_to_the_right_sway_the_gripper_to_the_right_of_the_image():
     sim = env._stage.sim
     grip = sim.model.site_name2id("gripper0_right_grip_site")
     sideways = {}
-    for side in (-1, 1):
+    for side in (-1, 0, 1):
         env.draw_pose(env.rest_pose + side * probe.ARM_KEY)
         sideways[side] = sim.data.site_xpos[grip][1]  # the front camera looks along -x: image right is +y
-    assert sideways[1] > 0.05 and sideways[-1] < -0.05
+    assert sideways[1] > sideways[0] + 0.1 and sideways[-1] < sideways[0] - 0.1
 
 
 @pytest.mark.robosuite
