@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,10 +24,16 @@ from proto import common_pb2, flow_pb2, reward_pb2
 from services.common import codec
 
 PROTOCOLS = {"protobuf": codec.PROTOBUF, "json": codec.JSON}
-# Connection failures worth another try: the server restarting or a dropped keep-alive socket.
-RETRYABLE_ERRORS = (httpx.ConnectError, httpx.ConnectTimeout, httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError, httpx.PoolTimeout)
+# Failures worth another try: the server restarting or killed mid-request, a dropped keep-alive
+# socket, an answer that took too long. Every call of these clients is idempotent (scores are
+# pure functions, tracks are named by content), so a retried request does no harm.
+RETRYABLE_ERRORS = (httpx.TransportError,)
+# Busy (503), or a proxy or the reward service telling that what is behind it is down (502, 504).
+RETRYABLE_STATUSES = (502, 503, 504)
 BACKOFF_START_S = 0.1
-BACKOFF_MAX_S = 10.0
+BACKOFF_MAX_S = 5.0
+# Longer than a service takes to restart (10-15 s with a model to load), so a restart is ridden out.
+RETRY_DEADLINE_S = 60.0
 READY_POLL_S = 0.25
 
 
@@ -70,11 +77,17 @@ class _ServiceClient:
     service = "service"
     start_hint = ""
 
-    def __init__(self, url: str, api_key: str | None = None, timeout: float = 30.0, retries: int = 5, protocol: str = "protobuf") -> None:
+    def __init__(
+        self, url: str, api_key: str | None = None, timeout: float = 30.0, retries: int | None = None,
+        protocol: str = "protobuf", retry_deadline_s: float = RETRY_DEADLINE_S,
+    ) -> None:
+        """``retries``: most extra tries of one call (None: as many as fit); ``retry_deadline_s``:
+        no new try starts later than this after the first (0: never retry)."""
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
         self.url = url.rstrip("/")
         self.retries = retries
+        self.retry_deadline_s = retry_deadline_s
         self.media = PROTOCOLS[protocol]
         headers = {"Accept": self.media}
         if api_key:
@@ -123,36 +136,43 @@ class _ServiceClient:
         return self._body(response, common_pb2.Error).get("message", "")
 
     def _call(self, method: str, path: str, *, content: bytes | None = None, content_type: str | None = None, params: dict[str, Any] | None = None) -> httpx.Response:
+        """One request, retried on RETRYABLE_ERRORS and RETRYABLE_STATUSES with jittered exponential
+        backoff (or the server's Retry-After) until ``retries`` or ``retry_deadline_s`` runs out."""
         headers = {"Content-Type": content_type} if content_type else None
-        delay = BACKOFF_START_S
-        for attempt in range(self.retries + 1):
-            last_try = attempt == self.retries
+        started = time.monotonic()
+        attempt = 0
+        while True:
             try:
                 response = self._http.request(method, path, content=content, headers=headers, params=params)
             except RETRYABLE_ERRORS as exc:
-                if last_try:
-                    raise ServiceUnavailable(
-                        f"{self.service} at {self.url} unreachable after {self.retries + 1} tries ({type(exc).__name__}: {exc}); {self.start_hint}"
-                    ) from exc
-                time.sleep(delay)
-                delay = min(2 * delay, BACKOFF_MAX_S)
-                continue
-            if response.status_code == 503 and not last_try:
-                time.sleep(self._retry_after(response, delay))
-                delay = min(2 * delay, BACKOFF_MAX_S)
-                continue
-            if response.status_code != 200:
-                cls = ServiceUnavailable if response.status_code == 503 else ServiceError
-                raise cls(f"{self.service} {method} {path}: HTTP {response.status_code}: {self._error_message(response)}", response.status_code)
-            return response
-        raise AssertionError("unreachable: the last try returns or raises")
+                failure, wait = f"unreachable ({type(exc).__name__}: {exc})", None
+                cause: Exception | None = exc
+            else:
+                if response.status_code == 200:
+                    return response
+                if response.status_code not in RETRYABLE_STATUSES:
+                    raise ServiceError(f"{self.service} {method} {path}: HTTP {response.status_code}: {self._error_message(response)}", response.status_code)
+                failure, wait, cause = f"HTTP {response.status_code}: {self._error_message(response)}", self._retry_after(response), None
+            attempt += 1
+            backoff = random.uniform(0.5, 1.0) * min(BACKOFF_START_S * 2 ** (attempt - 1), BACKOFF_MAX_S)
+            # Retry-After spread by up to 50 %, so that clients told the same do not come back at once.
+            delay = wait * random.uniform(1.0, 1.5) if wait is not None else backoff
+            elapsed = time.monotonic() - started
+            if (self.retries is not None and attempt > self.retries) or elapsed >= self.retry_deadline_s:
+                status = None if cause is not None else response.status_code
+                cls = ServiceUnavailable if status in (None, *RETRYABLE_STATUSES) else ServiceError
+                hint = f"; {self.start_hint}" if cause is not None else ""
+                raise cls(
+                    f"{self.service} at {self.url}: {method} {path} {failure} after {attempt} tries in {elapsed:.1f} s{hint}", status
+                ) from cause
+            time.sleep(min(delay, self.retry_deadline_s - elapsed))
 
     @staticmethod
-    def _retry_after(response: httpx.Response, fallback: float) -> float:
+    def _retry_after(response: httpx.Response) -> float | None:
         try:
             return min(max(float(response.headers.get("retry-after", "")), 0.0), BACKOFF_MAX_S)
         except ValueError:
-            return fallback
+            return None
 
     def _post(self, path: str, values: dict[str, Any], request_cls: type[Message], reply_cls: type[Message]) -> dict[str, Any]:
         response = self._call("POST", path, content=codec.encode(values, request_cls, self.media), content_type=self.media)
@@ -181,22 +201,48 @@ class RewardClient(_ServiceClient):
     service = "reward service"
     start_hint = "start it with: python -m services.reward --model-dir <folder with the .onnx files>"
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 30.0, retries: int = 5, protocol: str = "protobuf") -> None:
-        super().__init__(url, api_key, timeout, retries, protocol)
+    def __init__(
+        self, url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 30.0, retries: int | None = None,
+        protocol: str = "protobuf", retry_deadline_s: float = RETRY_DEADLINE_S,
+    ) -> None:
+        super().__init__(url, api_key, timeout, retries, protocol, retry_deadline_s)
+        # What this client registered, so that a service that lost its tracks (restarted without
+        # a track store) gets them again instead of failing the caller with 404.
+        self._uploads: dict[str, dict[str, Any]] = {}
 
     def register_track(self, path: str | Path) -> TrackInfo:
         """Uploads an audio file; the server computes its features and music embeddings once."""
         path = Path(path)
         values = {"audio": path.read_bytes(), "filename": path.name}
-        return _track_info(self._post("/tracks", values, reward_pb2.TrackUpload, reward_pb2.TrackInfo))
+        info = _track_info(self._post("/tracks", values, reward_pb2.TrackUpload, reward_pb2.TrackInfo))
+        self._uploads[info.track_id] = values
+        return info
+
+    def _reregister(self, exc: ServiceError, track_ids: list[str]) -> None:
+        """After a 404 "unknown track_id": upload again what this client registered (the same
+        audio gives the same id); re-raises ``exc`` when it holds none of ``track_ids``."""
+        known = [tid for tid in dict.fromkeys(track_ids) if tid in self._uploads]
+        if exc.status != 404 or "unknown track_id" not in str(exc) or not known:
+            raise exc
+        for tid in known:
+            again = self._post("/tracks", self._uploads[tid], reward_pb2.TrackUpload, reward_pb2.TrackInfo)
+            if again["track_id"] != tid:
+                raise ServiceError(f"{self.service} at {self.url} gave the re-registered audio of track {tid} the id {again['track_id']}: it runs another feature version or tempo rule", 409)
+
+    def _track_call(self, track_ids: list[str], call):
+        try:
+            return call()
+        except ServiceError as exc:
+            self._reregister(exc, track_ids)
+        return call()
 
     def track_info(self, track_id: str) -> TrackInfo:
-        response = self._call("GET", f"/tracks/{track_id}")
+        response = self._track_call([track_id], lambda: self._call("GET", f"/tracks/{track_id}"))
         return _track_info(self._decode(response, reward_pb2.TrackInfo))
 
     def track_embeddings(self, track_id: str) -> np.ndarray:
         """(T, 512) float32 h^m of every frame of a registered track (the policy's music observation)."""
-        response = self._call("GET", f"/tracks/{track_id}", params={"embeddings": "true"})
+        response = self._track_call([track_id], lambda: self._call("GET", f"/tracks/{track_id}", params={"embeddings": "true"}))
         return self._decode(response, reward_pb2.TrackInfo)["embeddings"].astype(np.float32, copy=False)
 
     def reward(
@@ -227,7 +273,7 @@ class RewardClient(_ServiceClient):
             values["track_ids"] = list(track_ids)
         if track_frames is not None:
             values["track_frames"] = np.asarray(track_frames, dtype=np.int64)
-        reply = self._post("/reward", values, reward_pb2.RewardRequest, reward_pb2.RewardResponse)
+        reply = self._track_call(list(track_ids or []), lambda: self._post("/reward", values, reward_pb2.RewardRequest, reward_pb2.RewardResponse))
         return RewardResult(**{name: reply.get(name) for name in ("similarity", "z_flow", "z_music", "h_flow", "h_music")})
 
 
@@ -237,8 +283,11 @@ class FlowClient(_ServiceClient):
     service = "flow service"
     start_hint = "start it with: python -m services.flow"
 
-    def __init__(self, url: str = "http://127.0.0.1:8001", api_key: str | None = None, timeout: float = 30.0, retries: int = 5, protocol: str = "protobuf") -> None:
-        super().__init__(url, api_key, timeout, retries, protocol)
+    def __init__(
+        self, url: str = "http://127.0.0.1:8001", api_key: str | None = None, timeout: float = 30.0, retries: int | None = None,
+        protocol: str = "protobuf", retry_deadline_s: float = RETRY_DEADLINE_S,
+    ) -> None:
+        super().__init__(url, api_key, timeout, retries, protocol, retry_deadline_s)
 
     def flow(self, frames_a: np.ndarray, frames_b: np.ndarray, dtype: str = "float32") -> np.ndarray:
         """uint8 (N, H, W, 3) RGB pairs -> (N, 2, H, W) flow in pixels per frame, as ``dtype``."""

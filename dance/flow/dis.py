@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import math
 
 import cv2
 import numpy as np
@@ -34,8 +35,9 @@ class DISBackend:
         # OpenCV's DIS object gives a different flow for one frame size once it has run on another,
         # so each frame size gets its own: a result must not depend on what the backend saw before.
         self._by_size: collections.OrderedDict[tuple[int, int], cv2.DISOpticalFlow] = collections.OrderedDict()
-        self.finest_scale = (finest_scale if finest_scale is not None
-                             else cv2.DISOpticalFlow_create(PRESETS[preset]).getFinestScale())
+        preset_defaults = cv2.DISOpticalFlow_create(PRESETS[preset])
+        self.finest_scale = finest_scale if finest_scale is not None else preset_defaults.getFinestScale()
+        self._patch_size = preset_defaults.getPatchSize()
 
     def _dis_for(self, size: tuple[int, int]) -> cv2.DISOpticalFlow:
         dis = self._by_size.get(size)
@@ -49,10 +51,27 @@ class DISBackend:
         self._by_size.move_to_end(size)
         return dis
 
+    def check_size(self, height: int, width: int) -> None:
+        """FlowError unless frames of ``height`` x ``width`` are safe for DIS with this preset.
+
+        OpenCV's DIS segfaults on some sizes (8-15 px high and >= 40 px wide with the medium
+        preset), gives NaN flow on others and raises below a patch. The rule mirrors its
+        DISOpticalFlowImpl::calc (OpenCV 4.x): the pyramid depth it picks from the frame size, and,
+        when that is shallower than the finest scale, the patch size and depth it re-picks from the
+        width alone, whose pyramid the height must still hold. Checked against every size up to
+        34 x 4000 (both ways round) for each preset in a subprocess per size: tests/dance/flow."""
+        if dis_size_safe(height, width, self._patch_size, self.finest_scale):
+            return
+        raise FlowError(
+            f"frames of {height}x{width} (H x W) are not supported by DIS (preset {self.preset}): "
+            f"{smallest_safe_hint(height, width, self._patch_size, self.finest_scale)}"
+        )
+
     def estimate(self, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
         """uint8 (N, H, W, 3) RGB pairs -> float32 (N, 2, H, W) flow (x, y) in px/frame."""
         check_pairs(frames_a, frames_b)
         n, h, w, _ = frames_a.shape
+        self.check_size(h, w)
         out = np.empty((n, 2, h, w), dtype=np.float32)
         dis = self._dis_for((h, w))
         for i in range(n):
@@ -61,3 +80,32 @@ class DISBackend:
             flow = dis.calc(gray_a, gray_b, None)
             out[i] = flow.transpose(2, 0, 1)
         return out
+
+
+def dis_size_safe(height: int, width: int, patch: int, finest: int) -> bool:
+    """Whether DIS with ``patch`` size and ``finest`` scale runs on ``height`` x ``width`` frames."""
+    if min(height, width) < patch:
+        return False
+    # int() truncates toward zero, as the C++ casts do.
+    coarsest = min(
+        int(math.log(max(height, width) / (4.0 * patch)) / math.log(2.0) + 0.5),
+        int(math.log(min(height, width) / patch) / math.log(2.0)),
+    )
+    if coarsest < 0:
+        return False
+    if coarsest >= finest:
+        return True
+    # autoSelectPatchSizeAndScales: patch and depth from the width only.
+    repicked = 12 if finest in (3, 4) else 8
+    depth = max(0, math.floor(math.log2(2.0 * width / (5.0 * repicked))))
+    return (height >> depth) >= repicked and (width >> depth) >= repicked
+
+
+def smallest_safe_hint(height: int, width: int, patch: int, finest: int) -> str:
+    """What to send instead: the nearest taller frame of the same width that DIS accepts."""
+    if min(height, width) < patch:
+        return f"each side needs at least {max(patch, 12)} px"
+    for taller in range(max(height, patch), 4 * max(height, width, patch) + 1):
+        if dis_size_safe(taller, width, patch, finest):
+            return f"frames {width} px wide need at least {taller} px of height (or resize them)"
+    return "send frames of at least 16x16 px"

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from contextlib import AbstractAsyncContextManager
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
@@ -15,6 +15,7 @@ from services.common.batcher import QueueFull
 from services.common.errors import ServiceError, error_response, install_error_handlers
 from services.common.health import Readiness, router as health_router
 from services.common.metrics import ServiceMetrics
+from services.common.offload import Offload
 from services.common.settings import ServiceSettings
 
 
@@ -26,8 +27,20 @@ def service_app(
     lifespan: Callable[[FastAPI], AbstractAsyncContextManager[None]],
     messages: list[type[Message]],
 ) -> FastAPI:
-    """A FastAPI app with state.settings, state.metrics, state.readiness and the health router."""
-    app = FastAPI(title=title, description=description, version="0.1.0", lifespan=lifespan)
+    """A FastAPI app with state.settings, state.metrics, state.readiness, state.offload (body
+    decoding and encoding off the event loop) and the health router."""
+
+    @asynccontextmanager
+    async def with_offload(app: FastAPI) -> AsyncIterator[None]:
+        app.state.offload.start()
+        try:
+            async with lifespan(app):
+                yield
+        finally:
+            app.state.offload.stop()
+
+    app = FastAPI(title=title, description=description, version="0.1.0", lifespan=with_offload)
+    app.state.offload = Offload()
     app.state.settings = settings
     app.state.metrics = ServiceMetrics()
     app.state.readiness = Readiness()
@@ -50,6 +63,6 @@ def service_app(
 def require_ready(request: Request) -> None:
     """Dependency of the work endpoints: 503 with Retry-After until the service is warmed up."""
     readiness: Readiness = request.app.state.readiness
-    if not readiness.ready:
+    if not readiness.serving:
         retry = str(request.app.state.settings.retry_after_s)
         raise ServiceError(503, f"service is not ready ({readiness.status}) {readiness.detail}".strip(), {"Retry-After": retry})

@@ -26,6 +26,10 @@ MEDIA_TYPES = (PROTOBUF, JSON)
 
 WIRE_DTYPES = ("uint8", "float16", "float32", "float64", "int64")
 _INT_RANGES = {"uint8": (0, 255), "int64": (-(2**63), 2**63 - 1)}
+_SCALAR_RANGES = {FieldDescriptor.TYPE_INT64: _INT_RANGES["int64"], FieldDescriptor.TYPE_UINT32: (0, 2**32 - 1)}
+# numpy refuses (or overflows on) shapes beyond these, long before the body limit matters.
+MAX_DIMS = 8
+MAX_ELEMENTS = 2**36
 _TENSOR = common_pb2.Tensor.DESCRIPTOR
 # JSON type of each protobuf scalar type the messages use.
 JSON_SCALARS = {
@@ -57,7 +61,12 @@ def _check_shape(shape: Any, field: str) -> tuple[int, ...]:
     if not isinstance(shape, (list, tuple)) or not all(
         isinstance(d, (int, np.integer)) and not isinstance(d, bool) and d >= 0 for d in shape
     ):
-        raise WireFormatError(f"{field}.shape must be a list of non-negative integers, got {shape!r}")
+        raise WireFormatError(f"{field}.shape must be a list of non-negative integers, got {shape!r}"[:300])
+    if len(shape) > MAX_DIMS:
+        raise WireFormatError(f"{field}.shape has {len(shape)} dimensions; at most {MAX_DIMS}")
+    # Zero-sized dimensions count as 1, so that [2**62, 2**62, 0] cannot slip past as "0 elements".
+    if math.prod(max(int(d), 1) for d in shape) > MAX_ELEMENTS:
+        raise WireFormatError(f"{field}.shape {list(shape)} is too large (more than {MAX_ELEMENTS} elements)"[:300])
     return tuple(int(d) for d in shape)
 
 
@@ -121,8 +130,8 @@ def tensor_from_json(obj: Any, field: str) -> np.ndarray:
         return _from_bytes(raw, dtype, shape, field)
     try:
         wide = np.asarray(obj["data"])
-    except (TypeError, ValueError) as exc:
-        raise WireFormatError(f"{field}.data must be a (nested) list of numbers: {exc}") from None
+    except (TypeError, ValueError, OverflowError, RecursionError) as exc:
+        raise WireFormatError(f"{field}.data must be a (nested) list of numbers: {exc}"[:300]) from None
     if wide.size and wide.dtype.kind not in "biuf":
         raise WireFormatError(f"{field}.data must be a (nested) list of numbers")
     if wide.size != math.prod(shape):
@@ -227,6 +236,10 @@ def _json_scalar(value: Any, field: FieldDescriptor, where: str) -> Any:
         ok = isinstance(value, str)
     if not ok:
         raise WireFormatError(f"{where} must be a JSON {kind}, got {value!r}"[:300])
+    if field.type in _SCALAR_RANGES:
+        low, high = _SCALAR_RANGES[field.type]
+        if not low <= value <= high:
+            raise WireFormatError(f"{where} = {value} is outside the range [{low}, {high}]"[:300])
     if field.type == FieldDescriptor.TYPE_BYTES:
         try:
             return base64.b64decode(value, validate=True)
@@ -253,4 +266,8 @@ def decode(body: bytes, message_cls: type[Message], media: str) -> dict[str, Any
         obj = json.loads(body)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MalformedBodyError(f"body is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise MalformedBodyError("body is nested too deeply to parse; tensors need only as many levels as they have dimensions") from None
+    except ValueError as exc:  # integers of more than 4300 digits
+        raise MalformedBodyError(f"body is not usable JSON: {exc}"[:300]) from None
     return json_to_values(obj, message_cls)

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import logging
-from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
-from google.protobuf.message import Message
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from proto import common_pb2
@@ -44,7 +42,8 @@ def error_response(request: Request, status: int, message: str, headers: dict[st
 
 
 def install_error_handlers(app: FastAPI) -> None:
-    """Every error leaves as a flowdance.Error; unexpected exceptions become a logged 500."""
+    """Every error leaves as a flowdance.Error (unexpected exceptions become a logged 500 in the
+    metrics middleware, services.common.metrics)."""
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError) -> Response:
@@ -61,10 +60,6 @@ def install_error_handlers(app: FastAPI) -> None:
         )
         return error_response(request, 422, problems)
 
-    @app.exception_handler(Exception)
-    async def _unexpected(request: Request, exc: Exception) -> Response:
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return error_response(request, 500, f"internal error: {type(exc).__name__}: {exc}")
 
 
 async def read_body(request: Request, limit: int, accepted: tuple[str, ...] = codec.MEDIA_TYPES) -> tuple[bytes, str]:
@@ -84,13 +79,3 @@ async def read_body(request: Request, limit: int, accepted: tuple[str, ...] = co
             raise ServiceError(413, f"body is over the limit of {limit} bytes")
         chunks.append(chunk)
     return b"".join(chunks), media
-
-
-def decode_body(body: bytes, message_cls: type[Message], media: str) -> dict[str, Any]:
-    """codec.decode: a malformed body is answered 400, a malformed field 422."""
-    try:
-        return codec.decode(body, message_cls, media)
-    except codec.MalformedBodyError as exc:
-        raise ServiceError(400, str(exc)) from None
-    except codec.WireFormatError as exc:
-        raise ServiceError(422, str(exc)) from None

@@ -9,6 +9,8 @@ from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from starlette.middleware.base import BaseHTTPMiddleware, RequestResponseEndpoint
 
+from services.common.errors import error_response, log
+
 # Inference on 2 CPU cores takes milliseconds to seconds; a GPU goes below a millisecond.
 _SECONDS_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
@@ -29,7 +31,10 @@ class ServiceMetrics:
         self.queue_seconds = Histogram("flowdance_queue_duration_seconds", "Time a job waited in the batcher's queue.", ["model"], buckets=_SECONDS_BUCKETS, registry=r)
         self.compute_seconds = Histogram("flowdance_compute_duration_seconds", "Time of one batched execution.", ["model"], buckets=_SECONDS_BUCKETS, registry=r)
         self.pending = Gauge("flowdance_pending_items", "Items waiting in the batcher's queue.", ["model"], registry=r)
-        self.rejected = Counter("flowdance_queue_rejections", "Jobs refused with 503 because the queue was full.", ["model"], registry=r)
+        self.rejected = Counter("flowdance_queue_rejections", "Jobs refused with 503 because the queue was full (model: a batcher, or an endpoint's admission).", ["model"], registry=r)
+        self.admitted = Gauge("flowdance_admitted_items", "Rows admitted at the door and not yet answered.", ["model"], registry=r)
+        self.cache_entries = Gauge("flowdance_cache_entries", "Entries held by a cache.", ["cache"], registry=r)
+        self.cache_bytes = Gauge("flowdance_cache_bytes", "Bytes held by a cache (memory: array bytes; disk: file sizes).", ["cache"], registry=r)
 
     def response(self) -> Response:
         return Response(generate_latest(self.registry), media_type=CONTENT_TYPE_LATEST)
@@ -46,7 +51,13 @@ class _RequestMetrics(BaseHTTPMiddleware):
 
     async def dispatch(self, request: Request, call_next: RequestResponseEndpoint) -> Response:
         start = time.perf_counter()
-        response = await call_next(request)
+        try:
+            response = await call_next(request)
+        except Exception:
+            # Answered here rather than by Starlette's last-resort handler, which re-raises and so
+            # closes the client's keep-alive connection, and which this counter would never see.
+            log.exception("unhandled error on %s %s", request.method, request.url.path)
+            response = error_response(request, 500, "internal error (the service log has the details); please report it")
         route = request.scope.get("route")
         endpoint = getattr(route, "path", "unmatched")
         status = str(response.status_code)

@@ -53,20 +53,25 @@ def body(message_cls: type[Message], *, extra_media: dict[str, Any] | None = Non
     return {"requestBody": {"required": True, "content": content}}
 
 
-def answers(message_cls: type[Message], *errors: int) -> dict[int | str, Any]:
-    """``responses`` for a route answering ``message_cls``, with its error statuses."""
-    out: dict[int | str, Any] = {
-        200: {
-            "description": f"flowdance.{message_cls.DESCRIPTOR.name}, in the request's media type",
-            "content": {
-                codec.JSON: {"schema": _ref(message_cls.DESCRIPTOR.name)},
-                codec.PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
-            },
-        }
+def message_answer(message_cls: type[Message], description: str | None = None) -> dict[str, Any]:
+    """One response whose body is ``message_cls`` as JSON or protobuf."""
+    return {
+        "description": description or f"flowdance.{message_cls.DESCRIPTOR.name}, in the request's media type",
+        "content": {
+            codec.JSON: {"schema": _ref(message_cls.DESCRIPTOR.name)},
+            codec.PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
+        },
     }
-    for status in errors:
-        out[status] = {"description": "flowdance.Error", "content": {codec.JSON: {"schema": _ref("Error")}}}
-    return out
+
+
+def errors(*statuses: int) -> dict[int | str, Any]:
+    """``responses`` entries of error statuses, each a flowdance.Error."""
+    return {status: message_answer(common_pb2.Error, "flowdance.Error") for status in statuses}
+
+
+def answers(message_cls: type[Message], *statuses: int) -> dict[int | str, Any]:
+    """``responses`` for a route answering ``message_cls``, with its error statuses."""
+    return {200: message_answer(message_cls), **errors(*statuses)}
 
 
 def install(app: FastAPI, messages: list[type[Message]]) -> None:
@@ -77,7 +82,7 @@ def install(app: FastAPI, messages: list[type[Message]]) -> None:
             schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
             components = schema.setdefault("components", {}).setdefault("schemas", {})
             components["Tensor"] = TENSOR_SCHEMA
-            for message_cls in [common_pb2.Error, *messages]:
+            for message_cls in [common_pb2.Error, common_pb2.Health, *messages]:
                 components[message_cls.DESCRIPTOR.name] = message_schema(message_cls)
             app.openapi_schema = schema
         return app.openapi_schema

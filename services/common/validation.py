@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from services.common.errors import ServiceError
 
 FLOAT_DTYPES = ("float16", "float32", "float64")
-# DIS needs a few pixels of image pyramid; smaller frames carry no usable motion anyway.
+# Smaller frames carry no usable motion; the flow backend may refuse more sizes (check_size).
 MIN_FRAME_SIDE = 8
+# Flow is in pixels per frame and music features are of order 1-1000: values far beyond these are
+# garbage, and near float32's limit they overflow inside the models to NaN.
+MAX_ABS_VALUE = 1e6
+SizeCheck = Callable[[int, int], None]
 
 
 def unprocessable(message: str) -> ServiceError:
@@ -23,8 +29,10 @@ def batch_count(n: int, name: str, max_items: int) -> int:
     return n
 
 
-def frame_pairs(frames_a: np.ndarray | None, frames_b: np.ndarray | None, max_items: int) -> tuple[np.ndarray, np.ndarray]:
-    """Two uint8 (N, H, W, 3) batches of the same size; 422 saying what is wrong otherwise."""
+def frame_pairs(frames_a: np.ndarray | None, frames_b: np.ndarray | None, max_items: int, check_size: SizeCheck | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Two uint8 (N, H, W, 3) batches of the same size; 422 saying what is wrong otherwise.
+    ``check_size(h, w)`` is the flow backend's own rule (raising ValueError), so no frame reaches a
+    native library that crashes on its size."""
     if frames_a is None or frames_b is None:
         raise unprocessable("frames need both frames_a and frames_b (the earlier and the later frame of each pair)")
     for name, frames in (("frames_a", frames_a), ("frames_b", frames_b)):
@@ -42,15 +50,26 @@ def frame_pairs(frames_a: np.ndarray | None, frames_b: np.ndarray | None, max_it
     height, width = frames_a.shape[1:3]
     if min(height, width) < MIN_FRAME_SIDE:
         raise unprocessable(f"frames of {height}x{width} are too small; each side needs at least {MIN_FRAME_SIDE} pixels")
+    if check_size is not None:
+        try:
+            check_size(height, width)
+        except ValueError as exc:
+            raise unprocessable(f"frames_a, frames_b: {exc}") from None
     batch_count(len(frames_a), "frames_a", max_items)
     return frames_a, frames_b
 
 
 def finite_floats(array: np.ndarray, name: str) -> np.ndarray:
-    """``array`` as float32; 422 for a non-float dtype or any NaN/Inf."""
+    """``array`` as float32 (the models' dtype); 422 for a non-float dtype, any NaN/Inf (checked
+    after the cast, so float64 values beyond float32 count as Inf) or a value beyond MAX_ABS_VALUE."""
     if array.dtype.name not in FLOAT_DTYPES:
         raise unprocessable(f"{name} must be float16, float32 or float64, got dtype {array.dtype}")
-    if not np.isfinite(array).all():
-        bad = int(np.size(array) - np.count_nonzero(np.isfinite(array)))
-        raise unprocessable(f"{name} holds {bad} NaN or Inf value(s)")
-    return array.astype(np.float32, copy=False)
+    with np.errstate(over="ignore", invalid="ignore"):
+        cast = array.astype(np.float32, copy=False)
+    finite = np.isfinite(cast)
+    if not finite.all():
+        bad = int(np.size(cast) - np.count_nonzero(finite))
+        raise unprocessable(f"{name} holds {bad} NaN or Inf value(s) as float32 (the models' dtype)")
+    if cast.size and float(np.abs(cast).max()) > MAX_ABS_VALUE:
+        raise unprocessable(f"{name} has values up to {float(np.abs(cast).max()):.3g}; at most {MAX_ABS_VALUE:g} in magnitude are accepted")
+    return cast

@@ -8,6 +8,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from proto import flow_pb2
+from services.common.admission import Admission
 from services.common.app import service_app
 from services.flow.estimator import FlowEstimator
 from services.flow.routers import flow as flow_router
@@ -38,6 +39,7 @@ def create_app(settings: FlowSettings | None = None, estimator: FlowEstimator | 
         lifespan=lifespan,
         messages=[flow_pb2.FlowRequest, flow_pb2.FlowResponse],
     )
+    app.state.admission = Admission("flow", max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=app.state.metrics)
     app.include_router(flow_router.router)
     return app
 

@@ -21,6 +21,8 @@ class FlowEstimator:
     def __init__(self, backend: str, options: dict[str, Any], *, max_batch: int, max_wait_ms: float, queue_size: int) -> None:
         """Builds a first backend now (FlowError for a bad name or options); work starts with start()."""
         self._backend = get_backend(backend, **options)
+        # The backend's own size rule (DIS crashes on some sizes), checked before anything is queued.
+        self.check_size = getattr(self._backend, "check_size", None)
         self.description = f"flow backend {backend} {options or ''}".strip()
         self._batching = {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "queue_size": queue_size}
         self._batcher: MicroBatcher | None = None

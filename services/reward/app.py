@@ -12,7 +12,7 @@ from proto import reward_pb2
 from services.common.app import service_app
 from services.reward.routers import reward as reward_router, tracks as tracks_router
 from services.reward.scorer import Scorer
-from services.reward.service import RewardService
+from services.reward.service import RemoteFlow, RewardService
 from services.reward.settings import RewardSettings
 
 log = logging.getLogger("flowdance.services.reward")
@@ -30,7 +30,7 @@ def create_app(settings: RewardSettings | None = None, scorer: Scorer | None = N
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        service = RewardService(scorer or build_scorer(settings), settings, app.state.metrics)
+        service = RewardService(scorer or build_scorer(settings), settings, app.state.metrics, app.state.readiness)
         app.state.service = service
         service.start()
 
@@ -42,6 +42,8 @@ def create_app(settings: RewardSettings | None = None, scorer: Scorer | None = N
                 app.state.readiness.set_failed(f"warm-up failed: {exc}")
             else:
                 app.state.readiness.set_ready(service.describe())
+                if isinstance(service.flow, RemoteFlow):
+                    service.flow.start_watching()
 
         task = asyncio.create_task(warm_up())
         try:

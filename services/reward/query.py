@@ -8,7 +8,10 @@ from typing import Any
 import numpy as np
 
 from dance.music import N_FEATURES
-from services.common.validation import batch_count, finite_floats, frame_pairs, unprocessable
+from services.common.validation import SizeCheck, batch_count, finite_floats, frame_pairs, unprocessable
+
+
+MAX_TRACK_ID_CHARS = 64
 
 
 @dataclass(frozen=True)
@@ -26,8 +29,9 @@ class RewardQuery:
     return_embeddings: bool = False
 
 
-def parse_reward_query(values: dict[str, Any], *, window: int, max_items: int) -> RewardQuery:
-    """The query of decoded /reward values; ServiceError 422/413 saying what is wrong."""
+def parse_reward_query(values: dict[str, Any], *, window: int, max_items: int, check_size: SizeCheck | None = None) -> RewardQuery:
+    """The query of decoded /reward values; ServiceError 422/413 saying what is wrong.
+    ``check_size``: the flow backend's frame-size rule, for frame pairs."""
     has_frames = "frames_a" in values or "frames_b" in values
     has_flows = "flows" in values
     if has_frames == has_flows:
@@ -40,7 +44,7 @@ def parse_reward_query(values: dict[str, Any], *, window: int, max_items: int) -
     fields: dict[str, Any] = {"return_embeddings": bool(values.get("return_embeddings", False))}
     sizes: dict[str, int] = {}
     if has_frames:
-        fields["frames_a"], fields["frames_b"] = frame_pairs(values.get("frames_a"), values.get("frames_b"), max_items)
+        fields["frames_a"], fields["frames_b"] = frame_pairs(values.get("frames_a"), values.get("frames_b"), max_items, check_size)
         sizes["frames_a"] = len(fields["frames_a"])
     else:
         flows = values["flows"]
@@ -62,7 +66,10 @@ def parse_reward_query(values: dict[str, Any], *, window: int, max_items: int) -
         if "track_ids" not in values or "track_frames" not in values:
             raise unprocessable("a track reference needs both track_ids and track_frames")
         fields["track_ids"] = list(values["track_ids"])
-        fields["track_frames"] = np.asarray(values["track_frames"], dtype=np.int64)
+        long_ids = [i for i, tid in enumerate(fields["track_ids"]) if len(tid) > MAX_TRACK_ID_CHARS]
+        if long_ids:
+            raise unprocessable(f"track_ids[{long_ids[0]}] is {len(fields['track_ids'][long_ids[0]])} characters long; track ids from POST /tracks have at most {MAX_TRACK_ID_CHARS}")
+        fields["track_frames"] = np.asarray(values["track_frames"], dtype=np.int64).reshape(-1)
         sizes["track_ids"] = len(fields["track_ids"])
         sizes["track_frames"] = len(fields["track_frames"])
     if len(set(sizes.values())) > 1:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -133,6 +134,11 @@ class Scorer:
         _check_io(sessions["flow"], paths["flow"], "flow", (2, size, size))
         _check_io(sessions["music"], paths["music"], "music", (2 * w + 1, N_FEATURES))
         self._flow, self._music = sessions["flow"], sessions["music"]
+        digest = hashlib.sha256()
+        for path in paths.values():
+            digest.update(path.read_bytes())
+        # Names this export's embeddings: stored tracks of another model must not be served.
+        self.fingerprint = digest.hexdigest()[:16]
 
     def encode_flow(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """float32 (N, 2, S, S) prepared flow -> h (N, D), z (N, D)."""

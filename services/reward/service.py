@@ -4,26 +4,38 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import logging
 import tempfile
-from pathlib import Path
 
+import httpx
 import numpy as np
 
-from clients.rl.reward_client import FlowClient, ServiceError as FlowServiceError
+from clients.rl.reward_client import FlowClient, ServiceError as FlowServiceError, ServiceUnavailable as FlowUnavailable
 from dance.flow import FlowError
-from dance.music import N_FEATURES, MusicError, music_features, tempo_prior
+from dance.music import N_FEATURES, MusicError, MusicFeatures, music_features, tempo_prior
 from dance.reward.preprocess import prepare_flow
 from dance.reward.windows import track_windows
-from services.common.batcher import MicroBatcher
+from services.common.admission import Admission
+from services.common.batcher import MicroBatcher, QueueFull
 from services.common.errors import ServiceError
+from services.common.health import Readiness
 from services.common.metrics import ServiceMetrics
+from services.common.validation import SizeCheck
 from services.flow.estimator import FlowEstimator
 from services.reward.query import RewardQuery
 from services.reward.scorer import Scorer
 from services.reward.settings import RewardSettings
-from services.reward.tracks import Track, TrackCache
+from services.reward.tracks import Track, TrackCache, TrackStore
+from services.reward.upload import decode_audio, safe_filename
+
+log = logging.getLogger("flowdance.services.reward")
 
 TRACK_ID_CHARS = 32
+# The reward service's own calls to the flow service give up after this, so that an outage is
+# answered 503 at once and the caller's client does the waiting (with its own, longer deadline).
+FLOW_RETRY_S = 2.0
+FLOW_PROBE_TIMEOUT_S = 2.0
+MIB = 2**20
 # Keeps the zero vector's cosine at 0 instead of NaN.
 COSINE_EPS = 1e-12
 
@@ -42,53 +54,93 @@ def track_id(audio: bytes, filename: str) -> str:
 
 
 class RemoteFlow:
-    """Frame pairs -> flow through the flow service (blocking client calls on worker threads)."""
+    """Frame pairs -> flow through the flow service (blocking client calls on worker threads);
+    tells ``readiness`` while the flow service is down."""
 
-    def __init__(self, url: str, api_key: str | None, wait_s: float) -> None:
+    check_size: SizeCheck | None = None  # the flow service checks sizes against its own backend
+
+    def __init__(self, url: str, api_key: str | None, wait_s: float, check_s: float, readiness: Readiness, retry_after_s: int) -> None:
         self.url = url
         self.description = f"flow service {url}"
-        self._client = FlowClient(url, api_key=api_key)
+        self._client = FlowClient(url, api_key=api_key, retry_deadline_s=FLOW_RETRY_S)
+        self._probe = httpx.AsyncClient(base_url=url, timeout=FLOW_PROBE_TIMEOUT_S, headers={"Authorization": f"Bearer {api_key}"} if api_key else None)
         self._wait_s = wait_s
+        self._check_s = check_s
+        self._readiness = readiness
+        self._retry = {"Retry-After": str(retry_after_s)}
+        self._watcher: asyncio.Task | None = None
 
     def start(self, metrics: ServiceMetrics) -> None:
-        """Nothing to start: the flow service batches and counts its own work."""
+        """The flow service batches and counts its own work; here only its health is watched."""
+
+    def start_watching(self) -> None:
+        self._watcher = asyncio.create_task(self._watch())
 
     def stop(self) -> None:
+        if self._watcher is not None:
+            self._watcher.cancel()
         self._client.close()
 
     def warm_up(self) -> None:
         self._client.wait_ready(self._wait_s)
 
+    async def _watch(self) -> None:
+        while True:
+            try:
+                response = await self._probe.get("/readyz")
+                problem = None if response.status_code == 200 else f"flow service {self.url} not ready (HTTP {response.status_code})"
+            except httpx.HTTPError as exc:
+                problem = f"flow service {self.url} unreachable ({type(exc).__name__})"
+            if problem != self._readiness.outage("flow"):
+                (log.warning if problem else log.info)("%s", problem or f"flow service {self.url} is back")
+            self._readiness.set_outage("flow", problem)
+            await asyncio.sleep(self._check_s)
+
     async def estimate(self, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
+        problem = self._readiness.outage("flow")
+        if problem:
+            raise ServiceError(503, f"{problem}; retry later (frames need it; flows do not)", self._retry)
         try:
             return await asyncio.to_thread(self._client.flow, frames_a, frames_b)
+        except FlowUnavailable as exc:
+            self._readiness.set_outage("flow", f"flow service {self.url} unavailable")
+            raise ServiceError(503, f"the flow service at {self.url} is unavailable: {exc}; retry later", self._retry) from None
         except FlowServiceError as exc:
-            raise ServiceError(502, f"the flow service at {self.url} failed: {exc}") from None
+            if exc.status in (413, 422):
+                raise ServiceError(exc.status, f"the flow service refused the frames: {exc}") from None
+            raise ServiceError(502, f"the flow service at {self.url} failed: {exc}", self._retry) from None
 
 
 class RewardService:
-    """The encoders behind two micro-batchers, the flow source and the track cache."""
+    """The encoders behind two micro-batchers, admission at the door, the flow source and the tracks."""
 
-    def __init__(self, scorer: Scorer, settings: RewardSettings, metrics: ServiceMetrics) -> None:
+    def __init__(self, scorer: Scorer, settings: RewardSettings, metrics: ServiceMetrics, readiness: Readiness) -> None:
         self.scorer = scorer
         self.settings = settings
         batching = {"max_batch": settings.max_batch, "max_wait_ms": settings.max_wait_ms, "queue_size": settings.queue_size, "metrics": metrics}
         self.flow_encoder = MicroBatcher("flow_encoder", scorer.encode_flow, **batching)
         self.music_encoder = MicroBatcher("music_encoder", scorer.encode_music, **batching)
-        self.tracks = TrackCache(settings.track_cache_size)
+        self.admission = Admission("reward", max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics)
+        self.tracks = TrackCache(settings.track_cache_size, int(settings.track_cache_mb * MIB))
+        self.store = TrackStore(settings.track_store / scorer.fingerprint, int(settings.track_store_mb * MIB)) if settings.track_store else None
+        self._registering = 0
         self._metrics = metrics
+        self._retry = {"Retry-After": str(settings.retry_after_s)}
         if settings.flow_url:
-            self.flow: FlowEstimator | RemoteFlow = RemoteFlow(settings.flow_url, settings.api_key, settings.flow_wait_s)
+            self.flow: FlowEstimator | RemoteFlow = RemoteFlow(settings.flow_url, settings.api_key, settings.flow_wait_s, settings.flow_check_s, readiness, settings.retry_after_s)
         else:
             self.flow = FlowEstimator(settings.flow_backend, settings.flow_options, max_batch=settings.max_batch, max_wait_ms=settings.max_wait_ms, queue_size=settings.queue_size)
 
     def describe(self) -> str:
-        return f"{self.scorer.info.describe()} on {self.scorer.providers[0]}; {self.flow.description}"
+        store = f"; tracks stored in {self.store.folder}" if self.store else ""
+        return f"{self.scorer.info.describe()} on {self.scorer.providers[0]}; {self.flow.description}{store}"
 
     def start(self) -> None:
         self.flow_encoder.start()
         self.music_encoder.start()
         self.flow.start(self._metrics)
+        if self.store is not None:
+            self._count_store()
 
     def stop(self) -> None:
         self.flow_encoder.stop()
@@ -103,14 +155,35 @@ class RewardService:
         self.music_encoder.run_sync(np.zeros((batch, 2 * info.window + 1, N_FEATURES), np.float32))
         self.flow.warm_up()
 
-    def _track_rows(self, query: RewardQuery) -> tuple[np.ndarray, np.ndarray]:
+    def _count_cache(self) -> None:
+        self._metrics.cache_entries.labels("tracks_memory").set(len(self.tracks))
+        self._metrics.cache_bytes.labels("tracks_memory").set(self.tracks.nbytes)
+
+    def _count_store(self) -> None:
+        entries, size = self.store.usage()
+        self._metrics.cache_entries.labels("tracks_disk").set(entries)
+        self._metrics.cache_bytes.labels("tracks_disk").set(size)
+
+    async def track(self, track_id: str) -> Track | None:
+        """A registered track from memory, else from the track store; None when neither has it."""
+        track = self.tracks.get(track_id)
+        if track is None and self.store is not None:
+            track = await asyncio.to_thread(self.store.load, track_id)
+            if track is not None:
+                self.tracks.put(track)
+                self._count_cache()
+        return track
+
+    async def _track_rows(self, query: RewardQuery) -> tuple[np.ndarray, np.ndarray]:
         """Cached (h, z) rows of the query's track references; 404 unknown track, 422 bad frame."""
         h = np.empty((query.n, self.scorer.info.embed_dim), np.float32)
         z = np.empty_like(h)
+        tracks: dict[str, Track] = {}
         for i, (tid, frame) in enumerate(zip(query.track_ids, query.track_frames)):
-            track = self.tracks.get(tid)
+            track = tracks.get(tid) or await self.track(tid)
             if track is None:
                 raise ServiceError(404, f"unknown track_id {tid!r} (item {i}); register the audio with POST /tracks first")
+            tracks[tid] = track
             if not 0 <= frame < track.frames:
                 raise ServiceError(422, f"track_frames[{i}] = {frame} is outside track {tid} (frames 0..{track.frames - 1})")
             h[i], z[i] = track.h[frame], track.z[frame]
@@ -128,45 +201,65 @@ class RewardService:
         return await self.flow_encoder.run(prepared)
 
     async def score(self, query: RewardQuery) -> dict[str, np.ndarray]:
-        """similarity (N,) and, when asked for, z_flow, z_music, h_flow, h_music (N, D)."""
-        self.flow_encoder.check_room(query.n)
-        if query.windows is not None:
-            self.music_encoder.check_room(query.n)
-            (h_flow, z_flow), (h_music, z_music) = await asyncio.gather(self._motion(query), self.music_encoder.run(query.windows))
-        else:
-            h_music, z_music = self._track_rows(query)
-            h_flow, z_flow = await self._motion(query)
-        reply = {"similarity": cosine(z_flow, z_music)}
+        """similarity (N,) and, when asked for, z_flow, z_music, h_flow, h_music (N, D). Admitted
+        (or refused with 503) before any work."""
+        with self.admission.admit(query.n):
+            if query.windows is not None:
+                (h_flow, z_flow), (h_music, z_music) = await asyncio.gather(self._motion(query), self.music_encoder.run(query.windows))
+            else:
+                h_music, z_music = await self._track_rows(query)
+                h_flow, z_flow = await self._motion(query)
+        similarity = cosine(z_flow, z_music)
+        if not np.isfinite(similarity).all():
+            raise ServiceError(422, "the inputs drove the encoders out of float32 range (the similarity came out NaN); send flow in pixels per frame and raw music features")
+        reply = {"similarity": similarity}
         if query.return_embeddings:
             reply.update(z_flow=z_flow, z_music=z_music, h_flow=h_flow, h_music=h_music)
         return reply
 
     async def register_track(self, audio: bytes, filename: str) -> Track:
-        """Features of the audio and the music encoder over every frame, cached by content hash."""
-        tid = track_id(audio, filename)
-        cached = self.tracks.get(tid)
+        """Features of the audio and the music encoder over every frame, cached by content hash
+        (and kept in the track store when there is one)."""
+        name = safe_filename(filename)
+        tid = track_id(audio, name)
+        cached = await self.track(tid)
         if cached is not None:
             return cached
-        music = await asyncio.to_thread(_features_of_bytes, audio, filename)
-        parts = []
-        # One max_batch chunk at a time, so per-step requests interleave with a long track.
-        for chunk in track_windows(music.features, self.scorer.info.window, self.settings.max_batch):
-            parts.append(await self.music_encoder.run(chunk))
+        if self._registering >= self.settings.track_slots:
+            self._metrics.rejected.labels("tracks").inc()
+            raise QueueFull(f"{self._registering} tracks are being registered (track_slots {self.settings.track_slots})")
+        self._registering += 1
+        try:
+            samples, rate = await asyncio.to_thread(decode_audio, audio, name, self.settings.max_track_seconds)
+            music = await asyncio.to_thread(_features, samples, rate, name)
+            parts = []
+            # One max_batch chunk at a time, so per-step requests interleave with a long track.
+            for chunk in track_windows(music.features, self.scorer.info.window, self.settings.max_batch):
+                parts.append(await self.music_encoder.run(chunk))
+        finally:
+            self._registering -= 1
         h = np.concatenate([p[0] for p in parts])
         z = np.concatenate([p[1] for p in parts])
-        track = Track(track_id=tid, filename=filename, music=music, h=h, z=z)
+        track = Track(track_id=tid, filename=name, music=music, h=h, z=z)
         self.tracks.put(track)
+        self._count_cache()
+        if self.store is not None:
+            try:
+                await asyncio.to_thread(self.store.save, track)
+            except OSError as exc:  # the track is still served from memory
+                log.warning("could not store track %s in %s: %s", tid, self.store.folder, exc)
+            self._count_store()
         return track
 
 
-def _features_of_bytes(audio: bytes, filename: str):
-    """dance.music features of uploaded bytes (written to a temporary file under their own name,
-    which keeps the decoder's format guess and the AIST tempo prior); 422 for unreadable audio."""
-    name = Path(filename).name or "upload.wav"
+def _features(samples: np.ndarray, rate: int, name: str) -> MusicFeatures:
+    """dance.music features of decoded upload samples, with the tempo prior of the file's name, as
+    dance.music gives them for the file itself; 422 for audio it refuses. Its feature cache goes to
+    a folder dropped afterwards: the service keeps tracks itself, bounded."""
     with tempfile.TemporaryDirectory(prefix="flowdance-track-") as folder:
-        path = Path(folder) / name
-        path.write_bytes(audio)
         try:
-            return music_features(path)
+            music = music_features(samples, sr=rate, bpm=tempo_prior(name), cache_dir=folder)
         except MusicError as exc:
-            raise ServiceError(422, f"cannot read the uploaded audio {name!r}: {exc}".replace(str(path), name)) from None
+            raise ServiceError(422, f"cannot read the uploaded audio {name!r}: {str(exc).removeprefix('audio array: ')}") from None
+    music.source = name
+    return music

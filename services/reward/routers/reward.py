@@ -8,7 +8,7 @@ from fastapi.responses import Response
 from proto import reward_pb2
 from services.common import codec, openapi
 from services.common.app import require_ready
-from services.common.errors import decode_body, read_body
+from services.common.errors import read_body
 from services.reward.query import parse_reward_query
 
 router = APIRouter(tags=["reward"])
@@ -27,9 +27,10 @@ async def reward(request: Request) -> Response:
     (tracks from POST /tracks). Answers similarity (N,) and, with return_embeddings, z_flow,
     z_music, h_flow, h_music (N, 512)."""
     service = request.app.state.service
+    offload = request.app.state.offload
     settings = service.settings
     body, media = await read_body(request, settings.max_body_bytes)
-    values = decode_body(body, reward_pb2.RewardRequest, media)
-    query = parse_reward_query(values, window=service.scorer.info.window, max_items=settings.queue_size)
+    values = await offload.decode(body, reward_pb2.RewardRequest, media)
+    query = parse_reward_query(values, window=service.scorer.info.window, max_items=settings.queue_size, check_size=service.flow.check_size)
     reply = await service.score(query)
-    return Response(codec.encode(reply, reward_pb2.RewardResponse, media), media_type=media)
+    return Response(await offload.encode(reply, reward_pb2.RewardResponse, media), media_type=media)

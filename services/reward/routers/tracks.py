@@ -9,7 +9,7 @@ from dance.music import FEATURE_VERSION
 from proto import reward_pb2
 from services.common import codec, openapi
 from services.common.app import require_ready
-from services.common.errors import ServiceError, decode_body, read_body, reply_media
+from services.common.errors import ServiceError, read_body, reply_media
 from services.reward.tracks import Track
 
 # Raw audio bodies, for `curl --data-binary @song.wav -H 'Content-Type: audio/wav'`.
@@ -39,7 +39,7 @@ def _info(track: Track, embeddings: bool) -> dict:
     dependencies=[Depends(require_ready)],
     openapi_extra=openapi.body(reward_pb2.TrackUpload, extra_media={m: {"schema": {"type": "string", "format": "binary"}} for m in AUDIO_MEDIA}),
     responses=openapi.answers(reward_pb2.TrackInfo, 400, 401, 413, 415, 422, 503),
-    summary="Register a music track",
+    summary="Register a music track (kept in memory, and on disk with --track-store)",
 )
 async def register_track(request: Request, filename: str = Query("upload.wav", description="file name of a raw audio body (its extension and AIST music id help)")) -> Response:
     """Body: a TrackUpload (audio bytes, base64 in JSON, + filename), or the raw audio file with an
@@ -48,7 +48,7 @@ async def register_track(request: Request, filename: str = Query("upload.wav", d
     service = request.app.state.service
     body, media = await read_body(request, service.settings.max_body_bytes, codec.MEDIA_TYPES + AUDIO_MEDIA)
     if media in codec.MEDIA_TYPES:
-        values = decode_body(body, reward_pb2.TrackUpload, media)
+        values = await request.app.state.offload.decode(body, reward_pb2.TrackUpload, media)
         audio, name = values.get("audio", b""), values.get("filename") or filename
     else:
         audio, name = body, filename
@@ -56,17 +56,19 @@ async def register_track(request: Request, filename: str = Query("upload.wav", d
         raise ServiceError(422, "no audio in the request: send the file's bytes")
     track = await service.register_track(audio, name)
     out = reply_media(request)
-    return Response(codec.encode(_info(track, False), reward_pb2.TrackInfo, out), media_type=out)
+    return Response(await request.app.state.offload.encode(_info(track, False), reward_pb2.TrackInfo, out), media_type=out)
 
 
 @router.get(
     "/tracks/{track_id}",
-    responses=openapi.answers(reward_pb2.TrackInfo, 401, 404),
+    responses=openapi.answers(reward_pb2.TrackInfo, 401, 404, 422),
     summary="A registered track's metadata, optionally with its per-frame music embeddings",
 )
 async def get_track(request: Request, track_id: str, embeddings: bool = Query(False, description="include the (T, 512) float32 h^m matrix")) -> Response:
-    track = request.app.state.service.tracks.get(track_id)
+    service = request.app.state.service
+    track = await service.track(track_id)
     if track is None:
-        raise ServiceError(404, f"unknown track_id {track_id!r}: register the audio with POST /tracks (the cache keeps the {request.app.state.service.tracks.capacity} most recently used)")
+        kept = "the track store and " if service.store else ""
+        raise ServiceError(404, f"unknown track_id {track_id[:100]!r}: register the audio with POST /tracks ({kept}the cache keep the {service.tracks.capacity} most recently used)")
     out = reply_media(request)
-    return Response(codec.encode(_info(track, embeddings), reward_pb2.TrackInfo, out), media_type=out)
+    return Response(await request.app.state.offload.encode(_info(track, embeddings), reward_pb2.TrackInfo, out), media_type=out)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import httpx
 import numpy as np
@@ -124,18 +125,38 @@ def test_reward_service_turns_frames_into_flow_through_the_flow_service(flow_ser
     assert flow_requests(flow_server.url) == served_before + 1
 
 
-def test_reward_service_reports_a_failed_flow_service_as_502(model_dir):
-    with ServerThread(create_app(FlowSettings(log_level="warning"))) as flow:
-        url = flow.url
-        with FlowClient(url) as client:
-            client.wait_ready(30)
-        settings = RewardSettings(model_dir=model_dir, flow_url=url, ort_intra_op_threads=1, log_level="warning")
+def test_a_flow_service_outage_is_503_with_retry_after_and_readyz_says_not_ready_until_it_is_back(model_dir):
+    flow = ServerThread(create_app(FlowSettings(log_level="warning"))).start()
+    port = flow.port
+    frames = np.stack(pairs(6, 1, 32, 32), axis=1)
+    windows = np.zeros((1, 121, 35), np.float32)
+    settings = RewardSettings(model_dir=model_dir, flow_url=flow.url, flow_check_s=0.1, ort_intra_op_threads=1, log_level="warning")
+    try:
         with ServerThread(create_reward_app(settings)) as running, RewardClient(running.url, retries=0) as client:
             client.wait_ready(30)
             flow.stop()
             with pytest.raises(ServiceError) as failure:
-                client.reward(frames=np.zeros((1, 2, 16, 16, 3), np.uint8), windows=np.zeros((1, 121, 35), np.float32))
-        assert failure.value.status == 502 and f"flow service at {url}" in str(failure.value)
+                client.reward(frames=frames, windows=windows)
+            assert failure.value.status == 503 and f"flow service {flow.url}" in str(failure.value) or f"flow service at {flow.url}" in str(failure.value)
+            deadline = time.monotonic() + 10
+            while httpx.get(f"{running.url}/readyz").status_code == 200 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            readyz = httpx.get(f"{running.url}/readyz")
+            assert readyz.status_code == 503 and readyz.json()["status"] == "degraded" and flow.url in readyz.json()["detail"]
+            # Refused at once while the outage is known, with a Retry-After for the caller's client.
+            started = time.monotonic()
+            refused = httpx.post(f"{running.url}/reward", json={"frames_a": codec.tensor_to_json(frames[:, 0]), "frames_b": codec.tensor_to_json(frames[:, 1]), "windows": codec.tensor_to_json(windows)})
+            assert refused.status_code == 503 and refused.headers["retry-after"] == "1" and time.monotonic() - started < 0.5
+            # Flow input needs no flow service.
+            assert client.reward(flows=np.zeros((1, 2, 16, 16), np.float32), windows=windows).similarity.shape == (1,)
+
+            flow = ServerThread(create_app(FlowSettings(log_level="warning")), port=port).start()
+            with RewardClient(running.url, retry_deadline_s=30) as patient:
+                patient.wait_ready(30)
+                served = patient.reward(frames=frames, windows=windows).similarity
+            assert served.shape == (1,) and np.isfinite(served).all()
+    finally:
+        flow.stop()
 
 
 def test_an_answer_does_not_depend_on_frame_sizes_other_clients_sent_before(flow_server):

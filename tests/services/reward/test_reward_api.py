@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import threading
+import time
 
 import httpx
 import numpy as np
@@ -303,46 +304,49 @@ def test_readyz_says_not_ready_until_warm_up_finishes(model_dir):
         _assert_still_serving(running.url)
 
 
-class SlowScorer(Scorer):
-    """The real scorer with each flow execution held back, so that the queue fills up."""
+class HeldScorer(Scorer):
+    """The real scorer whose flow executions wait while ``hold`` is clear."""
 
-    delay_s = 0.0
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.hold = threading.Event()
+        self.hold.set()
 
     def encode_flow(self, flow):
-        threading.Event().wait(self.delay_s)
+        self.hold.wait(30)
         return super().encode_flow(flow)
 
 
-def test_full_queue_answers_503_with_retry_after_and_recovers(model_dir):
-    scorer = SlowScorer(model_dir, intra_op_threads=1)
+def wait_for_metric(url: str, name: str, value: float, timeout: float = 30.0, **labels: str) -> None:
+    deadline = time.monotonic() + timeout
+    while metric(url, name, **labels) != value:
+        assert time.monotonic() < deadline, f"{name}{labels} never reached {value}"
+        time.sleep(0.02)
+
+
+def test_requests_beyond_the_admitted_rows_get_503_with_retry_after_at_the_door_and_it_recovers(model_dir):
+    scorer = HeldScorer(model_dir, intra_op_threads=1)
     settings = settings_for(model_dir, max_batch=2, queue_size=2, max_wait_ms=0.0, retry_after_s=2)
     with ServerThread(create_app(settings, scorer)) as running:
         with RewardClient(running.url) as client:
             client.wait_ready(30)
-        scorer.delay_s = 0.4
-        statuses, retry_after = [], set()
-
-        def one() -> None:
-            response = httpx.post(f"{running.url}/reward", json=_good(), timeout=30)
-            statuses.append(response.status_code)
-            if response.status_code == 503:
-                retry_after.add(response.headers.get("retry-after"))
-                assert "queue is full" in response.json()["message"]
-
-        threads = [threading.Thread(target=one) for _ in range(6)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        assert statuses.count(503) >= 1 and statuses.count(200) >= 1 and len(statuses) == 6, statuses
-        assert retry_after == {"2"}
-        # Each 503 was refused by the flow encoder's queue or (on a busy machine) by the music
-        # encoder's; both queues can refuse the same request when it races in between.
-        rejections = sum(metric(running.url, "flowdance_queue_rejections_total", model=m) for m in ("flow_encoder", "music_encoder"))
-        assert statuses.count(503) <= rejections <= 2 * statuses.count(503)
-        scorer.delay_s = 0.0
+        scorer.hold.clear()
+        first: dict[str, int] = {}
+        blocker = threading.Thread(target=lambda: first.update(status=httpx.post(f"{running.url}/reward", json=_good(), timeout=30).status_code))
+        blocker.start()
+        wait_for_metric(running.url, "flowdance_admitted_items", 2, model="reward")
+        refused = [httpx.post(f"{running.url}/reward", json=_good(), timeout=30) for _ in range(5)]
+        for response in refused:
+            assert response.status_code == 503 and response.headers["retry-after"] == "2"
+            assert "reward queue is full (2 rows admitted, limit 2" in response.json()["message"]
+        # Refused before any work: nothing but the first request's rows reached an encoder.
+        assert metric(running.url, "flowdance_queue_rejections_total", model="reward") == 5
+        assert metric(running.url, "flowdance_pending_items", model="music_encoder") == 0
+        scorer.hold.set()
+        blocker.join()
+        assert first["status"] == 200
         _assert_still_serving(running.url)
-        assert metric(running.url, "flowdance_pending_items", model="flow_encoder") == 0
+        assert metric(running.url, "flowdance_admitted_items", model="reward") == 0
 
 
 def test_api_key_guards_every_endpoint_but_healthz(model_dir):

@@ -1,0 +1,62 @@
+"""Admission control at the door: a request's rows are counted when it arrives, and it is refused
+(503 + Retry-After) before any flow or model work when the rows already admitted would keep it
+waiting longer than a bound."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from services.common.batcher import QueueFull
+from services.common.metrics import ServiceMetrics
+
+# Weight of the newest request in the running estimate of the seconds one row takes.
+EWMA_WEIGHT = 0.2
+
+
+class Admission:
+    """Rows admitted and not yet answered, at most ``max_rows``, and a running estimate of how long
+    a row takes to drain (a finished request took ``elapsed`` for the rows ahead of it plus its own).
+
+    A request is admitted when nothing is in flight (so every size that passes validation can be
+    served), or when its rows fit under ``max_rows`` and the estimated time to drain everything
+    admitted, itself included, stays within ``max_delay_s``. Used from the event loop only.
+    """
+
+    def __init__(self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics) -> None:
+        self.name = name
+        self.max_rows = max_rows
+        self.max_delay_s = max_delay_s
+        self.in_flight = 0
+        self.row_seconds = 0.0
+        self._metrics = metrics
+
+    def predicted_s(self, rows: int) -> float:
+        return (self.in_flight + rows) * self.row_seconds
+
+    @contextmanager
+    def admit(self, rows: int) -> Iterator[None]:
+        """Holds ``rows`` for the block; QueueFull (answered 503 + Retry-After) when there is no room."""
+        if self.in_flight:
+            predicted = self.predicted_s(rows)
+            if self.in_flight + rows > self.max_rows or predicted > self.max_delay_s:
+                self._metrics.rejected.labels(self.name).inc()
+                raise QueueFull(
+                    f"{self.name} queue is full ({self.in_flight} rows admitted, limit {self.max_rows}; "
+                    f"~{predicted * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms)"
+                )
+        ahead = self.in_flight + rows
+        self.in_flight += rows
+        self._metrics.admitted.labels(self.name).set(self.in_flight)
+        started = time.monotonic()
+        completed = False
+        try:
+            yield
+            completed = True
+        finally:
+            self.in_flight -= rows
+            self._metrics.admitted.labels(self.name).set(self.in_flight)
+            if completed:
+                sample = (time.monotonic() - started) / ahead
+                self.row_seconds = sample if self.row_seconds == 0.0 else (1 - EWMA_WEIGHT) * self.row_seconds + EWMA_WEIGHT * sample
