@@ -2,22 +2,31 @@
 
 from __future__ import annotations
 
+import os
 import re
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
 import onnxruntime as ort
 import pytest
 
-from clients.rl.reward_client import RewardClient, ServiceError, ServiceUnavailable
+from clients.rl.reward_client import RETRY_DEADLINE_S, RewardClient, ServiceError, ServiceUnavailable
+from dance.data.synth_music import synth_track
 from dance.reward import export
 from dance.reward.preprocess import prepare_flow
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.scorer import Scorer
 from services.reward.settings import RewardSettings
+
+REPO = Path(__file__).resolve().parents[3]
 
 
 @pytest.fixture(scope="module")
@@ -36,13 +45,16 @@ def expected(model_dir, flows: np.ndarray, windows: np.ndarray) -> np.ndarray:
     return (z_f * z_m).sum(1) / np.linalg.norm(z_f, axis=1) / np.linalg.norm(z_m, axis=1)
 
 
-class SlowScorer(Scorer):
-    """The real scorer with every flow execution held back, so a one-row queue overflows."""
+class HeldScorer(Scorer):
+    """The real scorer whose flow executions wait while ``hold`` is clear."""
 
-    delay_s = 0.0
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.hold = threading.Event()
+        self.hold.set()
 
     def encode_flow(self, flow):
-        threading.Event().wait(self.delay_s)
+        self.hold.wait(30)
         return super().encode_flow(flow)
 
 
@@ -51,58 +63,52 @@ def inputs(seed: int):
     return (rng.standard_normal((1, 2, 24, 24)) * 2).astype(np.float32), rng.standard_normal((1, 121, 35)).astype(np.float32)
 
 
-def _wait_until_queue_full(url: str, timeout: float = 30.0) -> None:
-    """The blocker is executing and the queued request waits: one pending row (queue_size=1)."""
+def _wait_until_admitted(url: str, rows: int, timeout: float = 30.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        text = httpx.get(f"{url}/metrics").text
-        if re.search(r'^flowdance_pending_items\{model="\w+"\} 1\.0$', text, flags=re.M):
+        if re.search(rf'^flowdance_admitted_items\{{model="reward"\}} {rows}\.0$', httpx.get(f"{url}/metrics").text, flags=re.M):
             return
         time.sleep(0.02)
-    raise AssertionError("the queue never filled up")
+    raise AssertionError(f"{rows} rows were never admitted")
 
 
-def test_client_retries_503_honouring_retry_after_and_gets_the_right_answer(model_dir):
-    scorer = SlowScorer(model_dir, intra_op_threads=1)
+def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
+    scorer = HeldScorer(model_dir, intra_op_threads=1)
     settings = RewardSettings(model_dir=model_dir, max_batch=1, queue_size=1, max_wait_ms=0.0, retry_after_s=2, log_level="warning")
     with ServerThread(create_app(settings, scorer)) as server:
         with RewardClient(server.url) as client:
             client.wait_ready(30)
-        scorer.delay_s = 0.3
-        results, elapsed = {}, {}
-        barrier = threading.Barrier(3)
-
-        def one(i: int) -> None:
-            with RewardClient(server.url, retries=5) as client:
-                barrier.wait()
-                start = time.monotonic()
-                results[i] = client.reward(flows=inputs(i)[0], windows=inputs(i)[1]).similarity
-                elapsed[i] = time.monotonic() - start
-
-        threads = [threading.Thread(target=one, args=(i,)) for i in range(3)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        with RewardClient(server.url, retries=0) as client:
-            # No retries: the 503 reaches the caller.
-            blocker = threading.Thread(target=lambda: RewardClient(server.url).reward(flows=inputs(0)[0], windows=inputs(0)[1]))
-            queued = threading.Thread(target=lambda: RewardClient(server.url).reward(flows=inputs(1)[0], windows=inputs(1)[1]))
-            # Long enough that the queue stays full while we look, however loaded the machine is.
-            scorer.delay_s = 2.0
-            blocker.start()
-            time.sleep(0.1)
-            queued.start()
-            _wait_until_queue_full(server.url)
+        scorer.hold.clear()
+        blocker = threading.Thread(target=lambda: RewardClient(server.url).reward(flows=inputs(0)[0], windows=inputs(0)[1]))
+        blocker.start()
+        _wait_until_admitted(server.url, 1)
+        with RewardClient(server.url, retries=0) as impatient:
             with pytest.raises(ServiceUnavailable, match="HTTP 503: busy, retry later") as busy:
-                client.reward(flows=inputs(2)[0], windows=inputs(2)[1])
+                impatient.reward(flows=inputs(2)[0], windows=inputs(2)[1])
             assert busy.value.status == 503
-            blocker.join()
-            queued.join()
-    for i in range(3):
-        np.testing.assert_allclose(results[i], expected(model_dir, *inputs(i)), atol=1e-5)
-    # Three 0.3 s executions take ~0.9 s; a request told to come back in 2 s finishes later.
-    assert max(elapsed.values()) >= 2.0, elapsed
+        with RewardClient(server.url, retry_deadline_s=1.0) as short:
+            started = time.monotonic()
+            with pytest.raises(ServiceUnavailable, match=r"HTTP 503: busy.* after 2 tries"):
+                short.reward(flows=inputs(2)[0], windows=inputs(2)[1])
+            # Told to come back in 2 s, it came back once at its 1 s deadline and gave up.
+            assert 1.0 <= time.monotonic() - started < 1.8
+        results, elapsed = {}, {}
+
+        def patient() -> None:
+            with RewardClient(server.url) as client:
+                started = time.monotonic()
+                results[1] = client.reward(flows=inputs(1)[0], windows=inputs(1)[1]).similarity
+                elapsed[1] = time.monotonic() - started
+
+        waiter = threading.Thread(target=patient)
+        waiter.start()
+        time.sleep(0.5)
+        scorer.hold.set()
+        waiter.join()
+        blocker.join()
+    np.testing.assert_allclose(results[1], expected(model_dir, *inputs(1)), atol=1e-5)
+    # Its first try was refused with Retry-After: 2, so it succeeded no sooner than 2 s later.
+    assert elapsed[1] >= 2.0, elapsed
 
 
 def test_client_retries_until_a_server_that_is_still_starting_answers(model_dir):
@@ -123,7 +129,7 @@ def test_wait_ready_names_the_unreachable_url_and_how_to_start_the_service():
     with RewardClient("http://127.0.0.1:9", retries=0) as client:
         with pytest.raises(ServiceUnavailable, match=r"reward service at http://127.0.0.1:9 is unreachable .* after 0.5 s; start it with: python -m services.reward"):
             client.wait_ready(timeout=0.5)
-        with pytest.raises(ServiceUnavailable, match="unreachable after 1 tries"):
+        with pytest.raises(ServiceUnavailable, match=r"unreachable \(ConnectError.* after 1 tries"):
             client.reward(flows=inputs(0)[0], windows=inputs(0)[1])
 
 
@@ -141,3 +147,55 @@ def test_client_errors_carry_status_and_server_message(model_dir):
 def test_unknown_protocol_is_refused():
     with pytest.raises(ValueError, match="protocol must be one of protobuf, json"):
         RewardClient(protocol="xml")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _reward_process(model_dir: Path, port: int, log: Path, **settings: str) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1", FLOWDANCE_CACHE_DIR=str(log.parent), FLOWDANCE_MODEL_DIR=str(model_dir), FLOWDANCE_ORT_INTRA_OP_THREADS="1")
+    env.update({f"FLOWDANCE_{k.upper()}": v for k, v in settings.items()})
+    return subprocess.Popen([sys.executable, "-m", "services.reward", "--port", str(port)], cwd=REPO, env=env, stdout=log.open("ab"), stderr=subprocess.STDOUT)
+
+
+def _kill(process: subprocess.Popen) -> None:
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=30)
+
+
+def _registrations(url: str) -> float:
+    match = re.search(r'^flowdance_requests_total\{endpoint="/tracks",method="POST",status="200"\} ([0-9.]+)$', httpx.get(f"{url}/metrics").text, re.M)
+    return float(match.group(1)) if match else 0.0
+
+
+@pytest.mark.parametrize("track_store", [False, True], ids=["re-registered", "from-the-track-store"])
+def test_a_client_rides_out_a_kill_9_and_restart_of_the_reward_service(model_dir, tmp_path, track_store):
+    """The client waits through the restart (connection refused, then 503 while warming up) and
+    gets its track back: from the restarted service's track store, or by uploading it again."""
+    song = tmp_path / "mBR0.wav"
+    synth_track(song, 80.0, "BR", 3.0, seed=1)
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    settings = {"track_store": str(tmp_path / "store")} if track_store else {}
+    process = _reward_process(model_dir, port, tmp_path / "reward.log", **settings)
+    try:
+        with RewardClient(url) as client:
+            client.wait_ready(120)
+            track = client.register_track(song)
+            frames = np.array([0, 60, 120])
+            flows = (np.random.default_rng(4).standard_normal((3, 2, 24, 24)) * 2).astype(np.float32)
+            before = client.reward(flows=flows, track_ids=[track.track_id] * 3, track_frames=frames).similarity
+            _kill(process)
+            process = _reward_process(model_dir, port, tmp_path / "reward.log", **settings)
+            started = time.monotonic()
+            after = client.reward(flows=flows, track_ids=[track.track_id] * 3, track_frames=frames).similarity
+            assert time.monotonic() - started < RETRY_DEADLINE_S
+            embeddings = client.track_embeddings(track.track_id)
+        assert embeddings.shape == (track.frames, 512)
+        np.testing.assert_array_equal(after, before)
+        assert _registrations(url) == (0 if track_store else 1)
+    finally:
+        _kill(process)
