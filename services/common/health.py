@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Request
-from fastapi.responses import Response
+from fastapi.responses import PlainTextResponse, Response
 
 from proto import common_pb2
 from services.common import codec, openapi
@@ -75,6 +75,7 @@ async def readyz(request: Request) -> Response:
 
 @router.get(
     "/metrics",
+    response_class=PlainTextResponse,
     responses={200: {"description": "Prometheus text exposition format", "content": {"text/plain": {"schema": {"type": "string"}}}}, **openapi.errors(401)},
     summary="Prometheus metrics (text exposition format)",
 )

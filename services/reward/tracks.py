@@ -17,6 +17,8 @@ from dance.music import MusicFeatures
 
 log = logging.getLogger("flowdance.services.reward")
 STORE_SUFFIX = ".npz"
+# Track ids are content hashes (32 hex digits); anything longer is no id of ours and too long a file name.
+MAX_ID_CHARS = 64
 
 
 @dataclass(frozen=True)
@@ -106,7 +108,7 @@ class TrackStore:
 
     def load(self, track_id: str) -> Track | None:
         """The stored track, or None when absent or unreadable (an unreadable file is removed)."""
-        if not track_id.isalnum():
+        if not (track_id.isascii() and track_id.isalnum() and len(track_id) <= MAX_ID_CHARS):
             return None
         path = self._path(track_id)
         try:

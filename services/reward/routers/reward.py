@@ -18,7 +18,7 @@ router = APIRouter(tags=["reward"])
     "/reward",
     dependencies=[Depends(require_ready)],
     openapi_extra=openapi.body(reward_pb2.RewardRequest),
-    responses=openapi.answers(reward_pb2.RewardResponse, 400, 401, 404, 413, 415, 422, 503),
+    responses=openapi.answers(reward_pb2.RewardResponse, 400, 401, 404, 413, 415, 422, 502, 503),
     summary="Reward of N steps: cos(z_flow, z_music)",
 )
 async def reward(request: Request) -> Response:

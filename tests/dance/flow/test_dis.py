@@ -90,3 +90,59 @@ def test_flow_does_not_depend_on_the_sizes_seen_before():
     small = rng.integers(0, 256, (1, 32, 32, 3), dtype=np.uint8)
     used.estimate(small, np.roll(small, 3, axis=2))  # a smaller size first
     np.testing.assert_array_equal(used.estimate(a, b), fresh)
+
+
+def _runs_in_a_child(height: int, width: int, preset: str, finest_scale: int | None) -> str:
+    """'ok', 'error' (cv2.error), 'nan' or 'crash' (killed by a signal) for one raw DIS call."""
+    import os
+
+    import cv2
+
+    from dance.flow.dis import PRESETS
+
+    pid = os.fork()
+    if pid == 0:
+        import faulthandler
+
+        faulthandler.disable()  # pytest's would print the expected segfaults
+        os.close(2)
+        try:
+            dis = cv2.DISOpticalFlow_create(PRESETS[preset])
+            if finest_scale is not None:
+                dis.setFinestScale(finest_scale)
+            a = np.random.default_rng(0).integers(0, 256, (height, width), dtype=np.uint8)
+            flow = dis.calc(a, np.roll(a, 1, axis=1), None)
+            os._exit(0 if np.isfinite(flow).all() else 3)
+        except cv2.error:
+            os._exit(2)
+        except BaseException:
+            os._exit(4)
+    _, status = os.waitpid(pid, 0)
+    if os.WIFSIGNALED(status):
+        return "crash"
+    return {0: "ok", 2: "error", 3: "nan"}.get(os.WEXITSTATUS(status), "other")
+
+
+@pytest.mark.parametrize("preset,finest_scale", [("medium", None), ("ultrafast", None), ("medium", 4)])
+def test_the_size_rule_accepts_exactly_the_sizes_dis_runs_on(preset, finest_scale):
+    """Each size in its own forked process, since the unsafe ones segfault OpenCV."""
+    backend = get_backend("dis", preset=preset, finest_scale=finest_scale)
+    sizes = [(h, w) for h in (7, 8, 11, 12, 15, 16, 23, 24, 31, 32) for w in (8, 12, 16, 39, 40, 64, 80, 160, 400)]
+    sizes += [(w, h) for h, w in sizes]
+    outcomes = {}
+    for height, width in sizes:
+        try:
+            backend.check_size(height, width)
+            accepted = True
+        except FlowError:
+            accepted = False
+        outcomes[(height, width)] = (accepted, _runs_in_a_child(height, width, preset, finest_scale))
+    wrong = {size: result for size, (accepted, result) in outcomes.items() if accepted != (result == "ok")}
+    assert not wrong, wrong
+    assert any(result == "crash" for _, result in outcomes.values())  # the grid does reach the crashing sizes
+
+
+def test_estimate_refuses_a_crashing_size_instead_of_crashing():
+    frames = np.zeros((1, 8, 64, 3), np.uint8)
+    with pytest.raises(FlowError, match=r"frames of 8x64 \(H x W\) are not supported by DIS \(preset medium\): frames 64 px wide need at least 16 px of height"):
+        get_backend("dis").estimate(frames, frames)
