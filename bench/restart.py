@@ -124,7 +124,8 @@ def run(config: RestartConfig, out: Path | None, command: str) -> None:
             reward.kill()
             flow.kill()
         steps = saved_steps(run_dir)
-        log_tail = (folder / "train.log").read_text(errors="replace")[-1500:]
+        lines = (folder / "train.log").read_text(errors="replace").replace("\r", "\n").splitlines()
+        log_tail = "\n".join([line for line in lines if line.strip()][-3:])
     rows = [(module, at, down) for module, at, down in events]
     summary = markdown_table(["trainer exit status", "steps asked", "steps in model.zip", "wall s"], [(code, config.steps, steps, f"{wall:.0f}")])
     text = "\n".join([

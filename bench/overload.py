@@ -1,0 +1,167 @@
+"""Overload is shed at the door: 4x the clients the reward service can serve, for 60 s.
+
+    python -m bench.overload --out bench/results/overload.md
+    python -m bench.overload --quick
+
+First `--capacity` clients (closed loop: send, wait, send again; no retries) for `--capacity-s`:
+the unloaded p99 at capacity. Then 4x as many for `--overload-s`. Each client sends the same
+request a trainer with `--items` envs sends (frame pairs of `--frame-size` px, track references),
+so the flow backend and both encoders do their real work. A client answered 503 waits
+`--backoff-ms` before its next request (a closed loop that came straight back would measure the
+generator's own CPU on the 2 shared cores, not the service). A probe thread GETs /healthz every
+100 ms throughout. Reports: how fast 503s arrive, the admitted requests' p99 against the unloaded
+p99, throughput, and /healthz's latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from bench.common import ServiceProcess, bench_main, ensure_model, machine_info, markdown_table, moving_frames, report_header, write_report, write_song
+from clients.rl.reward_client import RewardClient
+from proto import reward_pb2
+from services.common import codec
+
+PROG = "python -m bench.overload"
+HEALTH_EVERY_S = 0.1
+
+
+@dataclass(frozen=True)
+class OverloadConfig:
+    capacity: int = 16
+    factor: int = 4
+    capacity_s: float = 20.0
+    overload_s: float = 60.0
+    items: int = 4
+    frame_size: int = 64
+    backoff_ms: float = 100.0
+    max_delay_ms: float = 1000.0
+    model_dir: str | None = None
+
+
+def _body(track_id: str, frames: int, config: OverloadConfig) -> bytes:
+    a, b = moving_frames(config.items, config.frame_size)
+    request = {"frames_a": a, "frames_b": b, "track_ids": [track_id] * config.items, "track_frames": np.arange(config.items, dtype=np.int64) % frames}
+    return codec.encode(request, reward_pb2.RewardRequest, codec.PROTOBUF)
+
+
+def _load(url: str, body: bytes, clients: int, seconds: float, backoff_s: float) -> list[tuple[int, float]]:
+    """(status, seconds) of every request ``clients`` closed-loop clients sent in ``seconds``."""
+    records: list[tuple[int, float]] = []
+    stop = threading.Event()
+
+    def loop() -> None:
+        with httpx.Client(base_url=url, timeout=60, headers={"Content-Type": codec.PROTOBUF}) as http:
+            while not stop.is_set():
+                start = time.perf_counter()
+                try:
+                    status = http.post("/reward", content=body).status_code
+                except httpx.TransportError:
+                    status = -1
+                records.append((status, time.perf_counter() - start))
+                if status == 503:
+                    time.sleep(backoff_s)
+
+    threads = [threading.Thread(target=loop, daemon=True) for _ in range(clients)]
+    for thread in threads:
+        thread.start()
+    time.sleep(seconds)
+    stop.set()
+    for thread in threads:
+        thread.join()
+    return records
+
+
+def _probe_health(url: str, stop: threading.Event, out: list[float]) -> None:
+    with httpx.Client(base_url=url, timeout=30) as http:
+        while not stop.is_set():
+            start = time.perf_counter()
+            http.get("/healthz")
+            out.append(time.perf_counter() - start)
+            time.sleep(HEALTH_EVERY_S)
+
+
+def _ms(values: Sequence[float], q: float) -> str:
+    return f"{1e3 * float(np.percentile(values, q)):.1f}" if len(values) else "-"
+
+
+def run(config: OverloadConfig, out: Path | None, command: str) -> None:
+    machine = machine_info()
+    with tempfile.TemporaryDirectory(prefix="flowdance-overload-") as work:
+        folder = Path(work)
+        model = ensure_model(Path(config.model_dir) if config.model_dir else None, folder)
+        settings = {"model_dir": str(model), "max_delay_ms": config.max_delay_ms, "ort_intra_op_threads": 1}
+        with ServiceProcess("services.reward", settings, folder / "reward.log", env={"OMP_NUM_THREADS": "1", "FLOWDANCE_CACHE_DIR": str(folder / "cache")}) as url:
+            with RewardClient(url) as client:
+                track = client.register_track(write_song(folder))
+            body = _body(track.track_id, track.frames, config)
+            _load(url, body, config.capacity, 3.0, config.backoff_ms / 1000)  # warm-up
+            rows = []
+            health: dict[str, list[float]] = {}
+            results = {}
+            for label, clients, seconds in (("capacity", config.capacity, config.capacity_s), (f"{config.factor}x overload", config.capacity * config.factor, config.overload_s)):
+                probe: list[float] = []
+                stop = threading.Event()
+                prober = threading.Thread(target=_probe_health, args=(url, stop, probe), daemon=True)
+                prober.start()
+                records = _load(url, body, clients, seconds, config.backoff_ms / 1000)
+                stop.set()
+                prober.join()
+                ok = [s for status, s in records if status == 200]
+                shed = [s for status, s in records if status == 503]
+                other = sum(1 for status, _ in records if status not in (200, 503))
+                results[label] = ok
+                health[label] = probe
+                rows.append((label, clients, f"{seconds:g}", len(ok), f"{len(ok) / seconds:.1f}", _ms(ok, 50), _ms(ok, 99), len(shed), _ms(shed, 50), _ms(shed, 99), f"{1e3 * max(shed):.1f}" if shed else "-", other, _ms(probe, 99), f"{1e3 * max(probe):.1f}"))
+    capacity_p99 = float(np.percentile(results["capacity"], 99))
+    overload_p99 = float(np.percentile(results[f"{config.factor}x overload"], 99))
+    table = markdown_table(
+        ["phase", "clients", "s", "200s", "200/s", "200 p50 ms", "200 p99 ms", "503s", "503 p50 ms", "503 p99 ms", "503 max ms", "other", "/healthz p99 ms", "/healthz max ms"], rows
+    )
+    verdict = markdown_table(
+        ["target", "measured", "verdict"],
+        [
+            ("503s arrive in <= 50 ms (p99)", f"{rows[1][9]} ms", "met" if rows[1][9] != "-" and float(rows[1][9]) <= 50 else "missed"),
+            ("admitted p99 <= 2x unloaded p99 at capacity", f"{1e3 * overload_p99:.0f} vs {1e3 * capacity_p99:.0f} ms = {overload_p99 / capacity_p99:.2f}x", "met" if overload_p99 <= 2 * capacity_p99 else "missed"),
+            ("/healthz within 100 ms", f"max {max(max(v) for v in health.values()) * 1e3:.1f} ms", "met" if max(max(v) for v in health.values()) <= 0.1 else "missed"),
+        ],
+    )
+    write_report("\n".join([report_header("Overload shed at the door", command, config, machine), "### Phases\n", table, "### Targets (issue 20)\n", verdict]), out, config, machine, command)
+
+
+def parse_args(argv: Sequence[str] | None) -> tuple[OverloadConfig, Path | None]:
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    defaults = OverloadConfig()
+    parser.add_argument("--capacity", type=int, default=defaults.capacity, help="clients the service serves without queueing up (default %(default)s)")
+    parser.add_argument("--factor", type=int, default=defaults.factor, help="overload: this many times the capacity's clients (default %(default)s)")
+    parser.add_argument("--capacity-s", type=float, default=defaults.capacity_s, help="seconds at capacity (default %(default)s)")
+    parser.add_argument("--overload-s", type=float, default=defaults.overload_s, help="seconds of overload (default %(default)s)")
+    parser.add_argument("--items", type=int, default=defaults.items, help="frame pairs per request (default %(default)s)")
+    parser.add_argument("--frame-size", type=int, default=defaults.frame_size, help="frame side in px (default %(default)s)")
+    parser.add_argument("--backoff-ms", type=float, default=defaults.backoff_ms, help="a client's pause after a 503 (default %(default)s)")
+    parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission bound (default %(default)s)")
+    parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
+    parser.add_argument("--quick", action="store_true", help="4 clients at capacity for 3 s, 4x for 5 s")
+    parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")
+    args = parser.parse_args(argv)
+    config = OverloadConfig(args.capacity, args.factor, args.capacity_s, args.overload_s, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, args.model_dir)
+    if args.quick:
+        config = OverloadConfig(4, args.factor, 3.0, 5.0, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, args.model_dir)
+    return config, args.out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return bench_main(PROG, parse_args, run, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
