@@ -1,0 +1,258 @@
+"""Beat and tempo tracking for music without a known tempo.
+
+The AIST++ recipe (``librosa.beat.beat_track`` on the plain onset envelope, tempo search from
+120 BPM) is kept where the AIST tempo prior applies; on recorded songs it takes the wrong tempo
+(often 2/3 or 1/2 of it) and, at the right tempo, locks onto off-beats. This tracker:
+
+1. **Envelopes.** A percussive onset envelope: spectral flux of the log mel spectrum after
+   harmonic/percussive separation (median filters on the mel spectrogram, so sustained guitars,
+   pads and vocals stop masking the drums); and a kick envelope: the same flux in the mel bands
+   under ``KICK_HZ``, where in most popular music the bass drum marks the beat.
+2. **Tempo.** Over 8 s windows the percussive envelope's autocorrelation (peaks at the beat
+   period and its multiples: the slower metrical levels) is multiplied by the square root of its
+   Fourier magnitude (peaks at the beat rate and its multiples: the faster levels). Only the beat
+   level and its octaves are strong in both, so the product suppresses the 2/3 (triplet) and 3/2
+   confusions that either one alone makes. A log-normal tempo prior around ``PRIOR_BPM`` (an
+   octave's spread of ``PRIOR_OCTAVES``) picks the metrical level among the octaves.
+3. **Local tempo.** The same salience per window, searched within ``LOCAL_RANGE`` of the global
+   tempo, gives a tempo curve. If it varies by more than ``TEMPO_CHANGE`` the beats follow it and
+   ``TrackedBeats.tempo_varies`` says so; otherwise the period is held constant (a steady song's
+   local estimates only add noise).
+4. **Beats.** Ellis's dynamic programme (as librosa's, but with a fractional period, so the
+   grid does not drift by the rounding of the period to whole frames) on the percussive plus
+   kick envelope, with a high tightness: recorded pop and rock keep a steady pulse through
+   sections whose accents move to the off-beats.
+5. **Phase.** The tracked beats and the points half-way between them are both candidate beat
+   grids at the same tempo; the kick envelope decides between them (the grid with more kick onsets
+   wins), which fixes songs whose snare or guitar accents are strongest on the off-beats.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import librosa
+import numpy as np
+import scipy.ndimage
+
+TRACKER_VERSION = "beats-v1"
+"""Goes into the music feature cache key: a change to this module must change it."""
+
+PRIOR_BPM = 100.0
+"""Centre of the tempo prior: the middle (geometric) of the AIST tempi, 80-135 BPM, and of the
+common 60-200 BPM range of annotated beats."""
+PRIOR_OCTAVES = 0.5
+"""Spread of the log-normal tempo prior, in octaves. Narrow enough that one metrical level wins
+(a beat at 95 over its 190 BPM eighths), wide enough that the music decides between levels half
+an octave from the centre (70 against 140 BPM)."""
+MIN_BPM, MAX_BPM = 40.0, 240.0
+TEMPO_GRID_STEPS = 120
+"""Tempo candidates per octave (0.58 % apart)."""
+WINDOW_S = 8.0
+WINDOW_HOP_S = 2.0
+LOCAL_RANGE = 0.12
+"""The local tempo is searched within +-12 % of the global tempo."""
+LOCAL_CONFIDENCE = 0.25
+"""A window whose salience peak near the global tempo is under this fraction of the median
+window's has no local tempo of its own."""
+TEMPO_CHANGE = 0.05
+"""A local tempo curve whose 10th and 90th percentiles differ by more than this fraction is a
+tempo change: followed by the beats and reported."""
+KICK_HZ = 100.0
+TIGHTNESS = 1600.0
+"""Ellis's tightness (librosa's default is 100): penalty weight on log(interval / period)^2."""
+HPSS_KERNEL = (31, 9)
+"""Median filter lengths (frames in time, mel bands in frequency) of the separation."""
+N_MELS = 128
+
+
+@dataclass(frozen=True)
+class TrackedBeats:
+    """What the tracker found in one song.
+
+    beats: (B,) float64 beat times in seconds, increasing.
+    tempo: the global tempo in BPM (0.0 when the audio has no onsets to track).
+    tempo_times: (K,) float64 centres of the analysis windows, seconds.
+    tempo_curve: (K,) float64 local tempo in BPM at ``tempo_times``.
+    tempo_varies: True when the local tempo changes by more than ``TEMPO_CHANGE`` (the beats then
+        follow ``tempo_curve``).
+    """
+
+    beats: np.ndarray
+    tempo: float
+    tempo_times: np.ndarray
+    tempo_curve: np.ndarray
+    tempo_varies: bool
+
+    @property
+    def tempo_spread(self) -> float:
+        """(90th - 10th percentile) / median of the local tempo."""
+        return _spread(self.tempo_curve)
+
+
+def track_beats(y: np.ndarray, sr: int, hop_length: int = 512) -> TrackedBeats:
+    """Beats and tempo of mono audio ``y`` (N,) at ``sr`` Hz, analysed at ``hop_length``."""
+    y = np.asarray(y, dtype=np.float32)
+    if y.ndim != 1:
+        raise ValueError(f"track_beats needs mono audio (N,), got shape {y.shape}")
+    mel = librosa.feature.melspectrogram(y=y, sr=sr, hop_length=hop_length, n_mels=N_MELS)
+    return track_beats_mel(mel, sr, hop_length)
+
+
+def track_beats_mel(mel: np.ndarray, sr: int, hop_length: int) -> TrackedBeats:
+    """As ``track_beats``, from a mel power spectrogram (n_mels, T) of the audio (librosa's
+    filters with fmax sr / 2, n_fft 2048): ``dance.music`` has one already."""
+    fps = sr / hop_length
+    percussive, kick = onset_envelopes(mel, sr, hop_length)
+    empty = np.zeros(0)
+    if not percussive.any():
+        return TrackedBeats(empty, 0.0, empty, empty, False)
+    grid = tempo_grid()
+    times, acf, dft = windowed_periodicity(percussive, fps, grid)
+    prior = np.exp(-0.5 * (np.log2(grid / PRIOR_BPM) / PRIOR_OCTAVES) ** 2)
+    tempo = _peak_tempo(grid, acf.mean(axis=0) * np.sqrt(dft.mean(axis=0)) * prior)
+    local = _local_tempo(grid, acf * np.sqrt(dft), tempo)
+    varies = bool(_spread(local) > TEMPO_CHANGE)
+    n = percussive.size
+    if varies:
+        frame_times = np.arange(n) / fps
+        period = fps * 60.0 / np.interp(frame_times, times, local)
+    else:
+        period = np.full(n, fps * 60.0 / tempo)
+
+    frames = dp_beats(np.maximum(_z(percussive) + _z(kick), 0.0), period, TIGHTNESS)
+    frames = _kick_phase(frames, kick)
+    return TrackedBeats(beats=frames / fps, tempo=float(tempo), tempo_times=times,
+                        tempo_curve=local, tempo_varies=varies)
+
+
+def onset_envelopes(mel: np.ndarray, sr: int, hop_length: int) -> tuple[np.ndarray, np.ndarray]:
+    """(T,) percussive and (T,) kick onset envelopes of a mel power spectrogram (n_mels, T)."""
+    _, percussive_mel = librosa.decompose.hpss(mel, kernel_size=HPSS_KERNEL)
+    percussive = librosa.onset.onset_strength(S=librosa.power_to_db(percussive_mel), sr=sr,
+                                              hop_length=hop_length)
+    centres = librosa.mel_frequencies(n_mels=mel.shape[0] + 2, fmax=sr / 2)[1:-1]
+    # The flux of the summed energy, not the mean flux per band: a kick moves all the low bands
+    # at once, while a bass line moving from one band to the next only shifts energy between them.
+    low_db = librosa.power_to_db(mel[centres < KICK_HZ].sum(axis=0))
+    kick = np.maximum(np.diff(low_db, prepend=low_db[:1]), 0.0)
+    return percussive[:mel.shape[1]], kick
+
+
+def tempo_grid() -> np.ndarray:
+    """(G,) candidate tempi in BPM, log-spaced from MIN_BPM to MAX_BPM."""
+    octaves = np.log2(MAX_BPM / MIN_BPM)
+    return MIN_BPM * 2.0 ** (np.arange(int(octaves * TEMPO_GRID_STEPS) + 1) / TEMPO_GRID_STEPS)
+
+
+def windowed_periodicity(envelope: np.ndarray, fps: float,
+                         grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Periodicity of ``envelope`` (T,) per window at the tempi ``grid`` (G,): (K,) window
+    centres in seconds, (K, G) autocorrelation (normalised by the window's energy, negative
+    values cut to 0) and (K, G) Fourier magnitude."""
+    # Loudness changes slower than a second are not beats; without this the autocorrelation
+    # of a crescendo favours the longest lags.
+    x = np.maximum(envelope - scipy.ndimage.uniform_filter1d(envelope, int(fps)), 0.0)
+    width = int(round(WINDOW_S * fps))
+    hop = int(round(WINDOW_HOP_S * fps))
+    if x.size < width:
+        x = np.pad(x, (0, width - x.size))
+    starts = np.arange(0, x.size - width + 1, hop)
+    windows = np.lib.stride_tricks.sliding_window_view(x, width)[starts]
+    windows = windows - windows.mean(axis=1, keepdims=True)
+
+    spectrum = np.fft.rfft(windows, n=2 * width, axis=1)
+    acf = np.fft.irfft(np.abs(spectrum) ** 2, axis=1)[:, :width]
+    acf = acf / np.maximum(acf[:, :1], 1e-12)
+    lags = fps * 60.0 / grid
+    acf_at = np.maximum(np.stack([np.interp(lags, np.arange(width), a) for a in acf]), 0.0)
+
+    # The Fourier magnitude at exactly the candidate tempi, not at the FFT's bins.
+    n = np.arange(width)
+    basis = np.exp(-2j * np.pi * np.outer(grid / 60.0 / fps, n)) * np.hanning(width)
+    dft_at = np.abs(windows @ basis.T)
+    return (starts + width / 2) / fps, acf_at, dft_at
+
+
+def _local_tempo(grid: np.ndarray, salience: np.ndarray, tempo: float) -> np.ndarray:
+    """(K,) tempo per window from its salience (K, G), searched near the global ``tempo``.
+    Windows without a clear pulse there (breaks, drum-less verses) take the global tempo."""
+    near = np.abs(np.log(grid / tempo)) <= np.log1p(LOCAL_RANGE)
+    peaks = salience[:, near].max(axis=1)
+    typical = np.median(peaks) if peaks.size else 0.0
+    local = np.full(peaks.size, tempo)
+    for k in np.flatnonzero(peaks > LOCAL_CONFIDENCE * typical):
+        local[k] = _peak_tempo(grid[near], salience[k, near])
+    return scipy.ndimage.median_filter(local, size=3, mode="nearest")
+
+
+def _spread(curve: np.ndarray) -> float:
+    """(90th - 10th percentile) / median of a tempo curve (K,); 0.0 for an empty one."""
+    if curve.size == 0:
+        return 0.0
+    lo, mid, hi = np.percentile(curve, [10, 50, 90])
+    return float((hi - lo) / mid)
+
+
+def dp_beats(envelope: np.ndarray, period: np.ndarray, tightness: float) -> np.ndarray:
+    """Ellis's beat tracking by dynamic programming: (B,) int64 beat frames of ``envelope`` (T,)
+    for a beat period of ``period`` (T,) frames (fractional) at each frame."""
+    n = envelope.size
+    onset = envelope / max(float(envelope.std()), 1e-12)
+    p0 = float(np.median(period))
+    # librosa's local score: the onsets smoothed by a Gaussian of a 32nd of the period.
+    half = int(p0)
+    local = np.convolve(onset, np.exp(-0.5 * (np.arange(-half, half + 1) * 32.0 / p0) ** 2), "same")
+    cumulative = local.copy()
+    backlink = np.full(n, -1, dtype=np.int64)
+    for t in range(n):
+        p = period[t]
+        first, last = max(0, t - int(round(2 * p))), t - int(round(p / 2))
+        if last < first:
+            continue
+        previous = np.arange(first, last + 1)
+        score = cumulative[first:last + 1] - tightness * np.log((t - previous) / p) ** 2
+        best = int(np.argmax(score))
+        if score[best] > 0:
+            cumulative[t] += score[best]
+            backlink[t] = previous[best]
+    end = max(0, n - int(round(period[-1])))
+    t = end + int(np.argmax(cumulative[end:]))
+    beats = [t]
+    while backlink[t] >= 0:
+        t = int(backlink[t])
+        beats.append(t)
+    beats = np.array(beats[::-1], dtype=np.int64)
+    # As librosa's trim: drop leading and trailing beats on near-silence (intros, fade-outs).
+    strong = np.flatnonzero(local[beats] >= 0.5 * np.sqrt(np.mean(local[beats] ** 2)))
+    return beats[strong[0]:strong[-1] + 1] if strong.size else beats
+
+
+def _kick_phase(frames: np.ndarray, kick: np.ndarray) -> np.ndarray:
+    """``frames`` or the points half-way between them, whichever carries more kick onsets."""
+    if frames.size < 3:
+        return frames
+    # Onset peaks of a kick can fall a frame either side of the beat.
+    smooth = np.convolve(kick, np.ones(3) / 3.0, "same")
+    mid = np.round((frames[1:] + frames[:-1]) / 2.0).astype(np.int64)
+    if smooth[mid].mean() > smooth[frames[1:-1]].mean():
+        return mid
+    return frames
+
+
+def _peak_tempo(grid: np.ndarray, salience: np.ndarray) -> float:
+    """The tempo at the maximum of ``salience`` (G,), refined by a parabola through its
+    neighbours on the log-tempo grid."""
+    i = int(np.argmax(salience))
+    if 0 < i < grid.size - 1:
+        a, b, c = salience[i - 1:i + 2]
+        denominator = a - 2 * b + c
+        if denominator < 0:
+            shift = 0.5 * (a - c) / denominator
+            return float(grid[i] * (grid[i + 1] / grid[i]) ** shift)
+    return float(grid[i])
+
+
+def _z(x: np.ndarray) -> np.ndarray:
+    """Zero mean and unit variance, so that envelopes of different scales weigh alike."""
+    return (x - x.mean()) / max(float(x.std()), 1e-12)
