@@ -6,25 +6,27 @@ The AIST++ recipe (``librosa.beat.beat_track`` on the plain onset envelope, temp
 
 1. **Envelopes.** A percussive onset envelope: spectral flux of the log mel spectrum after
    harmonic/percussive separation (median filters on the mel spectrogram, so sustained guitars,
-   pads and vocals stop masking the drums); and a kick envelope: the same flux in the mel bands
-   under ``KICK_HZ``, where in most popular music the bass drum marks the beat.
+   pads and vocals stop masking the drums); and a kick envelope: the rise of the log-compressed
+   energy under ``KICK_HZ``, where in most popular music the bass drum marks the beat.
 2. **Tempo.** Over 8 s windows the percussive envelope's autocorrelation (peaks at the beat
    period and its multiples: the slower metrical levels) is multiplied by the square root of its
    Fourier magnitude (peaks at the beat rate and its multiples: the faster levels). Only the beat
    level and its octaves are strong in both, so the product suppresses the 2/3 (triplet) and 3/2
-   confusions that either one alone makes. A log-normal tempo prior around ``PRIOR_BPM`` (an
-   octave's spread of ``PRIOR_OCTAVES``) picks the metrical level among the octaves.
+   confusions that either one alone makes. A log-normal tempo prior around ``PRIOR_BPM`` (a spread of
+   ``PRIOR_OCTAVES`` octaves) picks the metrical level among the octaves.
 3. **Local tempo.** The same salience per window, searched within ``LOCAL_RANGE`` of the global
    tempo, gives a tempo curve. If it varies by more than ``TEMPO_CHANGE`` the beats follow it and
    ``TrackedBeats.tempo_varies`` says so; otherwise the period is held constant (a steady song's
    local estimates only add noise).
 4. **Beats.** Ellis's dynamic programme (as librosa's, but with a fractional period, so the
-   grid does not drift by the rounding of the period to whole frames) on the percussive plus
-   kick envelope, with a high tightness: recorded pop and rock keep a steady pulse through
-   sections whose accents move to the off-beats.
-5. **Phase.** The tracked beats and the points half-way between them are both candidate beat
-   grids at the same tempo; the kick envelope decides between them (the grid with more kick onsets
-   wins), which fixes songs whose snare or guitar accents are strongest on the off-beats.
+   grid does not drift by the rounding of the period to whole frames) on the sum of the two
+   envelopes, each standardised, so the kick weighs as much as all other drums together: it
+   keeps the beat on the kick where snare or guitar accents move to the off-beats. The tightness
+   is high: recorded pop and rock keep a steady pulse through such sections.
+
+What it cannot tell: which of the beat and the off-beat is "the" beat when the drums are
+symmetric about them (a punk/thrash skank beat, kick on the beats and a louder snare on every
+off-beat, reads like a breakbeat whose snare is on the beats and kicks on the off-beats).
 """
 
 from __future__ import annotations
@@ -51,7 +53,9 @@ TEMPO_GRID_STEPS = 120
 WINDOW_S = 8.0
 WINDOW_HOP_S = 2.0
 LOCAL_RANGE = 0.12
-"""The local tempo is searched within +-12 % of the global tempo."""
+"""The local tempo is searched within +-12 % of the global tempo: drifts and small changes.
+Wider, it meets the 4/5 and 5/6 relations of quintuplet and sextuplet riffs (a prog-metal
+section at 95 BPM has its strongest periodicity at 76), which are not tempo changes."""
 LOCAL_CONFIDENCE = 0.25
 """A window whose salience peak near the global tempo is under this fraction of the median
 window's has no local tempo of its own."""
@@ -59,6 +63,9 @@ TEMPO_CHANGE = 0.05
 """A local tempo curve whose 10th and 90th percentiles differ by more than this fraction is a
 tempo change: followed by the beats and reported."""
 KICK_HZ = 100.0
+KICK_COMPRESSION = 100.0
+"""log(1 + 100 E / E_99) of the low-band energy E: changes 20 dB under the song's loud kicks
+barely count (a bass note's decay, rumble), unlike a flux in dB that weighs every level alike."""
 TIGHTNESS = 1600.0
 """Ellis's tightness (librosa's default is 100): penalty weight on log(interval / period)^2."""
 HPSS_KERNEL = (31, 9)
@@ -121,7 +128,6 @@ def track_beats_mel(mel: np.ndarray, sr: int, hop_length: int) -> TrackedBeats:
         period = np.full(n, fps * 60.0 / tempo)
 
     frames = dp_beats(np.maximum(_z(percussive) + _z(kick), 0.0), period, TIGHTNESS)
-    frames = _kick_phase(frames, kick)
     return TrackedBeats(beats=frames / fps, tempo=float(tempo), tempo_times=times,
                         tempo_curve=local, tempo_varies=varies)
 
@@ -132,10 +138,11 @@ def onset_envelopes(mel: np.ndarray, sr: int, hop_length: int) -> tuple[np.ndarr
     percussive = librosa.onset.onset_strength(S=librosa.power_to_db(percussive_mel), sr=sr,
                                               hop_length=hop_length)
     centres = librosa.mel_frequencies(n_mels=mel.shape[0] + 2, fmax=sr / 2)[1:-1]
-    # The flux of the summed energy, not the mean flux per band: a kick moves all the low bands
+    # The rise of the summed energy, not the mean flux per band: a kick moves all the low bands
     # at once, while a bass line moving from one band to the next only shifts energy between them.
-    low_db = librosa.power_to_db(mel[centres < KICK_HZ].sum(axis=0))
-    kick = np.maximum(np.diff(low_db, prepend=low_db[:1]), 0.0)
+    low = mel[centres < KICK_HZ].sum(axis=0)
+    low = np.log1p(KICK_COMPRESSION * low / max(float(np.percentile(low, 99)), 1e-12))
+    kick = np.maximum(np.diff(low, prepend=low[:1]), 0.0)
     return percussive[:mel.shape[1]], kick
 
 
@@ -226,18 +233,6 @@ def dp_beats(envelope: np.ndarray, period: np.ndarray, tightness: float) -> np.n
     # As librosa's trim: drop leading and trailing beats on near-silence (intros, fade-outs).
     strong = np.flatnonzero(local[beats] >= 0.5 * np.sqrt(np.mean(local[beats] ** 2)))
     return beats[strong[0]:strong[-1] + 1] if strong.size else beats
-
-
-def _kick_phase(frames: np.ndarray, kick: np.ndarray) -> np.ndarray:
-    """``frames`` or the points half-way between them, whichever carries more kick onsets."""
-    if frames.size < 3:
-        return frames
-    # Onset peaks of a kick can fall a frame either side of the beat.
-    smooth = np.convolve(kick, np.ones(3) / 3.0, "same")
-    mid = np.round((frames[1:] + frames[:-1]) / 2.0).astype(np.int64)
-    if smooth[mid].mean() > smooth[frames[1:-1]].mean():
-        return mid
-    return frames
 
 
 def _peak_tempo(grid: np.ndarray, salience: np.ndarray) -> float:
