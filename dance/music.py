@@ -5,7 +5,9 @@ Columns of ``MusicFeatures.features`` (the FACT / AIST++ recipe, sr 30720 and ho
   1-20    MFCC (20)
   21-32   chroma CENS (12)
   33      one-hot onset peaks (onset_detect on the envelope of column 0)
-  34      one-hot beats (beat_track on that envelope, start_bpm = the tempo prior, tightness 100)
+  34      one-hot beats: with a tempo (the AIST prior of the file name, or ``bpm=``) beat_track on
+          that envelope, start_bpm = the tempo, tightness 100; without one ``dance.beats``'
+          tracker, whose tempo is also ``MusicFeatures.bpm``
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from pathlib import Path
 import librosa
 import numpy as np
 import soundfile as sf
+
+from dance import beats as beat_tracking
 
 SR = 30720
 HOP = 512
@@ -54,8 +58,11 @@ class MusicFeatures:
     features: (T, 35) float32, columns as in the module docstring.
     beats: (B,) int64 frame indices of the beats (column 34).
     peaks: (P,) int64 frame indices of the onset peaks (column 33).
-    bpm: the tempo used for note lengths (the prior or given BPM, else the estimate; 0.0 when
-        no tempo could be found).
+    bpm: the tempo used for note lengths (the prior or given BPM, else the tracker's estimate;
+        0.0 when no tempo could be found).
+    tempo_varies: the tracker found the local tempo changing by more than
+        ``dance.beats.TEMPO_CHANGE`` (its beats follow the change; ``bpm`` is the global tempo).
+        Always False with a prior or given BPM.
     """
 
     features: np.ndarray
@@ -64,6 +71,7 @@ class MusicFeatures:
     bpm: float
     fps: float = float(FPS)
     source: str = ""
+    tempo_varies: bool = False
 
     def __post_init__(self) -> None:
         self.features = np.asarray(self.features, dtype=np.float32)
@@ -71,6 +79,7 @@ class MusicFeatures:
         self.peaks = np.asarray(self.peaks, dtype=np.int64).reshape(-1)
         self.bpm = float(self.bpm)
         self.fps = float(self.fps)
+        self.tempo_varies = bool(self.tempo_varies)
         if self.features.ndim != 2 or self.features.shape[1] != N_FEATURES:
             raise MusicError(f"{self.source or 'features'}: expected features of shape (T, "
                              f"{N_FEATURES}), got {self.features.shape}")
@@ -84,7 +93,8 @@ class MusicFeatures:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, features=self.features, beats=self.beats, peaks=self.peaks,
                          bpm=np.float64(self.bpm), fps=np.float64(self.fps),
-                         source=np.str_(self.source), feature_version=np.str_(FEATURE_VERSION))
+                         source=np.str_(self.source), feature_version=np.str_(FEATURE_VERSION),
+                         tempo_varies=np.bool_(self.tempo_varies))
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):
@@ -100,8 +110,11 @@ class MusicFeatures:
                 if version != FEATURE_VERSION:
                     raise MusicError(f"{path}: music features of version {version!r}; this code "
                                      f"reads {FEATURE_VERSION!r} (recompute them)")
+                # Files saved before the tracker existed have no tempo_varies.
+                varies = bool(z["tempo_varies"]) if "tempo_varies" in z.files else False
                 return cls(features=z["features"], beats=z["beats"], peaks=z["peaks"],
-                           bpm=float(z["bpm"]), fps=float(z["fps"]), source=str(z["source"]))
+                           bpm=float(z["bpm"]), fps=float(z["fps"]), source=str(z["source"]),
+                           tempo_varies=varies)
         except MusicError:
             raise
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
@@ -137,7 +150,8 @@ def music_features(audio: str | os.PathLike | np.ndarray, sr: int | None = None,
     audio: a path (wav, flac, ogg, mp3; its own sample rate is used) or a 1-D array of samples
         at ``sr`` Hz. Either is resampled to 30720 Hz and mixed to mono. For a path, an AIST
         music id in its name sets the tempo prior.
-    bpm: a known tempo; overrides the prior. With neither, the tempo is estimated.
+    bpm: a known tempo; overrides the prior. With neither, ``dance.beats`` tracks the beats and
+        the tempo (column 34, ``bpm``, ``tempo_varies``).
     Returns features (T, 35) with T = len(y) // 512 + 1, y the audio at 30720 Hz.
     Raises MusicError (missing, unreadable or corrupt file; empty, silent, non-finite or
     shorter-than-1-s audio; an array that is not 1-D or comes without ``sr``).
@@ -188,19 +202,36 @@ def music_features(audio: str | os.PathLike | np.ndarray, sr: int | None = None,
 
 
 def _compute_features(y: np.ndarray, start_bpm: float | None) -> MusicFeatures:
-    """Features of mono audio ``y`` (N,) at SR. start_bpm None: estimate the tempo."""
+    """Features of mono audio ``y`` (N,) at SR. start_bpm None: track the beats and tempo."""
     n_frames = y.size // HOP + 1
-    envelope = librosa.onset.onset_strength(y=y, sr=SR, hop_length=HOP)
-    mfcc = librosa.feature.mfcc(y=y, sr=SR, n_mfcc=N_MFCC, hop_length=HOP)
+    # One mel spectrogram serves the envelope, the MFCC and the tracker: librosa's
+    # onset_strength(y=...) and mfcc(y=...) compute this same one internally (fmax sr / 2,
+    # n_fft 2048, Slaney norm), so passing it is bit for bit the same and saves two.
+    mel = librosa.feature.melspectrogram(y=y, sr=SR, hop_length=HOP)
+    mel_db = librosa.power_to_db(mel)
+    envelope = librosa.onset.onset_strength(S=mel_db, sr=SR, hop_length=HOP)
+    mfcc = librosa.feature.mfcc(S=mel_db, sr=SR, n_mfcc=N_MFCC, hop_length=HOP)
     with warnings.catch_warnings():
         # On clips under ~2 s the CQT's lowest octaves, downsampled, are shorter than their FFT;
         # librosa pads them and says so. The chroma is still defined, so this is only noise.
         warnings.filterwarnings("ignore", message=r"n_fft=\d+ is too large", category=UserWarning)
         chroma = librosa.feature.chroma_cens(y=y, sr=SR, hop_length=HOP, n_chroma=N_CHROMA)
     peaks = librosa.onset.onset_detect(onset_envelope=envelope, sr=SR, hop_length=HOP)
-    # librosa's default start_bpm (120) is where its tempo estimate starts without a prior.
-    tempo, beats = librosa.beat.beat_track(onset_envelope=envelope, sr=SR, hop_length=HOP,
-                                           start_bpm=start_bpm or 120.0, tightness=TIGHTNESS)
+    tempo_varies = False
+    if start_bpm is not None:
+        # The AIST++ recipe, kept as the paper ran it: features of AIST music stay comparable.
+        _, beats = librosa.beat.beat_track(onset_envelope=envelope, sr=SR, hop_length=HOP,
+                                           start_bpm=start_bpm, tightness=TIGHTNESS)
+        used_bpm = start_bpm
+    else:
+        tracked = beat_tracking.track_beats_mel(mel, SR, HOP)
+        beats = np.unique(np.round(tracked.beats * FPS).astype(np.int64))
+        used_bpm = tracked.tempo
+        tempo_varies = tracked.tempo_varies
+        if tempo_varies:
+            warnings.warn(f"the local tempo varies by {tracked.tempo_spread:.0%} "
+                          f"({tracked.tempo_curve.min():.0f}-{tracked.tempo_curve.max():.0f} "
+                          f"BPM); the beats follow it, bpm is the global {tracked.tempo:.1f}")
     peaks = peaks[(peaks >= 0) & (peaks < n_frames)].astype(np.int64)
     beats = beats[(beats >= 0) & (beats < n_frames)].astype(np.int64)
 
@@ -210,10 +241,8 @@ def _compute_features(y: np.ndarray, start_bpm: float | None) -> MusicFeatures:
     features[:, 1 + N_MFCC:1 + N_MFCC + N_CHROMA] = _fit_length(chroma, n_frames).T
     features[peaks, 33] = 1.0
     features[beats, 34] = 1.0
-
-    estimated = float(np.atleast_1d(tempo)[0])
-    used_bpm = start_bpm if start_bpm is not None else (estimated if np.isfinite(estimated) else 0.0)
-    return MusicFeatures(features=features, beats=beats, peaks=peaks, bpm=used_bpm, fps=float(FPS))
+    return MusicFeatures(features=features, beats=beats, peaks=peaks, bpm=used_bpm, fps=float(FPS),
+                         tempo_varies=tempo_varies)
 
 
 def _fit_length(frames: np.ndarray, n: int) -> np.ndarray:
@@ -237,6 +266,10 @@ def _file_digest(path: Path) -> str:
 def _cache_key(content: str, start_bpm: float | None) -> str:
     params = {"content": content, "feature_version": FEATURE_VERSION, "sr": SR, "hop": HOP,
               "start_bpm": start_bpm, "tightness": TIGHTNESS, "librosa": librosa.__version__}
+    if start_bpm is None:
+        # Column 34 and the bpm of music without a tempo come from dance.beats: a new tracker
+        # version recomputes them. Keys of AIST music (with a prior) stay as they were.
+        params["tracker"] = beat_tracking.TRACKER_VERSION
     return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:32]
 
 
