@@ -64,12 +64,18 @@ window's has no local tempo of its own."""
 TEMPO_CHANGE = 0.05
 """A local tempo curve whose 10th and 90th percentiles differ by more than this fraction is a
 tempo change: followed by the beats and reported."""
+REFINE_BEATS = 4
+"""Where the tempo varies, the period is refitted over this many beats either side."""
 KICK_HZ = 100.0
 KICK_COMPRESSION = 100.0
 """log(1 + 100 E / E_99) of the low-band energy E: changes 20 dB under the song's loud kicks
 barely count (a bass note's decay, rumble), unlike a flux in dB that weighs every level alike."""
 TIGHTNESS = 1600.0
 """Ellis's tightness (librosa's default is 100): penalty weight on log(interval / period)^2."""
+ONSET_LATENCY_FRAMES = 1
+"""The onset envelopes peak a frame after the onset (the flux from frame t-1 to t sits at t):
+measured on synthetic songs with sample-exact beats and on real songs whose reference beats were
+aligned to their onsets. Beats are reported that much earlier."""
 HPSS_KERNEL = (31, 9)
 """Median filter lengths (frames in time, mel bands in frequency) of the separation."""
 N_MELS = 128
@@ -129,9 +135,39 @@ def track_beats_mel(mel: np.ndarray, sr: int, hop_length: int) -> TrackedBeats:
     else:
         period = np.full(n, fps * 60.0 / tempo)
 
-    frames = dp_beats(np.maximum(_z(percussive) + _z(kick), 0.0), period, TIGHTNESS)
-    return TrackedBeats(beats=frames / fps, tempo=float(tempo), tempo_times=times,
+    drums = np.maximum(_z(percussive) + _z(kick), 0.0)
+    frames = dp_beats(drums, period, TIGHTNESS)
+    # The periodicity's tempo is only good to about half a percent (lags of whole frames); held
+    # for minutes at this tightness, that error lags the beats by tens of ms until the onsets
+    # pull them back. The first pass's beats measure the period far better: track again with it.
+    refined = _period_from_beats(frames, period, varies)
+    if refined is not None:
+        period = refined
+        frames = dp_beats(drums, period, TIGHTNESS)
+        tempo = fps * 60.0 / float(np.median(period))
+    beat_times = np.maximum(frames - ONSET_LATENCY_FRAMES, 0) / fps
+    return TrackedBeats(beats=beat_times, tempo=float(tempo), tempo_times=times,
                         tempo_curve=local, tempo_varies=varies)
+
+
+def _period_from_beats(frames: np.ndarray, period: np.ndarray, varies: bool) -> np.ndarray | None:
+    """(T,) beat period in frames fitted to tracked beat frames (B,): one line through all of
+    them for a steady tempo, lines through +-REFINE_BEATS beats where it varies. None with too
+    few beats or a fit off by more than LOCAL_RANGE (a first pass gone wrong)."""
+    if frames.size < 2 * REFINE_BEATS + 1:
+        return None
+    # Beat numbers, so that a beat the first pass skipped does not bend the line.
+    numbers = np.concatenate([[0], np.cumsum(np.round(np.diff(frames) / period[frames[1:]]))])
+    if varies:
+        slopes = np.array([np.polyfit(numbers[max(0, i - REFINE_BEATS):i + REFINE_BEATS + 1],
+                                      frames[max(0, i - REFINE_BEATS):i + REFINE_BEATS + 1], 1)[0]
+                           for i in range(frames.size)])
+        fitted = np.interp(np.arange(period.size), frames, slopes)
+    else:
+        fitted = np.full(period.size, np.polyfit(numbers, frames, 1)[0])
+    if np.any(np.abs(np.log(fitted / period)) > np.log1p(LOCAL_RANGE)):
+        return None
+    return fitted
 
 
 def onset_envelopes(mel: np.ndarray, sr: int, hop_length: int) -> tuple[np.ndarray, np.ndarray]:

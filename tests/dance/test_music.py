@@ -5,6 +5,7 @@ import pytest
 import librosa
 import soundfile as sf
 
+import dance.beats
 import dance.music
 from dance.data.synth_music import synth_track
 from dance.music import (FEATURE_VERSION, FPS, HOP, N_FEATURES, SR, MusicError, MusicFeatures,
@@ -80,7 +81,7 @@ def test_quiet_passages_give_finite_features():
 
 
 @pytest.mark.parametrize("bpm, genre", [(90, "MH"), (120, "HO"), (140, "KR")])
-@pytest.mark.parametrize("told_tempo", [True, False], ids=["with-bpm", "estimated"])
+@pytest.mark.parametrize("told_tempo", [True, False], ids=["with-bpm", "estimated"])  # estimated: dance.beats
 def test_beat_column_finds_the_true_beats(tmp_path, bpm, genre, told_tempo):
     track = synth_track(tmp_path / "song.wav", bpm=bpm, genre=genre, seconds=20, seed=3)
     mf = music_features(track.path, bpm=bpm if told_tempo else None)
@@ -97,6 +98,71 @@ def test_beat_column_finds_the_true_beats(tmp_path, bpm, genre, told_tempo):
         assert mf.bpm == bpm
     else:
         assert mf.bpm == pytest.approx(bpm, rel=0.03)
+
+
+def _aist_recipe(y, start_bpm):
+    """The 35 features as the paper's recipe computes them: librosa called directly on ``y``, each
+    function from the signal as DESIGN.md lists them (no spectrogram shared between them)."""
+    n = len(y) // HOP + 1
+    envelope = librosa.onset.onset_strength(y=y, sr=SR, hop_length=HOP)
+    mfcc = librosa.feature.mfcc(y=y, sr=SR, n_mfcc=20, hop_length=HOP)
+    chroma = librosa.feature.chroma_cens(y=y, sr=SR, hop_length=HOP, n_chroma=12)
+    peaks = librosa.onset.onset_detect(onset_envelope=envelope, sr=SR, hop_length=HOP)
+    _, beats = librosa.beat.beat_track(onset_envelope=envelope, sr=SR, hop_length=HOP,
+                                       start_bpm=start_bpm, tightness=100)
+    features = np.zeros((n, N_FEATURES), dtype=np.float32)
+    features[:, 0] = envelope[:n]
+    features[:, 1:21] = mfcc[:, :n].T
+    features[:, 21:33] = chroma[:, :n].T
+    features[peaks[peaks < n], 33] = 1.0
+    features[beats[beats < n], 34] = 1.0
+    return features
+
+
+@pytest.mark.parametrize("name, bpm, start_bpm", [("mHO2.wav", None, 120.0), ("song.wav", 104.0, 104.0)],
+                         ids=["aist-prior", "given-bpm"])
+def test_with_a_tempo_the_features_are_the_aist_recipe_bit_for_bit(tmp_path, name, bpm, start_bpm):
+    track = synth_track(tmp_path / name, bpm=118, genre="LO", seconds=10, seed=4)
+    y, _ = sf.read(track.path, dtype="float32")
+    mf = music_features(track.path, bpm=bpm)
+    np.testing.assert_array_equal(mf.features, _aist_recipe(y, start_bpm))
+    assert mf.bpm == start_bpm and not mf.tempo_varies
+
+
+def test_without_a_tempo_the_beats_and_bpm_are_the_trackers(tmp_path):
+    track = synth_track(tmp_path / "song_03.wav", bpm=126, genre="PO", seconds=12, seed=5)
+    y, _ = sf.read(track.path, dtype="float32")
+    tracked = dance.beats.track_beats(y, SR)
+    mf = music_features(track.path)
+    expected = np.unique(np.round(tracked.beats * FPS).astype(np.int64))
+    np.testing.assert_array_equal(mf.beats, expected)
+    np.testing.assert_array_equal(np.flatnonzero(mf.features[:, 34]), expected)
+    assert mf.bpm == tracked.tempo == pytest.approx(126, rel=0.04)
+    # Only column 34 left the recipe: every other column is the AIST++ feature.
+    np.testing.assert_array_equal(mf.features[:, :34], _aist_recipe(y, 120.0)[:, :34])
+
+
+def test_a_tempo_change_is_reported_and_survives_the_cache(tmp_path):
+    # 20 s at 100 BPM, then 20 s at 110 BPM: a 10 % change in the middle of the song.
+    parts = [synth_track(tmp_path / f"part{i}.wav", bpm=bpm, genre="PO", seconds=20, seed=6)
+             for i, bpm in enumerate((100, 110))]
+    y = np.concatenate([sf.read(part.path, dtype="float32")[0] for part in parts])
+    with pytest.warns(UserWarning, match=r"local tempo varies by \d+% .*beats follow it"):
+        mf = music_features(y, sr=SR, cache_dir=tmp_path / "cache")
+    assert mf.tempo_varies
+    truth = np.concatenate([parts[0].beat_times, 20.0 + parts[1].beat_times])
+    detected = mf.beats / FPS
+    late = truth[truth > 25.0]  # well after the change
+    assert np.mean([np.abs(detected - b).min() <= BEAT_TOLERANCE / FPS for b in late]) >= 0.9
+    assert music_features(y, sr=SR, cache_dir=tmp_path / "cache").tempo_varies  # from the cache
+
+
+def test_files_saved_before_tempo_varies_load_as_steady(tmp_path, house_features):
+    old = tmp_path / "old.npz"
+    np.savez(old, features=house_features.features, beats=house_features.beats,
+             peaks=house_features.peaks, bpm=120.0, fps=60.0, source="x",
+             feature_version=FEATURE_VERSION)
+    assert MusicFeatures.load(old).tempo_varies is False
 
 
 # --- tempo prior ----------------------------------------------------------------------------
@@ -182,6 +248,24 @@ def test_cache_hit_returns_identical_features_without_recomputing(tmp_path, monk
     # Another tempo is another analysis, so it misses the cache.
     with pytest.raises(AssertionError, match="recomputed"):
         music_features(track.path, bpm=150, cache_dir=tmp_path / "cache")
+
+
+def test_the_tracker_version_keys_the_cache_of_songs_without_a_tempo(monkeypatch):
+    content = "0" * 64
+    before = {bpm: dance.music._cache_key(content, bpm) for bpm in (None, 120.0)}
+    monkeypatch.setattr(dance.beats, "TRACKER_VERSION", "beats-v0-test")
+    assert dance.music._cache_key(content, None) != before[None]
+    # AIST music keeps its cache: its column 34 does not come from the tracker.
+    assert dance.music._cache_key(content, 120.0) == before[120.0]
+
+
+def test_features_of_another_tracker_version_are_recomputed(tmp_path, monkeypatch):
+    y = 0.1 * np.random.default_rng(3).standard_normal(SR * 3)
+    music_features(y, sr=SR, cache_dir=tmp_path)
+    monkeypatch.setattr(dance.beats, "TRACKER_VERSION", "beats-v0-test")
+    monkeypatch.setattr(dance.music, "_compute_features", _fail_if_called)
+    with pytest.raises(AssertionError, match="recomputed"):
+        music_features(y, sr=SR, cache_dir=tmp_path)
 
 
 def test_cache_defaults_to_the_environment_directory(tmp_path, monkeypatch):
