@@ -18,11 +18,13 @@ The AIST++ recipe (``librosa.beat.beat_track`` on the plain onset envelope, temp
    tempo, gives a tempo curve. If it varies by more than ``TEMPO_CHANGE`` the beats follow it and
    ``TrackedBeats.tempo_varies`` says so; otherwise the period is held constant (a steady song's
    local estimates only add noise).
-4. **Beats.** Ellis's dynamic programme (as librosa's, but with a fractional period, so the
-   grid does not drift by the rounding of the period to whole frames) on the sum of the two
-   envelopes, each standardised, so the kick weighs as much as all other drums together: it
-   keeps the beat on the kick where snare or guitar accents move to the off-beats. The tightness
-   is high: recorded pop and rock keep a steady pulse through such sections.
+4. **Beats.** Ellis's dynamic programme (as librosa's, but with a fractional period: rounded to
+   whole frames, 135 BPM would be tracked at 133.3) on the sum of the two envelopes, each
+   standardised, so the kick weighs as much as all other drums together: it keeps the beat on
+   the kick where snare or guitar accents move to the off-beats. The tightness is high: recorded
+   pop and rock keep a steady pulse through such sections. A second pass tracks again with the
+   period fitted to the first pass's beats (the periodicity's tempo is good to ~0.5 %, the
+   beats' to ~0.1 %), and beats are reported a frame early, where the onsets are.
 
 What it cannot tell: which of the beat and the off-beat is "the" beat when the drums are
 symmetric about them (a punk/thrash skank beat, kick on the beats and a louder snare on every
@@ -48,7 +50,7 @@ songs at 85-95 BPM with busy eighth notes; 110 makes the fewest octave errors of
 PRIOR_OCTAVES = 0.5
 """Spread of the log-normal tempo prior, in octaves. Narrow enough that one metrical level wins
 (a beat at 95 over its 190 BPM eighths), wide enough that the music decides between levels half
-an octave from the centre (70 against 140 BPM)."""
+an octave either side of the centre (78 against 156 BPM)."""
 MIN_BPM, MAX_BPM = 40.0, 240.0
 TEMPO_GRID_STEPS = 120
 """Tempo candidates per octave (0.58 % apart)."""
@@ -86,7 +88,8 @@ class TrackedBeats:
     """What the tracker found in one song.
 
     beats: (B,) float64 beat times in seconds, increasing.
-    tempo: the global tempo in BPM (0.0 when the audio has no onsets to track).
+    tempo: the global tempo in BPM, the median of the tracked beat period (0.0 when the audio
+        has no onsets to track).
     tempo_times: (K,) float64 centres of the analysis windows, seconds.
     tempo_curve: (K,) float64 local tempo in BPM at ``tempo_times``.
     tempo_varies: True when the local tempo changes by more than ``TEMPO_CHANGE`` (the beats then
