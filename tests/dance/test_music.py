@@ -30,29 +30,35 @@ def house_features(house_track, tmp_path_factory):
 
 # --- the feature itself ---------------------------------------------------------------------
 
-def test_columns_are_the_aist_recipe_in_order(house_track, house_features):
-    # The same librosa calls made here directly on the file, as DESIGN.md lists them.
-    y, sr = sf.read(house_track.path, dtype="float32")
-    assert sr == SR
+def _aist_recipe(y, start_bpm):
+    """The 35 features as the paper's recipe computes them: librosa called directly on ``y``, each
+    function from the signal as DESIGN.md lists them (no spectrogram shared between them)."""
     n = len(y) // HOP + 1
     envelope = librosa.onset.onset_strength(y=y, sr=SR, hop_length=HOP)
     mfcc = librosa.feature.mfcc(y=y, sr=SR, n_mfcc=20, hop_length=HOP)
     chroma = librosa.feature.chroma_cens(y=y, sr=SR, hop_length=HOP, n_chroma=12)
     peaks = librosa.onset.onset_detect(onset_envelope=envelope, sr=SR, hop_length=HOP)
     _, beats = librosa.beat.beat_track(onset_envelope=envelope, sr=SR, hop_length=HOP,
-                                       start_bpm=120.0, tightness=100)
+                                       start_bpm=start_bpm, tightness=100)
+    features = np.zeros((n, N_FEATURES), dtype=np.float32)
+    features[:, 0] = envelope[:n]
+    features[:, 1:21] = mfcc[:, :n].T
+    features[:, 21:33] = chroma[:, :n].T
+    features[peaks[peaks < n], 33] = 1.0
+    features[beats[beats < n], 34] = 1.0
+    return features
 
+
+def test_columns_are_the_aist_recipe_in_order(house_track, house_features):
+    y, sr = sf.read(house_track.path, dtype="float32")
+    assert sr == SR
+    expected = _aist_recipe(y, 120.0)
     f = house_features.features
-    assert f.shape == (n, N_FEATURES) and f.dtype == np.float32
-    assert n == 12 * FPS + 1
-    np.testing.assert_allclose(f[:, 0], envelope[:n], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(f[:, 1:21], mfcc[:, :n].T, rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(f[:, 21:33], chroma[:, :n].T, rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(np.flatnonzero(f[:, 33]), peaks)
-    np.testing.assert_array_equal(np.flatnonzero(f[:, 34]), beats)
+    assert f.shape == (12 * FPS + 1, N_FEATURES) and f.dtype == np.float32
+    np.testing.assert_array_equal(f, expected)
     assert set(np.unique(f[:, 33:35])) <= {0.0, 1.0}
-    np.testing.assert_array_equal(house_features.peaks, peaks)
-    np.testing.assert_array_equal(house_features.beats, beats)
+    np.testing.assert_array_equal(house_features.peaks, np.flatnonzero(expected[:, 33]))
+    np.testing.assert_array_equal(house_features.beats, np.flatnonzero(expected[:, 34]))
     assert house_features.bpm == 120.0 and house_features.fps == 60.0
     assert house_features.source == str(house_track.path)
 
@@ -98,25 +104,6 @@ def test_beat_column_finds_the_true_beats(tmp_path, bpm, genre, told_tempo):
         assert mf.bpm == bpm
     else:
         assert mf.bpm == pytest.approx(bpm, rel=0.03)
-
-
-def _aist_recipe(y, start_bpm):
-    """The 35 features as the paper's recipe computes them: librosa called directly on ``y``, each
-    function from the signal as DESIGN.md lists them (no spectrogram shared between them)."""
-    n = len(y) // HOP + 1
-    envelope = librosa.onset.onset_strength(y=y, sr=SR, hop_length=HOP)
-    mfcc = librosa.feature.mfcc(y=y, sr=SR, n_mfcc=20, hop_length=HOP)
-    chroma = librosa.feature.chroma_cens(y=y, sr=SR, hop_length=HOP, n_chroma=12)
-    peaks = librosa.onset.onset_detect(onset_envelope=envelope, sr=SR, hop_length=HOP)
-    _, beats = librosa.beat.beat_track(onset_envelope=envelope, sr=SR, hop_length=HOP,
-                                       start_bpm=start_bpm, tightness=100)
-    features = np.zeros((n, N_FEATURES), dtype=np.float32)
-    features[:, 0] = envelope[:n]
-    features[:, 1:21] = mfcc[:, :n].T
-    features[:, 21:33] = chroma[:, :n].T
-    features[peaks[peaks < n], 33] = 1.0
-    features[beats[beats < n], 34] = 1.0
-    return features
 
 
 @pytest.mark.parametrize("name, bpm, start_bpm", [("mHO2.wav", None, 120.0), ("song.wav", 104.0, 104.0)],
