@@ -3,6 +3,8 @@ one small run end to end on a folder of songs with beats files written here."""
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 import soundfile as sf
@@ -10,6 +12,15 @@ import soundfile as sf
 from bench import beat_tracking
 from bench.beat_tracking import main, reference_bpm, score, tempo_level
 from dance.data.synth_music import synth_track
+
+
+@pytest.fixture(autouse=True)
+def _keep_sigterm():
+    """``main`` installs the benchmarks' SIGTERM handler (exit 143) in this process; put pytest's
+    back, or a later SIGTERM would end whatever test runs then instead of the session."""
+    handler = signal.getsignal(signal.SIGTERM)
+    yield
+    signal.signal(signal.SIGTERM, handler)
 
 
 @pytest.mark.parametrize("bpm, reference, verdict", [
