@@ -33,7 +33,7 @@ import numpy as np
 import soundfile as sf
 
 from dance.data.store import atomic_write, save_json
-from dance.music import AUDIO_SUFFIXES
+from dance.music import AUDIO_SUFFIXES, MusicError, read_audio
 
 STEMS = ("song", "guitar", "rhythm", "drums")
 BEATS_SUFFIXES = (".beats", ".txt")
@@ -128,10 +128,15 @@ def read_beats_file(path: str | Path) -> np.ndarray:
 
 def _load_mono(path: Path) -> tuple[np.ndarray, int]:
     try:
-        data, sr = sf.read(str(path), dtype="float32", always_2d=True)
-    except (sf.LibsndfileError, RuntimeError, OSError) as exc:
-        raise RealMusicError(f"{path}: cannot decode audio ({exc})") from exc
-    return data.mean(axis=1), int(sr)
+        return read_audio(path)
+    except MusicError as exc:
+        raise RealMusicError(str(exc)) from exc
+
+
+def beats_file_for(audio: str | Path) -> Path | None:
+    """The beats file beside ``audio`` (same stem, `BEATS_SUFFIXES`), or None."""
+    audio = Path(audio)
+    return next((audio.with_suffix(s) for s in BEATS_SUFFIXES if audio.with_suffix(s).is_file()), None)
 
 
 def fof_reference(folder: Path) -> Reference:
@@ -173,7 +178,7 @@ def find_references(songs: Path) -> list[Reference]:
     for audio in sorted(p for p in songs.rglob("*") if p.suffix.lower() in AUDIO_SUFFIXES):
         if (audio.parent / "notes.mid").is_file():
             continue
-        beats = next((audio.with_suffix(s) for s in BEATS_SUFFIXES if audio.with_suffix(s).is_file()), None)
+        beats = beats_file_for(audio)
         if beats is not None:
             found.append(file_reference(audio, beats))
     if not found:
