@@ -5,7 +5,7 @@ recipe that ``dance.music`` ran on every song before it, and the speed of ``musi
 
 ``--songs`` takes a folder of audio files with a beats file each (``<stem>.beats`` or
 ``<stem>.txt``, one time in seconds per line), as ``python -m dance.data.real_music`` writes
-them (e.g. ``--songs data/real-music/sectoid``). ``--synthetic N`` adds N songs of
+them (``make real-music``: ``--songs demo-out/real-music/sectoid``). ``--synthetic N`` adds N songs of
 ``dance.data.synth_music`` at random tempos (60-200 BPM), genres and seeds, named without AIST
 ids, with their exact beats. Scores are mir_eval's: F-measure (+-70 ms), CMLt and AMLt, on beats
 after the first 5 s. A tempo counts when it is within 4 % of the reference's (median inter-beat
@@ -29,11 +29,11 @@ import soundfile as sf
 
 from bench.common import BenchError, bench_main, fmt, machine_info, markdown_table, report_header, write_report
 from dance import beats as beat_tracking
+from dance.data.real_music import BEATS_SUFFIXES, read_beats_file
 from dance.data.synth_music import GENRES, synth_track
-from dance.music import AUDIO_SUFFIXES, FPS, HOP, SR, music_features
+from dance.music import AUDIO_SUFFIXES, FPS, HOP, SR, music_features, read_audio
 
 PROG = "python -m bench.beat_tracking"
-BEATS_SUFFIXES = (".beats", ".txt")
 TEMPO_TOLERANCE = 0.04
 HALF_TIME_ABOVE_BPM = 160.0
 SYNTH_BPM = (60.0, 200.0)
@@ -115,9 +115,11 @@ def folder_songs(folder: Path) -> list[Song]:
         beats = next((audio.with_suffix(s) for s in BEATS_SUFFIXES if audio.with_suffix(s).is_file()), None)
         if beats is None:
             continue
-        reference = np.loadtxt(beats, ndmin=2)[:, 0]
-        y, _ = librosa.load(audio, sr=SR, mono=True)
-        songs.append(Song(audio.stem, y, np.sort(reference), folder.name))
+        # Decoded and resampled as music_features does, so both trackers hear its samples.
+        y, rate = read_audio(audio)
+        if rate != SR:
+            y = librosa.resample(y, orig_sr=rate, target_sr=SR)
+        songs.append(Song(audio.stem, y, read_beats_file(beats), folder.name))
     if not songs:
         raise BenchError(f"--songs {folder}: no audio file with a .beats or .txt file beside it")
     return songs
