@@ -32,7 +32,7 @@ def house_features(house_track, tmp_path_factory):
 
 def _aist_recipe(y, start_bpm):
     """The 35 features as the paper's recipe computes them: librosa called directly on ``y``, each
-    function from the signal as DESIGN.md lists them (no spectrogram shared between them)."""
+    function from the signal (no spectrogram shared between them)."""
     n = len(y) // HOP + 1
     envelope = librosa.onset.onset_strength(y=y, sr=SR, hop_length=HOP)
     mfcc = librosa.feature.mfcc(y=y, sr=SR, n_mfcc=20, hop_length=HOP)
