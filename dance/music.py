@@ -283,20 +283,22 @@ def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
         return data.mean(axis=1), int(file_sr)
     except (sf.LibsndfileError, RuntimeError, OSError) as e:
         error = e
-    decoded = _ffmpeg_decode(path)
+    decoded = ffmpeg_decode(path)
     if decoded is None:
         raise MusicError(f"{path}: cannot decode audio (unreadable or corrupt; wav, flac, ogg, mp3 and what "
                          f"ffmpeg reads, such as m4a, are supported): {error}") from error
     return decoded, SR
 
 
-def _ffmpeg_decode(path: Path) -> np.ndarray | None:
-    """Mono float32 samples at SR from imageio-ffmpeg's binary, or None when it cannot read ``path``."""
+def ffmpeg_decode(path: str | os.PathLike, max_seconds: float | None = None) -> np.ndarray | None:
+    """Mono float32 samples ``(N,)`` at SR from imageio-ffmpeg's binary, at most ``max_seconds`` of
+    them (ffmpeg stops decoding there), or None when it cannot read ``path``."""
     import imageio_ffmpeg
 
     # Two channels averaged here, as libsndfile's files are: ffmpeg's own mono downmix weighs each
     # channel by 0.707, not 0.5. (A mono file comes out as two equal channels.)
-    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-nostdin", "-v", "error", "-i", str(path), "-f", "f32le", "-ac", "2", "-ar", str(SR), "-"]
+    limit = ["-t", f"{max_seconds:.3f}"] if max_seconds is not None else []
+    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-nostdin", "-v", "error", "-i", str(path), *limit, "-f", "f32le", "-ac", "2", "-ar", str(SR), "-"]
     try:
         result = subprocess.run(command, capture_output=True, check=False)
     except OSError:

@@ -64,7 +64,7 @@ class TrainConfig:
     reward_url: str = field(default="http://127.0.0.1:8000", metadata=_help("reward service URL"))
     reward_model: str | None = field(default=None, metadata=_help("exported reward model folder (flow_encoder.onnx, music_encoder.onnx): score in this process, as the service would, instead of calling --reward-url; no services needed"))
     flow_url: str | None = field(default=None, metadata=_help("flow service URL; when set, flows are computed there and sent to the reward service instead of frames"))
-    api_key: str | None = field(default=None, metadata=_help("API key of the services (also FLOWDANCE_API_KEY)"))
+    api_key: str | None = field(default=None, metadata=_help("API key of the services (default: $FLOWDANCE_API_KEY); never written to config.yaml"))
     ready_timeout: float = field(default=60.0, metadata=_help("seconds to wait for the services to be ready before giving up"))
     out: str | None = field(default=None, metadata=_help("output folder: config, checkpoints, TensorBoard logs, final model (default: runs/<env>)"))
     n_envs: int = field(default=4, metadata=_help("parallel envs"))
@@ -144,7 +144,8 @@ class TrainConfig:
         return Path(self.out) if self.out else Path("runs") / self.env.replace("/", "-").lower()
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Every field but the API key, a secret that is never written to a file."""
+        return {**dataclasses.asdict(self), "api_key": None}
 
     def save(self, folder: str | Path) -> Path:
         """Write ``folder/config.yaml``; returns its path."""

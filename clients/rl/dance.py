@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import re
 import subprocess
 import sys
@@ -259,7 +260,7 @@ class DanceConfig:
 
     policy: str
     audio: str
-    out: str
+    out: str | None = None
     env: str | None = None
     reward_url: str = "http://127.0.0.1:8000"
     reward_model: str | None = None
@@ -272,12 +273,20 @@ class DanceConfig:
     photoreal: bool = False
 
 
+def run_folder(policy: Path) -> Path | None:
+    """The training run a policy belongs to: the folder with ``config.yaml`` next to it or one up (``checkpoints/``)."""
+    return next((folder for folder in (policy.parent, policy.parent.parent) if (folder / CONFIG_FILE).is_file()), None)
+
+
 def find_run_config(policy: Path) -> TrainConfig | None:
-    """The training ``config.yaml`` next to a policy or one folder up (``checkpoints/``), if any."""
-    for folder in (policy.parent, policy.parent.parent):
-        if (folder / CONFIG_FILE).is_file():
-            return TrainConfig.load(folder / CONFIG_FILE)
-    return None
+    """The training ``config.yaml`` of the policy's run (`run_folder`), if any."""
+    folder = run_folder(policy)
+    return TrainConfig.load(folder / CONFIG_FILE) if folder is not None else None
+
+
+def default_out(policy: Path, audio: Path) -> Path:
+    """``<run>/dance/<song>``: beside the policy's run (or the policy), one folder per song."""
+    return (run_folder(policy) or policy.parent) / "dance" / audio.stem
 
 
 def load_policy(policy: Path, env_id: str, run: TrainConfig | None) -> BaseAlgorithm:
@@ -321,9 +330,10 @@ def dance(config: DanceConfig) -> dict[str, Any]:
     frame_size = config.frame_size or (run.frame_size if run else 64)
     if config.photoreal and resolve_env_id(env_id) != UR5E_ID:
         raise DanceError(f"--photoreal renders the UR5e's meshes; {env_id} has no other renderer")
-    out = Path(config.out)
+    out = Path(config.out) if config.out else default_out(policy_path, Path(config.audio))
     out.mkdir(parents=True, exist_ok=True)
-    with reward_scorer(config.reward_model, config.reward_url, config.api_key) as client:
+    api_key = config.api_key or os.environ.get("FLOWDANCE_API_KEY")
+    with reward_scorer(config.reward_model, config.reward_url, api_key) as client:
         client.wait_ready(timeout=config.ready_timeout)
         performance = perform(
             policy, env_id, config.audio, client=client, frame_size=frame_size, video_size=config.video_size,
@@ -334,19 +344,21 @@ def dance(config: DanceConfig) -> dict[str, Any]:
     plot_speed(performance, out / "speed.png", title=f"{env_id} dancing to {Path(config.audio).name}")
     metrics = {"env": env_id, "policy": str(policy_path), "audio": str(config.audio), **performance.scores()}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    (out / "dance_config.yaml").write_text(yaml.safe_dump(dataclasses.asdict(config), sort_keys=False))
-    return metrics
+    # The API key is a secret: never written next to the outputs.
+    saved = dataclasses.replace(config, out=str(out), api_key=None)
+    (out / "dance_config.yaml").write_text(yaml.safe_dump(dataclasses.asdict(saved), sort_keys=False))
+    return {**metrics, "out": str(out)}
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m clients.rl.dance", description=__doc__.split("\n\n")[0] + " Needs the reward service running, or --reward-model.")
     parser.add_argument("--policy", required=True, help="a model zip written by python -m clients.rl.train (model.zip or a checkpoint)")
     parser.add_argument("--audio", required=True, help="the song: any audio file librosa reads (wav, flac, ogg, mp3)")
-    parser.add_argument("--out", default="demo-out/dance", help="folder for dance.mp4, speed.png, metrics.json (default: %(default)s)")
+    parser.add_argument("--out", help="folder for dance.mp4, speed.png, metrics.json (default: <the policy's run folder>/dance/<song name>)")
     parser.add_argument("--env", help="env the policy dances in (default: the env in the training config.yaml next to the policy)")
     parser.add_argument("--reward-url", default=DanceConfig.reward_url, help="reward service URL (default: %(default)s)")
     parser.add_argument("--reward-model", help="exported reward model folder to score with in this process instead of the reward service")
-    parser.add_argument("--api-key", help="API key of the reward service")
+    parser.add_argument("--api-key", help="API key of the reward service (default: $FLOWDANCE_API_KEY); never written to a file")
     parser.add_argument("--frame-size", type=int, help="frame side the similarity is scored at (default: the training frame size)")
     parser.add_argument("--video-size", type=int, default=DanceConfig.video_size, help="side in pixels of the video frames (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the env's initial state (default: %(default)s)")
@@ -374,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     beat = metrics["beat"]
-    print(f"wrote {config.out}/dance.mp4, speed.png, metrics.json: beat F1@1/16 {beat['f1_16']:.3f}, BeatAlign {beat['align']:.3f}")
+    print(f"wrote {metrics['out']}/dance.mp4, speed.png, metrics.json: beat F1@1/16 {beat['f1_16']:.3f}, BeatAlign {beat['align']:.3f}")
     return 0
 
 

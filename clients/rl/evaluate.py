@@ -23,6 +23,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import os
 import subprocess
 import sys
 import zlib
@@ -511,10 +512,12 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     methods = ordered_methods(parse_policies(config.policies))
     out = config.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    claim_config(out / CONFIG_FILE, config, run_only=RUN_ONLY_FIELDS)
-    flow_client = FlowClient(config.flow_url, api_key=config.api_key) if config.flow_url else None
+    # The API key is a secret: never written into evaluate_config.json.
+    claim_config(out / CONFIG_FILE, dataclasses.replace(config, api_key=None), run_only=RUN_ONLY_FIELDS)
+    api_key = config.api_key or os.environ.get("FLOWDANCE_API_KEY")
+    flow_client = FlowClient(config.flow_url, api_key=api_key) if config.flow_url else None
     try:
-        with reward_scorer(config.reward_model, config.reward_url, config.api_key) as client:
+        with reward_scorer(config.reward_model, config.reward_url, api_key) as client:
             client.wait_ready(timeout=config.ready_timeout)
             if flow_client is not None:
                 flow_client.wait_ready(timeout=config.ready_timeout)
@@ -567,7 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--reward-url", default=default.reward_url, help="reward service URL (default: %(default)s)")
     parser.add_argument("--reward-model", help="exported reward model folder to score with in this process instead of the reward service")
     parser.add_argument("--flow-url", help="flow service URL: when set, each dance's mean L1 flow distance to the song's human video (the w/o RM objective) is reported too")
-    parser.add_argument("--api-key", help="API key of the services")
+    parser.add_argument("--api-key", help="API key of the services (default: $FLOWDANCE_API_KEY); never written to a file")
     parser.add_argument("--seeds", type=_int_list, default=default.seeds, help="comma-separated seeds; each song is danced once per seed (default: 0)")
     parser.add_argument("--max-seconds", type=float, default=default.max_seconds, help="dance to at most this many seconds of each song (default: %(default)s)")
     parser.add_argument("--frame-size", type=int, default=default.frame_size, help="frame side the reward model scores the dance at (default: %(default)s)")

@@ -4,10 +4,13 @@ rate of its audio, read from the header and bounded while decoding."""
 from __future__ import annotations
 
 import io
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import soundfile as sf
 
+from dance.music import SR, ffmpeg_decode
 from services.common.errors import ServiceError
 
 MAX_FILENAME_BYTES = 255
@@ -60,9 +63,23 @@ def decode_audio(audio: bytes, filename: str, max_seconds: float) -> tuple[np.nd
                     raise ServiceError(422, _too_long(filename, None, max_seconds))
                 parts.append(block.mean(axis=1))
     except (sf.LibsndfileError, RuntimeError, TypeError) as exc:
-        raise ServiceError(422, f"cannot read the uploaded audio {filename!r}: not a wav, flac, ogg or mp3 file it can decode ({exc})"[:400]) from None
+        return _decode_with_ffmpeg(audio, filename, max_seconds, exc)
     samples = np.concatenate(parts) if parts else np.zeros(0, np.float32)
     return samples.astype(np.float32, copy=False), rate
+
+
+def _decode_with_ffmpeg(audio: bytes, filename: str, max_seconds: float, error: Exception) -> tuple[np.ndarray, int]:
+    """What libsndfile cannot read (m4a/AAC...), through ffmpeg, which stops just past ``max_seconds``
+    so a lying header costs no more than the limit. MP4 keeps its index at the end: a file, not a pipe."""
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / ("upload" + Path(filename).suffix[:16])
+        path.write_bytes(audio)
+        samples = ffmpeg_decode(path, max_seconds=max_seconds + 1.0)
+    if samples is None or not len(samples):
+        raise ServiceError(422, f"cannot read the uploaded audio {filename!r}: not a wav, flac, ogg, mp3 or m4a file it can decode ({error})"[:400])
+    if len(samples) > max_seconds * SR:
+        raise ServiceError(422, _too_long(filename, None, max_seconds))
+    return samples, SR
 
 
 def _too_long(filename: str, seconds: float | None, max_seconds: float) -> str:

@@ -13,7 +13,7 @@ from services.common.errors import ServiceError, read_body, reply_media
 from services.reward.tracks import Track
 
 # Raw audio bodies, for `curl --data-binary @song.wav -H 'Content-Type: audio/wav'`.
-AUDIO_MEDIA = ("application/octet-stream", "audio/wav", "audio/x-wav", "audio/wave", "audio/flac", "audio/ogg", "audio/mpeg")
+AUDIO_MEDIA = ("application/octet-stream", "audio/wav", "audio/x-wav", "audio/wave", "audio/flac", "audio/ogg", "audio/mpeg", "audio/mp4", "audio/aac", "audio/x-m4a")
 
 router = APIRouter(tags=["tracks"])
 

@@ -183,3 +183,30 @@ def test_a_policy_away_from_its_run_folder_loads_with_its_own_algorithm(tmp_path
     SAC("MlpPolicy", "Pendulum-v1", buffer_size=100, device="cpu").save(sac)
     assert type(dance.load_policy(ppo, "Pendulum-v1", None)) is PPO
     assert type(dance.load_policy(sac, "Pendulum-v1", None)) is SAC
+
+
+def test_the_dance_goes_beside_its_run_and_the_api_key_into_no_file(policy, model_dir, music_dir, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    for name in ("config.yaml", "model.zip"):
+        (run / name).write_bytes((policy.parent / name).read_bytes())
+    checkpoint = run / "checkpoints" / "model_256_steps.zip"
+    checkpoint.write_bytes(policy.read_bytes())
+    monkeypatch.setenv("FLOWDANCE_API_KEY", "key-from-the-environment")
+    song = music_dir / "mBR0.wav"
+    # A checkpoint's dance lands in its run folder, one folder per song, not in a shared default.
+    assert dance.main(["--policy", str(checkpoint), "--audio", str(song), "--reward-model", str(model_dir), "--video-size", "32",
+                       "--api-key", "key-on-the-command-line"]) == 0
+    out = run / "dance" / "mBR0"
+    assert (out / "dance.mp4").is_file() and (out / "metrics.json").is_file()
+    for path in out.iterdir():
+        assert b"key-on-the-command-line" not in path.read_bytes() and b"key-from-the-environment" not in path.read_bytes()
+
+
+def test_a_training_run_writes_no_api_key(model_dir, music_dir, tmp_path):
+    out = tmp_path / "run"
+    args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), "--out", str(out), "--api-key", "s3cret-key",
+            "--n-envs", "1", "--vec-env", "dummy", "--frame-size", "32", "--total-steps", "64", "--ppo-n-steps", "64",
+            "--batch-size", "64", "--ppo-n-epochs", "1", "--net-arch", "8,8"]
+    assert train.main(args) == 0
+    assert not [p for p in out.rglob("*") if p.is_file() and b"s3cret-key" in p.read_bytes()]

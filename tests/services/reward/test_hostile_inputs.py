@@ -6,8 +6,10 @@ from __future__ import annotations
 import base64
 import io
 import json
+import subprocess
 
 import httpx
+import imageio_ffmpeg
 import numpy as np
 import pytest
 import soundfile as sf
@@ -156,6 +158,25 @@ def test_a_track_at_the_limit_is_accepted(server, tmp_path):
     synth_track(song, 115.0, "HO", MAX_TRACK_SECONDS - 0.5, seed=3)
     with RewardClient(server.url) as client:
         assert client.register_track(song).frames == int((MAX_TRACK_SECONDS - 0.5) * 30720) // 512 + 1
+
+
+def _m4a(tmp_path, seconds: float) -> bytes:
+    """AAC in MP4, which libsndfile cannot read: written by ffmpeg from a synthetic song."""
+    synth_track(tmp_path / "song.wav", 120.0, "PO", seconds, seed=1)
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-y", "-i", str(tmp_path / "song.wav"), "-c:a", "aac",
+                    str(tmp_path / "song.m4a")], check=True)
+    return (tmp_path / "song.m4a").read_bytes()
+
+
+def test_an_m4a_upload_is_decoded_by_ffmpeg_within_the_length_limit(server, tmp_path):
+    response = httpx.post(f"{server.url}/tracks", params={"filename": "song.m4a"}, content=_m4a(tmp_path, 3.0),
+                          headers={"Content-Type": "audio/mp4"}, timeout=120)
+    assert response.status_code in (200, 201), response.text
+    # 3 s of audio at 60 FPS; AAC's priming and padding may add a frame or two.
+    assert abs(response.json()["frames"] - (3 * 30720) // 512) <= 4
+    response = httpx.post(f"{server.url}/tracks", params={"filename": "long.m4a"}, content=_m4a(tmp_path, 7.0),
+                          headers={"Content-Type": "audio/mp4"}, timeout=120)
+    assert response.status_code == 422 and "at most 5 s" in _error(response)
 
 
 def test_nothing_above_was_answered_500_and_the_connection_stays_open(server):
