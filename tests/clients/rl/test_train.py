@@ -213,7 +213,10 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues_from_it(model_dir, music
             "--music", str(music_dir), "--out", str(out), "--n-envs", "2", "--frame-size", "32",
             "--total-steps", "1000000", "--sac-learning-starts", "50", "--batch-size", "16", "--sac-buffer-size", "2000",
             "--net-arch", "16,16", "--checkpoint-every", "1000000", "--save-replay-buffer", "true"]
-    process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    # A suite started in the background (`make test &`) ignores SIGINT, and children inherit that:
+    # give the trainer the disposition a terminal's Ctrl-C meets.
+    process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not (out / "config.yaml").exists() and time.monotonic() < deadline:  # written just before learning starts
         time.sleep(0.2)
