@@ -274,16 +274,19 @@ def _cache_key(content: str, start_bpm: float | None) -> str:
     return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:32]
 
 
-def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
-    """Decode ``path`` to mono float32 ``(N,)`` and its sample rate: libsndfile (wav, flac, ogg, mp3),
-    else ffmpeg (m4a/AAC and whatever else it reads, at `SR`). Raises MusicError when neither can."""
+def read_audio(path: str | os.PathLike, max_seconds: float | None = None) -> tuple[np.ndarray, int]:
+    """Decode ``path`` (its first ``max_seconds`` only, when given) to mono float32 ``(N,)`` and its
+    sample rate: libsndfile (wav, flac, ogg, mp3), else ffmpeg (m4a/AAC and whatever else it reads,
+    at `SR`). Raises MusicError when neither can."""
     path = Path(path)
     try:
-        data, file_sr = sf.read(str(path), dtype="float32", always_2d=True)
-        return data.mean(axis=1), int(file_sr)
+        with sf.SoundFile(str(path)) as sound:
+            frames = -1 if max_seconds is None else int(round(max_seconds * sound.samplerate))
+            data = sound.read(frames, dtype="float32", always_2d=True)
+            return data.mean(axis=1), int(sound.samplerate)
     except (sf.LibsndfileError, RuntimeError, OSError) as e:
         error = e
-    decoded = ffmpeg_decode(path)
+    decoded = ffmpeg_decode(path, max_seconds=max_seconds)
     if decoded is None:
         raise MusicError(f"{path}: cannot decode audio (unreadable or corrupt; wav, flac, ogg, mp3 and what "
                          f"ffmpeg reads, such as m4a, are supported): {error}") from error

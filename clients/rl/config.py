@@ -9,6 +9,7 @@ line flag (``--batch-size``) and a YAML key (``batch_size``); the command line w
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -169,6 +170,11 @@ class TrainConfig:
     def load(cls, path: str | Path) -> TrainConfig:
         """Read a YAML file of config keys (a subset is fine: the rest keep their defaults)."""
         return cls.from_dict(load_yaml(path))
+
+
+def service_api_key(given: str | None) -> str | None:
+    """The services' API key every CLI uses: ``given`` (a flag or key), else $FLOWDANCE_API_KEY."""
+    return given or os.environ.get("FLOWDANCE_API_KEY")
 
 
 def resolve_preset(values: dict[str, Any], continuous: bool, cuda: bool) -> dict[str, Any]:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import re
 import subprocess
 import sys
@@ -27,7 +26,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from tqdm import tqdm
 
 from clients.rl.algorithms import ALGORITHM_CLASSES, algorithm_for
-from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig
+from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig, service_api_key
 from clients.rl.envs import UR5E_ID, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy
@@ -332,7 +331,7 @@ def dance(config: DanceConfig) -> dict[str, Any]:
         raise DanceError(f"--photoreal renders the UR5e's meshes; {env_id} has no other renderer")
     out = Path(config.out) if config.out else default_out(policy_path, Path(config.audio))
     out.mkdir(parents=True, exist_ok=True)
-    api_key = config.api_key or os.environ.get("FLOWDANCE_API_KEY")
+    api_key = service_api_key(config.api_key)
     with reward_scorer(config.reward_model, config.reward_url, api_key) as client:
         client.wait_ready(timeout=config.ready_timeout)
         performance = perform(

@@ -23,7 +23,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import os
 import subprocess
 import sys
 import zlib
@@ -39,6 +38,7 @@ import soundfile as sf
 from tqdm import tqdm
 
 from clients.rl.baselines import BPMPolicy, RandomPolicy
+from clients.rl.config import service_api_key
 from clients.rl.dance import DanceError, Performance, find_run_config, load_policy, perform, write_video
 from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
@@ -206,10 +206,10 @@ def cut_song(audio: Path, out: Path, max_seconds: float) -> Path:
     """``audio``'s first ``max_seconds`` as a mono 16-bit wav in ``out`` (kept from an earlier run)."""
     path = out / f"{audio.stem}.wav"
     if not path.is_file():
-        samples, rate = read_audio(audio)
+        samples, rate = read_audio(audio, max_seconds=max_seconds)
         out.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp.wav")
-        sf.write(str(tmp), samples[: int(round(max_seconds * rate))], rate, subtype="PCM_16")
+        sf.write(str(tmp), samples, rate, subtype="PCM_16")
         tmp.replace(path)
     return path
 
@@ -514,7 +514,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     # The API key is a secret: never written into evaluate_config.json.
     claim_config(out / CONFIG_FILE, dataclasses.replace(config, api_key=None), run_only=RUN_ONLY_FIELDS)
-    api_key = config.api_key or os.environ.get("FLOWDANCE_API_KEY")
+    api_key = service_api_key(config.api_key)
     flow_client = FlowClient(config.flow_url, api_key=api_key) if config.flow_url else None
     try:
         with reward_scorer(config.reward_model, config.reward_url, api_key) as client:

@@ -20,7 +20,7 @@ from clients.rl.envs import DEFAULT_FRAME_SIZE, MAX_EPISODE_STEPS, make_dance_en
 from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import MusicLibrary
 from clients.rl.reward_client import RewardClient
-from clients.rl.reward_wrapper import dance_reward, dancer_observation
+from clients.rl.reward_wrapper import dance_reward, dancer_observation, dancer_observation_space
 
 
 class DanceReward(gym.Wrapper):
@@ -35,12 +35,7 @@ class DanceReward(gym.Wrapper):
 
     def __init__(self, env: gym.Env, scorer: RewardClient | LocalRewardModel, library: MusicLibrary):
         super().__init__(env)
-        space = env.observation_space
-        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-            raise ValueError(f"dancers need a flat Box observation (the agent state s_t), got {space}")
-        music = np.full(library.embedding_dim, np.inf, dtype=np.float32)
-        self.observation_space = gym.spaces.Box(np.concatenate([-music, space.low]).astype(np.float32),
-                                                np.concatenate([music, space.high]).astype(np.float32), dtype=np.float32)
+        self.observation_space = dancer_observation_space(env.observation_space, library.embedding_dim)
         self.scorer, self.library = scorer, library
         self._previous: np.ndarray | None = None
 

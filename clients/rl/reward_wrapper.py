@@ -38,18 +38,23 @@ def dancer_observation(music: np.ndarray, states: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(music, dtype=np.float32), states], axis=1)
 
 
+def dancer_observation_space(state_space: gym.Space, music_dim: int) -> gym.spaces.Box:
+    """The space of `dancer_observation`: ``music_dim`` unbounded music columns before the agent's
+    flat Box state; ValueError for any other state space."""
+    if not isinstance(state_space, gym.spaces.Box) or len(state_space.shape) != 1:
+        raise ValueError(f"dancers need a flat Box observation (the agent state s_t), got {state_space}")
+    low = np.concatenate([np.full(music_dim, -np.inf), state_space.low]).astype(np.float32)
+    high = np.concatenate([np.full(music_dim, np.inf), state_space.high]).astype(np.float32)
+    return gym.spaces.Box(low, high, dtype=np.float32)
+
+
 class DancerVecEnv(VecEnvWrapper):
     """What every dance reward wrapper shares: observations ``[music_t ; s_t]`` with ``music_dim``
     music columns before the agent state, and the previous frame of each env, so each step yields
     the frame pairs (previous, current) that the agent's flow is measured on."""
 
     def __init__(self, venv: VecEnv, music_dim: int):
-        state_space = venv.observation_space
-        if not isinstance(state_space, gym.spaces.Box) or len(state_space.shape) != 1:
-            raise ValueError(f"dancers need a flat Box observation (the agent state s_t), got {state_space}")
-        low = np.concatenate([np.full(music_dim, -np.inf), state_space.low]).astype(np.float32)
-        high = np.concatenate([np.full(music_dim, np.inf), state_space.high]).astype(np.float32)
-        super().__init__(venv, observation_space=gym.spaces.Box(low, high, dtype=np.float32))
+        super().__init__(venv, observation_space=dancer_observation_space(venv.observation_space, music_dim))
         self._previous_frames: np.ndarray | None = None
 
     def _remember_frames(self, infos: list[dict[str, Any]]) -> None:

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import os
 import re
 import signal
 import sys
@@ -35,7 +34,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 from tqdm import tqdm
 
 from clients.rl.algorithms import ALGORITHM_CLASSES, algorithm_for
-from clients.rl.config import CONFIG_FILE, PRESETS, ConfigError, TrainConfig, load_yaml, resolve_preset
+from clients.rl.config import CONFIG_FILE, PRESETS, ConfigError, TrainConfig, load_yaml, resolve_preset, service_api_key
 from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
 from clients.rl.local_reward import LocalRewardModel, reward_scorer
@@ -58,7 +57,7 @@ class TrainError(RuntimeError):
 def connect(config: TrainConfig) -> tuple[RewardClient | LocalRewardModel, FlowClient | None]:
     """Clients of the services, once they answer ready (`ServiceUnavailable` otherwise), or the
     reward model loaded here with ``reward_model`` (which the config allows only without a flow URL)."""
-    api_key = config.api_key or os.environ.get("FLOWDANCE_API_KEY")
+    api_key = service_api_key(config.api_key)
     reward = reward_scorer(config.reward_model, config.reward_url, api_key)
     reward.wait_ready(timeout=config.ready_timeout)
     flow = None
