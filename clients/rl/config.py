@@ -16,6 +16,7 @@ from typing import Any
 
 import yaml
 
+from clients.rl.envs import UR5E_ID, resolve_env_id
 from dance.data.store import SPLITS
 
 ALGORITHMS = ("auto", "ppo", "sac")
@@ -38,6 +39,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 to the keys a run does not set itself. Agents with discrete actions (CartPole) keep the defaults:
 the paper's PPO, which trains them on a CPU. ``auto`` picks ``paper`` when CUDA is available, else
 ``cpu``."""
+UR5E_RECOVERY_STARTS = 0.25
+"""A UR5e run's default ``recovery_starts``, whatever its preset: trained from standing starts
+only, one held-out dance in ten sank below the base and stayed there for half its steps."""
 VEC_ENVS = ("subproc", "dummy")
 REWARDS = ("rm", "l1-flow")
 CONFIG_FILE = "config.yaml"
@@ -90,6 +94,7 @@ class TrainConfig:
     validate_songs: int = field(default=5, metadata=_help("training songs each validation round dances (spread over the songs sorted by name)"))
     validate_seconds: float = field(default=20.0, metadata=_help("seconds of each validation song danced, from its start"))
     validate_penalty_limit: float = field(default=0.05, metadata=_help("largest fraction of penalised steps (UR5e: a link below the base) a best_model.zip may have"))
+    recovery_starts: float = field(default=0.0, metadata=_help(f"UR5e: fraction of training episodes that start with a link below the base, so that the policy learns to climb out of the penalty (default {UR5E_RECOVERY_STARTS} for the UR5e, 0 for other agents; validation, evaluate and dance always start standing)"))
     save_replay_buffer: bool = field(default=False, metadata=_help("SAC: save the replay buffer with the checkpoints (only the newest is kept; the whole buffer's size, 1.3 GB at 300k, 13 GB at 3M) so that --resume continues exactly; without it a resumed run refills the buffer"))
     hyperparams: dict[str, Any] = field(default_factory=dict, metadata=_help("other arguments of the SB3 algorithm, as RL Zoo takes them: --hyperparams ent_coef:0.01 gae_lambda:0.9 (values read as YAML); they win over the fields above"))
     torch_threads: int = field(default=1, metadata=_help("torch CPU threads of the learner"))
@@ -124,6 +129,10 @@ class TrainConfig:
                               f"{self.validate_every}, {self.validate_songs} and {self.validate_seconds}")
         if not 0 <= self.validate_penalty_limit <= 1:
             raise ConfigError(f"validate_penalty_limit is a fraction of steps in [0, 1], got {self.validate_penalty_limit}")
+        if not 0 <= self.recovery_starts <= 1:
+            raise ConfigError(f"recovery_starts is a fraction of episodes in [0, 1], got {self.recovery_starts}")
+        if self.recovery_starts and resolve_env_id(self.env) != UR5E_ID:
+            raise ConfigError(f"recovery_starts puts the UR5e's links below its base; {self.env} has no such start")
         if self.frame_size < 16:
             raise ConfigError(f"frame_size must be >= 16, got {self.frame_size}")
         if not self.ready_timeout > 0:

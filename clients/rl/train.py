@@ -34,8 +34,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 from tqdm import tqdm
 
 from clients.rl.algorithms import ALGORITHM_CLASSES, algorithm_for
-from clients.rl.config import CONFIG_FILE, PRESETS, ConfigError, TrainConfig, load_yaml, resolve_preset, service_api_key
-from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
+from clients.rl.config import CONFIG_FILE, PRESETS, UR5E_RECOVERY_STARTS, ConfigError, TrainConfig, load_yaml, resolve_preset, service_api_key
+from clients.rl.envs import SHORT_NAMES, UR5E_ID, make_dance_env, resolve_env_id
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
 from clients.rl.local_reward import LocalRewardModel, reward_scorer
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
@@ -78,7 +78,8 @@ def load_library(config: TrainConfig, client: RewardClient) -> MusicLibrary:
 def make_vec_env(config: TrainConfig, library: MusicLibrary, client: RewardClient, flow: FlowClient | None) -> VecEnv:
     """``n_envs`` dancers (in subprocesses unless ``vec_env`` is dummy) under the reward wrapper."""
     make = functools.partial(
-        make_dance_env, config.env, tracks=library.episodes(), frame_size=config.frame_size, max_steps=config.max_episode_steps
+        make_dance_env, config.env, tracks=library.episodes(), frame_size=config.frame_size, max_steps=config.max_episode_steps,
+        env_options={"recovery_starts": config.recovery_starts} if config.recovery_starts else None,
     )
     try:
         make().close()  # fail here, with a clear message, rather than inside a worker
@@ -343,6 +344,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if "hyperparams" in cli:  # NAME:VALUE pairs on the command line add to (and win over) the YAML's
         cli["hyperparams"] = {**values.get("hyperparams", {}), **dict(cli["hyperparams"])}
     values.update(cli)
+    if resolve_env_id(values.get("env", TrainConfig.env)) == UR5E_ID:
+        values.setdefault("recovery_starts", UR5E_RECOVERY_STARTS)
     # Making the env to read its action space takes seconds for the UR5e: skip it when the run
     # already sets every key a preset could fill (a --resume reads them all from config.yaml).
     unset = any(key not in values for preset in PRESETS.values() for key in preset)

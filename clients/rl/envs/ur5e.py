@@ -35,6 +35,13 @@ the base: a quarter of its noisy starts began below the base, in the penalty, be
 acted. From this pose the lowest link starts at least 9 cm above the base (200 seeds)."""
 INITIAL_JOINT_NOISE = 0.5
 """Half-width in radians of the uniform noise added to `REST_POSE` on reset."""
+RECOVERY_POSE_SPREAD = (np.pi, 1.6, 1.6, 1.2, 1.2, 0.5)
+"""Half-widths in radians, around `REST_POSE`, of the joints a recovery start is drawn from: every
+base turn, the upper arm from behind the vertical to below the level, the elbow from straight to
+folded. About one draw in six puts a link below the base."""
+RECOVERY_DEPTH = (0.02, 0.7)
+"""How far below the base (metres) the lowest link of a recovery start lies: clearly in the
+penalty, and above the floor the base stands 0.91 m over."""
 CAMERA = "dance_front"
 CAMERA_POSE = ((0.85, 0.0, 1.35), (0.5, 0.5, 0.5, 0.5))
 """Level view along -x from 1.45 m in front of the base, 1.2 m of the scene high: the base sits near
@@ -91,10 +98,17 @@ class DancingUR5eEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(
-        self, frame_size: int | tuple[int, int] = DEFAULT_FRAME_SIZE, render_mode: str | None = None, renderer: str = "silhouettes"
+        self,
+        frame_size: int | tuple[int, int] = DEFAULT_FRAME_SIZE,
+        render_mode: str | None = None,
+        renderer: str = "silhouettes",
+        recovery_starts: float = 0.0,
     ):
         if renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}, got {renderer!r}")
+        if not 0.0 <= recovery_starts <= 1.0:
+            raise ValueError(f"recovery_starts is a fraction of resets, in [0, 1], got {recovery_starts}")
+        self.recovery_starts = recovery_starts
         self.renderer = renderer
         self.frame_height, self.frame_width = (frame_size, frame_size) if isinstance(frame_size, int) else frame_size
         self.render_mode = render_mode
@@ -161,6 +175,8 @@ class DancingUR5eEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         self._stage.rng = self.np_random
+        recovery = self.recovery_starts > 0 and self.np_random.random() < self.recovery_starts
+        self._robot.init_qpos = self._recovery_pose() if recovery else np.array(REST_POSE)
         observation = self._stage.reset()
         self._clip_torques()
         return self._state(observation), self._info()
@@ -184,7 +200,21 @@ class DancingUR5eEnv(gym.Env):
     @property
     def rest_pose(self) -> np.ndarray:
         """`REST_POSE` ``(6,)`` in radians, which `reset` adds noise to."""
-        return np.asarray(self._robot.init_qpos, dtype=np.float64).copy()
+        return np.array(REST_POSE, dtype=np.float64)
+
+    def _recovery_pose(self) -> np.ndarray:
+        """Joint positions ``(6,)`` with the lowest link `RECOVERY_DEPTH` below the base. The
+        policy only learns to climb back out of the penalty from states it has been in, and from
+        `REST_POSE` it rarely gets there until it is deep in one: a dance that sank 49 cm below the
+        base stayed there for half its steps. `reset` then adds its noise, which may lift a start
+        out of the penalty again."""
+        shallow, deep = RECOVERY_DEPTH
+        for _ in range(1000):
+            pose = np.array(REST_POSE) + self.np_random.uniform(-1.0, 1.0, 6) * RECOVERY_POSE_SPREAD
+            self._robot.set_robot_joint_positions(pose)
+            if -deep < self.lowest_link_height() < -shallow:
+                return pose
+        raise RuntimeError("no recovery start found in 1000 draws; RECOVERY_POSE_SPREAD no longer reaches below the base")
 
     def draw_pose(self, joint_positions: np.ndarray) -> np.ndarray:
         """The frame ``(H, W, 3)`` uint8 of the arm posed at ``joint_positions`` ``(6,)`` (radians),

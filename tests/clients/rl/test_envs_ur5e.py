@@ -51,6 +51,41 @@ def test_initial_joints_are_random_and_seeded(env):
     assert np.abs(first[:12] - other[:12]).max() > 0.05
 
 
+def test_recovery_starts_put_a_link_below_the_base():
+    import gymnasium as gym
+
+    import clients.rl.envs as envs
+
+    recovering = gym.make(envs.UR5E_ID, recovery_starts=1.0).unwrapped
+    heights = []
+    try:
+        for seed in range(12):
+            recovering.reset(seed=seed)
+            heights.append(recovering.lowest_link_height())
+            assert recovering.lowest_link_height() == pytest.approx(_lowest_body_height(recovering), abs=1e-9)
+    finally:
+        recovering.close()
+    # The drawn pose lies 2-70 cm below the base; reset's +-0.5 rad noise lifts a few out again.
+    assert sum(h < 0 for h in heights) >= 6 and min(heights) > -0.91  # never through the floor
+    with pytest.raises(ValueError, match="recovery_starts is a fraction"):
+        gym.make(envs.UR5E_ID, recovery_starts=1.5)
+
+
+def test_standing_starts_have_every_link_above_the_base(env):
+    for seed in range(12):
+        env.reset(seed=seed)
+        assert _lowest_body_height(env) > 0.05
+
+
+def _lowest_body_height(env) -> float:
+    # Every arm and gripper body but the base's own, from MuJoCo's body table by name.
+    sim = env._stage.sim
+    names = [sim.model.body_id2name(i) for i in range(sim.model.nbody)]
+    ids = [i for i, n in enumerate(names) if n and (n.startswith("robot0_") or n.startswith("gripper0_")) and "base" not in n]
+    base = sim.data.body_xpos[sim.model.body_name2id("robot0_base")][2]
+    return float(sim.data.body_xpos[ids, 2].min() - base)
+
+
 def test_arm_below_its_base_gives_minus_one(env):
     env.reset(seed=0)
     env._robot.set_robot_joint_positions(np.array([0.0, 0.0, 1.57, 0.0, 0.0, 0.0]))  # forearm hangs down

@@ -73,6 +73,12 @@ def test_continuous_agents_take_the_cpu_preset_without_a_gpu_and_flags_win():
     assert (sac.algo, sac.sac_buffer_size, sac.sac_learning_starts) == ("sac", 300_000, 5_000)
     # Any gymnasium env with continuous actions is a continuous agent too.
     assert _config("--env", "Pendulum-v1").algo == "ppo"
+    # A quarter of the UR5e's training episodes start below its base, whatever the preset; others never do.
+    assert config.recovery_starts == 0.25 and _config("ur5", "--preset", "paper").recovery_starts == 0.25
+    assert _config("ur5", "--recovery-starts", "0").recovery_starts == 0.0
+    assert _config("--env", "Pendulum-v1").recovery_starts == 0.0
+    with pytest.raises(ConfigError, match="Pendulum-v1 has no such start"):
+        _config("--env", "Pendulum-v1", "--recovery-starts", "0.5")
     # Discrete actions keep the defaults (the paper's PPO trains CartPole on a CPU); the preset is still recorded.
     cartpole = _config("cartpole")
     assert (cartpole.preset, cartpole.algo, cartpole.batch_size, cartpole.n_envs, cartpole.total_steps) == ("cpu", "auto", 2048, 4, 1_000_000)
