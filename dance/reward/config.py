@@ -16,6 +16,7 @@ from typing import Any
 import yaml
 
 CONFIG_DIR = Path(__file__).parent / "configs"
+MUSIC_NORMS = ("dataset", "window")
 
 
 class ConfigError(ValueError):
@@ -42,6 +43,12 @@ class ModelConfig:
     # the patch holding frame t is the centre token. 1 = a token per frame, as in the paper.
     music_patch: int = 1
     n_features: int = 35
+    # How music windows are normalised before E_m. "dataset": every column by the training set's
+    # mean and std (the paper's recipe). "window": each signal column (onset strength, MFCC, chroma)
+    # also by its own mean and spread within the window, so a song's level and timbre, which
+    # recorded mixes do not share with the synthetic training songs, drop out and the way the
+    # features move within the window (onsets, changes) remains.
+    music_norm: str = "dataset"
     d_model: int = 512
     n_layers: int = 4
     n_heads: int = 8
@@ -55,6 +62,8 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.flow_encoder not in ("resnet50", "resnet18", "cnn"):
             raise ConfigError(f"model.flow_encoder must be resnet50, resnet18 or cnn, not {self.flow_encoder!r}")
+        if self.music_norm not in MUSIC_NORMS:
+            raise ConfigError(f"model.music_norm must be one of {', '.join(MUSIC_NORMS)}, not {self.music_norm!r}")
         if self.d_model % self.n_heads:
             raise ConfigError(f"model.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if self.window < 0 or self.input_size < 16:

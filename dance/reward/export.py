@@ -69,6 +69,8 @@ def normalization_text(config: RewardConfig) -> str:
         f"multiplied by gain/S = {m.flow_gain}/{m.input_size} inside the graph (fractions of the frame "
         f"per frame times {m.flow_gain}); music: raw {m.n_features}-d features, standardised per column "
         "inside the graph with training-set mean/std"
+        + ("; then columns 0-32 (onset strength, MFCC, chroma) to zero mean and unit RMS over each window's frames"
+           if m.music_norm == "window" else "")
     )
 
 

@@ -1,7 +1,7 @@
 """The two encoders of the reward model and their projection heads (paper §3.1, §3.3).
 
 Flow side:  O_t (N, 2, S, S) pixels/frame -> x * gain / S -> E_o -> h^o (N, 512) -> f_o -> z^o.
-Music side: m[t-w : t+w] (N, 2w+1, 35) raw  -> (m - mean) / std -> E_m -> centre -> h^m -> f_m -> z^m.
+Music side: m[t-w : t+w] (N, 2w+1, 35) raw  -> (m - mean) / std [-> per window] -> E_m -> centre -> h^m -> f_m -> z^m.
 
 Both normalisations live inside the modules (and so inside the exported ONNX graphs): callers feed
 what ``dance.reward.preprocess.prepare_flow`` and ``dance.reward.windows.music_windows`` give.
@@ -16,7 +16,16 @@ import torch
 import torchvision
 from torch import nn
 
+from dance.music import N_CHROMA, N_MFCC
 from dance.reward.config import ModelConfig
+
+SIGNAL_COLUMNS = slice(0, 1 + N_MFCC + N_CHROMA)
+"""Columns of the music feature that sample a signal (onset strength, MFCC, chroma); the rest mark
+events (onset peaks, beats) as 0/1."""
+WINDOW_SPREAD_FLOOR = 0.25
+"""With ``music_norm: window``, a window's spread of a column counts as at least this fraction of
+the column's training-set std, so a near-constant stretch (a held note, silence) is not blown up
+into noise."""
 
 
 def _projection_head(config: ModelConfig) -> nn.Module:
@@ -86,6 +95,7 @@ class MusicEncoder(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.patch = config.music_patch
+        self.window_norm = config.music_norm == "window"
         tokens = (2 * config.window + 1) // config.music_patch
         self.centre = tokens // 2
         self.register_buffer("feature_mean", torch.zeros(config.n_features))
@@ -115,6 +125,13 @@ class MusicEncoder(nn.Module):
 
     def forward(self, music: torch.Tensor) -> torch.Tensor:
         x = (music - self.feature_mean) / self.feature_std
+        if self.window_norm:
+            # Statistics over the window's frames (dim 1), column by column, in units of the
+            # training-set std: written out, not torch.std, so the ONNX graph needs only basic ops.
+            signal = x[..., SIGNAL_COLUMNS]
+            centred = signal - signal.mean(dim=1, keepdim=True)
+            spread = torch.sqrt((centred * centred).mean(dim=1, keepdim=True)).clamp_min(WINDOW_SPREAD_FLOOR)
+            x = torch.cat([centred / spread, x[..., SIGNAL_COLUMNS.stop :]], dim=-1)
         x = x.reshape(x.shape[0], self.position.shape[0], -1)  # (N, tokens, patch * n_features)
         x = self.transformer(self.embed(x) + self.position)
         return self.to_embedding(x[:, self.centre])

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import subprocess
 import sys
@@ -104,6 +105,22 @@ def test_music_standardisation_is_inside_the_graph(tmp_path):
     with torch.no_grad():
         _, want = model.eval().encode_music(torch.from_numpy((raw - mean) / std))
     np.testing.assert_allclose(session.run(["z"], {"music": raw})[0], want.numpy(), atol=1e-4)
+
+
+def test_window_normalised_music_encoder_exports_with_parity(tmp_path):
+    config = load_config("small")
+    config = dataclasses.replace(config, model=dataclasses.replace(config.model, music_norm="window"))
+    torch.manual_seed(0)
+    model = build_model(config.model)
+    paths = export_onnx(model, config, tmp_path, Provenance(trained=False, feature_version=FEATURE_VERSION))
+    session = ort.InferenceSession(str(paths["music"]), providers=["CPUExecutionProvider"])
+    raw = np.random.default_rng(1).standard_normal((3, 121, 35)).astype(np.float32)
+    with torch.no_grad():
+        _, want = model.eval().encode_music(torch.from_numpy(raw))
+    np.testing.assert_allclose(session.run(["z"], {"music": raw})[0], want.numpy(), atol=1e-4)
+    written = json.loads((tmp_path / "config.json").read_text())
+    assert written["config"]["model"]["music_norm"] == "window"
+    assert "unit RMS over each window" in written["metadata"]["flowdance.normalization"]
 
 
 def test_cli_refuses_bad_requests_with_a_message(capsys):

@@ -75,3 +75,35 @@ def test_checkpoint_round_trip_keeps_weights_config_and_provenance(tmp_path):
     assert loaded.config == config and loaded.step == 7 and loaded.manifest_hash == "abc"
     for a, b in zip(model.state_dict().values(), loaded.model.state_dict().values()):
         assert torch.equal(a, b)
+
+
+def test_window_norm_standardises_each_signal_column_within_its_window():
+    config = dataclasses.replace(load_config("small").model, music_norm="window")
+    torch.manual_seed(0)
+    windowed = build_model(config).music_encoder.eval()
+    plain = build_model(dataclasses.replace(config, music_norm="dataset")).music_encoder.eval()
+    plain.load_state_dict(windowed.state_dict())
+    rng = np.random.default_rng(0)
+    mean, std = rng.normal(size=35).astype(np.float32), rng.uniform(0.5, 2, 35).astype(np.float32)
+    for encoder in (windowed, plain):
+        encoder.set_feature_stats(mean, std)
+    raw = rng.normal(size=(3, 121, 35)).astype(np.float32) * std + mean
+    raw[..., 33:] = rng.random((3, 121, 2)) < 0.1  # onset peaks and beats are 0/1 events
+    raw[2, :, 5] = mean[5] + 0.01 * std[5] * np.sin(np.arange(121))  # a near-constant column hits the floor
+    # By hand: columns 0-32 of each window to zero mean and unit RMS over its 121 frames in units of
+    # the training std, the RMS taken as at least 0.25; the event columns as in dataset mode.
+    z = (raw - mean) / std
+    signal = z[..., :33] - z[..., :33].mean(axis=1, keepdims=True)
+    rms = np.maximum(np.sqrt((signal**2).mean(axis=1, keepdims=True)), 0.25)
+    expected = np.concatenate([signal / rms, z[..., 33:]], axis=-1)
+    # A dataset-mode encoder with identity statistics fed that input is the window-mode encoder.
+    plain.set_feature_stats(np.zeros(35), np.ones(35))
+    with torch.no_grad():
+        want = plain(torch.from_numpy(expected))
+        torch.testing.assert_close(windowed(torch.from_numpy(raw)), want, atol=1e-5, rtol=1e-4)
+        # So a song's level and timbre drop out: louder onsets, shifted MFCC, scaled chroma.
+        louder = raw.copy()
+        louder[..., 0] = 3 * louder[..., 0] + 1
+        louder[..., 1:21] += 2.0
+        louder[..., 21:33] *= 1.5
+        torch.testing.assert_close(windowed(torch.from_numpy(louder[:2])), windowed(torch.from_numpy(raw[:2])), atol=1e-4, rtol=1e-4)
