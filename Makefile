@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all demo real-music clean
+.PHONY: setup lint test test-all demo real-music clean
 
 setup: $(STAMP)
 
@@ -16,10 +16,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
-test: setup
+lint: setup
+	$(PY) -m ruff check .
+
+test: lint
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -m "not slow" -q
 
-test-all: setup
+test-all: lint
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q
 
 # The whole pipeline on the embedded default (synthetic corpus, CPU); writes demo-out/.

@@ -3,7 +3,7 @@ processes on loopback, measurement windows repeated until they agree, and the cl
 generator.
 
 The load generator runs one thread per simulated client, each with its own keep-alive httpx
-client (through `clients.rl.reward_client`). The services run as separate processes
+client (through `flowdance_client.clients`). The services run as separate processes
 (`python -m services.…`), so the generator and the server do not share a GIL; they do share the
 machine's cores, which is why every load table also reports the generator's own CPU time per
 request.

@@ -106,8 +106,8 @@ def steps_per_second(venv, timing: WindowTiming) -> Stability:
 
 def agent_rows(agent: str, config: EnvStepsConfig, urls: tuple[str, str], local: LocalRewardModel, song: Path, progress: Callable[[str], None]) -> list[list[str]]:
     from clients.rl.music_library import MusicLibrary
-    from clients.rl.reward_client import FlowClient, RewardClient
     from clients.rl.reward_wrapper import DanceRewardVecEnv
+    from flowdance_client import FlowClient, RewardClient
 
     reward_url, flow_url = urls
     with RewardClient(reward_url) as client, FlowClient(flow_url) as flow_client:

@@ -24,8 +24,8 @@ from bench.common import (
     BenchError,
     ServiceProcess,
     WindowTiming,
-    batcher_split,
     add_timing_flags,
+    batcher_split,
     bench_main,
     fmt,
     in_process_rate,
@@ -43,7 +43,7 @@ from bench.common import (
 PROG = "python -m bench.flow"
 DIS_PRESETS = ("ultrafast", "fast", "medium")
 QUICK_TIMING = WindowTiming(window_s=0.3, warmup_s=0.2, max_windows=4)
-# torchvision RAFT needs sides >= 128 and divisible by 8 (DESIGN.md pitfalls).
+# torchvision RAFT needs sides >= 128 and divisible by 8 (docs/internals.md, pitfalls).
 RAFT_MIN_SIDE = 128
 RAFT_SIDE_MULTIPLE = 8
 
@@ -84,8 +84,8 @@ HEADERS = ("backend", "size", "in-process pairs/s", "in-process ms/pair", "servi
 
 
 def run(config: FlowBenchConfig, out: Path | None, command: str) -> None:
-    from clients.rl.reward_client import FlowClient
     from dance.flow import FlowError, get_backend
+    from flowdance_client import FlowClient
 
     machine = machine_info()
     rows = []

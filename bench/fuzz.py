@@ -31,11 +31,12 @@ from typing import Any
 
 import httpx
 import numpy as np
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from bench.common import BenchError, ServiceProcess, bench_main, ensure_model, machine_info, markdown_table, report_header, write_report
-from proto import common_pb2, flow_pb2, reward_pb2
-from services.common import codec
+from flowdance_client import codec
+from flowdance_client.proto import common_pb2, flow_pb2, reward_pb2
 
 PROG = "python -m bench.fuzz"
 REQUEST_TIMEOUT_S = 30.0

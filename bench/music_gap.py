@@ -24,8 +24,8 @@ from tqdm import tqdm
 from bench.common import BenchError, command_line, fmt, machine_info, markdown_table, report_header, run_cli, write_report
 from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
-from clients.rl.reward_client import ServiceError
 from dance.music import FPS, MusicError, music_features
+from flowdance_client import ServiceError
 
 PROG = "python -m bench.music_gap"
 GROUPS = {"onset": slice(0, 1), "MFCC": slice(1, 21), "chroma": slice(21, 33)}

@@ -26,10 +26,19 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from bench.common import ServiceProcess, bench_main, ensure_model, machine_info, markdown_table, moving_frames, report_header, write_report, write_song
-from clients.rl.reward_client import RewardClient
-from proto import reward_pb2
-from services.common import codec
+from bench.common import (
+    ServiceProcess,
+    bench_main,
+    ensure_model,
+    machine_info,
+    markdown_table,
+    moving_frames,
+    report_header,
+    write_report,
+    write_song,
+)
+from flowdance_client import RewardClient, codec
+from flowdance_client.proto import reward_pb2
 
 PROG = "python -m bench.overload"
 HEALTH_EVERY_S = 0.1

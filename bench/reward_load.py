@@ -6,7 +6,7 @@
 A concurrency sweep (each client sends one request, waits for the answer, sends the next) with
 the items per request a vectorised env would send, measured over fixed windows after a warm-up
 until three agree within 10 %. Right after each level, the **limit**: the same ONNX sessions
-(`services.reward.scorer.Scorer`, same thread settings) and, for frame input, the same flow
+(`dance.reward.runtime.OnnxEncoders`, same thread settings) and, for frame input, the same flow
 backend, called in this process back to back at the batch size the service's batcher formed
 (items / executions from /metrics), and the ratio service / limit. Variants at one concurrency:
 batching off, protobuf vs JSON for 128x128 frame pairs, frames vs flow input, window vs track
@@ -32,8 +32,8 @@ from bench.common import (
     ServiceProcess,
     Stability,
     WindowTiming,
-    batcher_split,
     add_timing_flags,
+    batcher_split,
     bench_main,
     ensure_model,
     fmt,
@@ -160,13 +160,13 @@ class InProcessLimit:
 
     def __init__(self, model_dir: Path, flow_preset: str, timing: WindowTiming) -> None:
         from dance.flow import get_backend
-        from services.reward.scorer import Scorer
+        from dance.reward.runtime import OnnxEncoders
 
-        # The same Scorer the service builds, with the service's default thread settings.
-        self.scorer = Scorer(model_dir)
+        # The same encoders the service builds, with the service's default thread settings.
+        self.encoders = OnnxEncoders(model_dir)
         self.flow = get_backend("dis", preset=flow_preset)
         self.timing = timing
-        self.inputs = Inputs(self.scorer.info.window, seed=1)
+        self.inputs = Inputs(self.encoders.info.window, seed=1)
         self.measured: list[tuple[tuple[str, str, int, int], Stability]] = []
         self.preprocessing: dict[tuple[int, int, int], Stability] = {}
 
@@ -176,14 +176,14 @@ class InProcessLimit:
         motion, music, frame_size = pipeline
         given = self.inputs.motion(motion, batch, frame_size)
         windows = self.inputs.windows(batch) if music == "window" else None
-        prepared = np.zeros((batch, 2, self.scorer.info.input_size, self.scorer.info.input_size), np.float32)
+        prepared = np.zeros((batch, 2, self.encoders.info.input_size, self.encoders.info.input_size), np.float32)
 
         def work() -> int:
             if motion == "frames":
                 self.flow.estimate(given["frames"][:, 0], given["frames"][:, 1])
-            self.scorer.encode_flow(prepared)
+            self.encoders.encode_flow(prepared)
             if windows is not None:
-                self.scorer.encode_music(windows)
+                self.encoders.encode_music(windows)
             return batch
 
         stability = in_process_rate(work, self.timing)
@@ -199,7 +199,7 @@ class InProcessLimit:
         from dance.reward.preprocess import prepare_flow
 
         flows = self.inputs.motion("flow", batch, frame_size)["flows"]
-        size = self.scorer.info.input_size
+        size = self.encoders.info.input_size
         default = torch.get_num_threads()
         for threads in dict.fromkeys((default, 1)):
             key = (frame_size, batch, threads)
@@ -235,7 +235,7 @@ class Measured:
 
 
 def measure_case(case: Case, url: str, track: tuple[str, int], inputs: Inputs, limit: InProcessLimit, config: RewardLoadConfig) -> Measured:
-    from clients.rl.reward_client import RewardClient
+    from flowdance_client import RewardClient
 
     track_id, frames = track
     payload = inputs.motion(case.motion, case.items, case.frame_size)
@@ -361,7 +361,7 @@ def preprocessing_table(limit: InProcessLimit) -> str:
 
 
 def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measured]:
-    from clients.rl.reward_client import RewardClient
+    from flowdance_client import RewardClient
 
     machine = machine_info()
     cases = plan(config)
@@ -371,7 +371,7 @@ def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measur
         model_dir = ensure_model(Path(config.model_dir) if config.model_dir else None, workdir)
         song = write_song(workdir)
         limit = InProcessLimit(model_dir, config.flow_preset, config.timing)
-        inputs = Inputs(limit.scorer.info.window)
+        inputs = Inputs(limit.encoders.info.window)
         servers: dict[str, list[Case]] = {}
         for case in cases:
             key = json.dumps([server_settings(config, model_dir, case), server_env(case)], sort_keys=True)
@@ -392,7 +392,7 @@ def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measur
     variants = [m for m in results if m.case.variant != "sweep"]
     parts = [
         report_header("Reward service under closed-loop load vs its in-process limit", command, config, machine),
-        "Load generator: one thread per client, each with its own keep-alive httpx client (clients.rl.reward_client, "
+        "Load generator: one thread per client, each with its own keep-alive httpx client (flowdance_client.clients, "
         "no retries), in this process; the service runs as its own process (`python -m services.reward`). "
         "`client CPU ms/req` is this process's CPU time per request: the generator shares the cores with the service. "
         "`limit`: the models alone (the same ONNX sessions; for frame input also the same DIS flow backend) called here back "

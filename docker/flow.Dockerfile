@@ -7,12 +7,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_
 WORKDIR /app
 
 COPY pyproject.toml README.md ./
-COPY proto ./proto
+# The services, the core they run (dance/) and the wire contract (flowdance_client/): no RL clients.
+COPY flowdance_client ./flowdance_client
 COPY dance ./dance
 COPY services ./services
-COPY clients ./clients
 COPY docker ./docker
-RUN pip install .
+RUN pip install '.[serve]'
 
 ENV FLOWDANCE_CACHE_DIR=/cache
 EXPOSE 8001

@@ -7,12 +7,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_
 WORKDIR /app
 
 COPY pyproject.toml README.md ./
-COPY proto ./proto
+# The services, the core they run (dance/) and the wire contract (flowdance_client/): no RL clients.
+COPY flowdance_client ./flowdance_client
 COPY dance ./dance
 COPY services ./services
-COPY clients ./clients
 COPY docker ./docker
-RUN pip install .
+RUN pip install '.[serve]'
 
 # The reward service runs its encoders on the GPU through onnxruntime's CUDA provider
 # (falling back to the CPU without one); build with --build-arg ONNXRUNTIME=onnxruntime for a

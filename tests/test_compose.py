@@ -107,7 +107,7 @@ def test_every_path_the_dockerfile_copies_or_runs_exists(name):
 def test_entrypoint_exports_a_servable_model_into_an_empty_folder_then_runs_the_command(tmp_path):
     models = tmp_path / "models"
     env = {**os.environ, "FLOWDANCE_MODEL_DIR": str(models), "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
-    probe = [sys.executable, "-c", "import sys; from services.reward.scorer import Scorer; print('served', Scorer(sys.argv[1]).info.config_name)", str(models)]
+    probe = [sys.executable, "-c", "import sys; from dance.reward.runtime import OnnxEncoders; print('served', OnnxEncoders(sys.argv[1]).info.config_name)", str(models)]
     first = subprocess.run([str(ROOT / "docker/entrypoint.sh"), *probe], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
     assert "exporting an UNTRAINED small model" in first.stdout and first.stdout.strip().endswith("served small")

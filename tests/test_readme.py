@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from clients.rl.reward_client import RewardClient
 from dance.data.synth_music import synth_track
 from dance.reward import export
+from flowdance_client import RewardClient
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.settings import RewardSettings

@@ -30,13 +30,13 @@ from clients.rl.config import CONFIG_FILE, ConfigError, TrainConfig, service_api
 from clients.rl.envs import UR5E_ID, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy
-from clients.rl.music_library import LibraryTrack, MusicLibrary
 from clients.rl.local_reward import reward_scorer
-from clients.rl.reward_client import RewardClient, ServiceError
+from clients.rl.music_library import LibraryTrack, MusicLibrary
 from clients.rl.reward_wrapper import dancer_observation
 from dance.flow import get_backend
 from dance.metrics import kinematic_beats, motion_music_scores
 from dance.music import FPS, MusicError, MusicFeatures, music_features
+from flowdance_client import RewardScorer, ServiceError
 
 REWARD_CHUNK = 64
 """Frame pairs per reward request when scoring a finished performance."""
@@ -96,7 +96,7 @@ def perform(
     env_id: str,
     audio: str | Path,
     *,
-    client: RewardClient,
+    client: RewardScorer,
     frame_size: int = 64,
     video_size: int = 256,
     seed: int = 0,
@@ -180,7 +180,7 @@ def flow_speed(frames: np.ndarray) -> np.ndarray:
     return np.concatenate([magnitude[:1], magnitude]).astype(np.float64)
 
 
-def frame_similarity(client: RewardClient, frames: np.ndarray, track_id: str) -> np.ndarray:
+def frame_similarity(client: RewardScorer, frames: np.ndarray, track_id: str) -> np.ndarray:
     """Reward-model similarity ``(T - 1,)`` of each frame pair of ``frames (T, H, W, 3)`` against the
     track's music at the pair's second frame, in requests of `REWARD_CHUNK` pairs."""
     pairs = np.stack([frames[:-1], frames[1:]], axis=1)

@@ -43,14 +43,14 @@ from clients.rl.dance import DanceError, Performance, find_run_config, load_poli
 from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance
-from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
 from clients.rl.local_reward import reward_scorer
-from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
+from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
 from dance.data.real_music import RealMusicError, beats_file_for, read_beats_file
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
 from dance.metrics import kinematic_beats, motion_music_scores
 from dance.music import AUDIO_SUFFIXES, FPS, N_FEATURES, MusicError, MusicFeatures, music_features, read_audio
 from dance.reward.preprocess import prepare_flow
+from flowdance_client import FlowClient, RewardScorer, ServiceError
 
 CONFIG_FILE = "evaluate_config.json"
 SCORE_KEYS = ("f1_16", "f1_32", "f1_64", "align")
@@ -237,7 +237,7 @@ def summarise(scores: Sequence[dict[str, dict[str, float]]]) -> dict[str, dict[s
 class Evaluation:
     """One agent's evaluation: performs every (method, song, seed) not cached yet, then builds the table."""
 
-    def __init__(self, config: EvaluateConfig, client: RewardClient, flow_client: FlowClient | None = None, progress: bool = True):
+    def __init__(self, config: EvaluateConfig, client: RewardScorer, flow_client: FlowClient | None = None, progress: bool = True):
         self.config = config
         self.client = client
         self.flow_client = flow_client
@@ -465,7 +465,7 @@ def dataset_rows(data: str, max_seconds: float) -> list[dict[str, Any]]:
 
 
 def paper_rows(agent: str) -> list[dict[str, Any]]:
-    """The paper's Table 1 rows for this agent and its AIST++ row (DESIGN.md numbers)."""
+    """The paper's Table 1 rows for this agent and its AIST++ row (`PAPER_TABLE`)."""
     name, scores = PAPER_TABLE["aist"]
     rows = [_paper_row(f"paper: {name}", scores)]
     key = "cartpole" if resolve_env_id(agent) == resolve_env_id("cartpole") else "ur5" if resolve_env_id(agent) == resolve_env_id("ur5") else None

@@ -17,10 +17,9 @@ import gymnasium as gym
 import numpy as np
 
 from clients.rl.envs import DEFAULT_FRAME_SIZE, MAX_EPISODE_STEPS, make_dance_env
-from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import MusicLibrary
-from clients.rl.reward_client import RewardClient
 from clients.rl.reward_wrapper import dance_reward, dancer_observation, dancer_observation_space
+from flowdance_client import RewardScorer
 
 
 class DanceReward(gym.Wrapper):
@@ -33,7 +32,7 @@ class DanceReward(gym.Wrapper):
     `LocalRewardModel`.
     """
 
-    def __init__(self, env: gym.Env, scorer: RewardClient | LocalRewardModel, library: MusicLibrary):
+    def __init__(self, env: gym.Env, scorer: RewardScorer, library: MusicLibrary):
         super().__init__(env)
         self.observation_space = dancer_observation_space(env.observation_space, library.embedding_dim)
         self.scorer, self.library = scorer, library
@@ -62,7 +61,7 @@ class DanceReward(gym.Wrapper):
 
 def make_dancer(
     env_id: str,
-    scorer: RewardClient | LocalRewardModel,
+    scorer: RewardScorer,
     music: Sequence[str | Path] | MusicLibrary,
     *,
     frame_size: int = DEFAULT_FRAME_SIZE,

@@ -26,11 +26,11 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from clients.rl.baselines import MusicClock, song_starts
 from clients.rl.music_library import MusicLibrary
-from clients.rl.reward_client import FlowClient
 from clients.rl.reward_wrapper import DancerVecEnv, dancer_observation
 from dance.data.store import Store
 from dance.music import N_FEATURES
 from dance.reward.preprocess import prepare_flow
+from flowdance_client import FlowClient
 
 
 def l1_flow_distance(agent: np.ndarray, human: np.ndarray) -> np.ndarray:

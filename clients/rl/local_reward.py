@@ -1,9 +1,9 @@
 """The reward service's scoring in this process: for one machine, without starting any service.
 
-`LocalRewardModel` has the `RewardClient` methods that training, `dance` and `evaluate` call
-(``register_track``, ``track_info``, ``track_embeddings``, ``reward``), computed the way the
-reward service computes them: DIS flow of the frame pairs (the service's default backend),
-`prepare_flow`, the exported ONNX encoders and the cosine with the track's per-frame z^m. So a
+`LocalRewardModel` is a `flowdance_client.RewardScorer`, as the HTTP `RewardClient` is, computed
+with the reward service's runtime (`dance.reward.runtime`): DIS flow of the frame pairs (the
+service's default backend), `prepare_flow`, the exported ONNX encoders and the cosine with the
+track's per-frame z^m. So a
 run against ``--reward-model <folder>`` sees the rewards a run against the service with that
 folder sees, without the ~30 ms of HTTP per vectorised step that dominates on a small machine.
 
@@ -12,28 +12,19 @@ The service stays the way to share one model (and one GPU) between many simulato
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from clients.rl.reward_client import RewardClient, RewardResult, ServiceError, TrackInfo
 from dance.flow import FlowError, get_backend
 from dance.music import MusicError, MusicFeatures, music_features
 from dance.reward.preprocess import prepare_flow
+from dance.reward.runtime import ModelError, OnnxEncoders, ScoreError, Track, UnknownTrack, similarity, track_id, track_rows
 from dance.reward.windows import track_windows
-from services.reward.scorer import ModelError, Scorer
-from services.reward.service import cosine, track_id
+from flowdance_client import RewardClient, RewardResult, RewardScorer, ServiceError, TrackInfo
 
 MUSIC_CHUNK = 64
 """Music windows encoded per ONNX run when a track is registered."""
-
-
-@dataclass(frozen=True)
-class _Track:
-    info: TrackInfo
-    h: np.ndarray
-    z: np.ndarray
 
 
 class LocalRewardModel:
@@ -46,12 +37,12 @@ class LocalRewardModel:
 
     def __init__(self, model_dir: str | Path, *, flow_backend: str = "dis", onnx_threads: int = 1, device: str = "auto") -> None:
         try:
-            self.scorer = Scorer(model_dir, intra_op_threads=onnx_threads, device=device)
+            self.encoders = OnnxEncoders(model_dir, intra_op_threads=onnx_threads, device=device)
         except ModelError as exc:
             raise ServiceError(f"cannot load the reward model: {exc}") from None
         self.flow = get_backend(flow_backend)
         self.url = str(model_dir)
-        self._tracks: dict[str, _Track] = {}
+        self._tracks: dict[str, Track] = {}
 
     def wait_ready(self, timeout: float = 0.0) -> None:
         """Ready once constructed (kept for the client's interface)."""
@@ -78,22 +69,23 @@ class LocalRewardModel:
             except MusicError as exc:
                 raise ServiceError(str(exc)) from None
             h, z = self._encode_track(music)
-            info = TrackInfo(tid, len(music.features), float(music.bpm), music.beats, float(music.fps), music.peaks, path.name)
-            self._tracks[tid] = _Track(info, h, z)
-        return self._tracks[tid].info
+            self._tracks[tid] = Track(tid, path.name, music, h, z)
+        return self.track_info(tid)
 
     def _encode_track(self, music: MusicFeatures) -> tuple[np.ndarray, np.ndarray]:
-        parts = [self.scorer.encode_music(chunk) for chunk in track_windows(music.features, self.scorer.info.window, MUSIC_CHUNK)]
+        parts = [self.encoders.encode_music(chunk) for chunk in track_windows(music.features, self.encoders.info.window, MUSIC_CHUNK)]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
-    def _track(self, tid: str) -> _Track:
+    def _track(self, tid: str) -> Track:
         try:
             return self._tracks[tid]
         except KeyError:
-            raise ServiceError(f"unknown track_id {tid!r}; register the audio first", status=404) from None
+            raise _service_error(UnknownTrack(tid)) from None
 
     def track_info(self, track_id: str) -> TrackInfo:
-        return self._track(track_id).info
+        track = self._track(track_id)
+        music = track.music
+        return TrackInfo(track.track_id, track.frames, float(music.bpm), music.beats, float(music.fps), music.peaks, track.filename)
 
     def track_embeddings(self, track_id: str) -> np.ndarray:
         """(T, D) float32 h^m of every frame of a registered track."""
@@ -121,26 +113,28 @@ class LocalRewardModel:
                 flows = self.flow.estimate(frames[:, 0], frames[:, 1])
             except FlowError as exc:
                 raise ServiceError(f"flow backend refused the frames: {exc}", status=422) from None
-        h_flow, z_flow = self.scorer.encode_flow(prepare_flow(np.asarray(flows, dtype=np.float32), self.scorer.info.input_size))
-        if windows is not None:
-            h_music, z_music = self.scorer.encode_music(np.asarray(windows, dtype=np.float32))
-        elif track_ids is not None and track_frames is not None:
-            rows = []
-            for i, (tid, frame) in enumerate(zip(track_ids, np.asarray(track_frames).tolist(), strict=True)):
-                track = self._track(tid)
-                if not 0 <= frame < track.info.frames:
-                    raise ServiceError(f"track_frames[{i}] = {frame} is outside track {tid} (frames 0..{track.info.frames - 1})", status=422)
-                rows.append((track.h[frame], track.z[frame]))
-            h_music, z_music = np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
-        else:
-            raise ServiceError("give the music as windows or as track_ids with track_frames", status=422)
-        similarity = cosine(z_flow, z_music)
+        h_flow, z_flow = self.encoders.encode_flow(prepare_flow(np.asarray(flows, dtype=np.float32), self.encoders.info.input_size))
+        try:
+            if windows is not None:
+                h_music, z_music = self.encoders.encode_music(np.asarray(windows, dtype=np.float32))
+            elif track_ids is not None and track_frames is not None:
+                h_music, z_music = track_rows(self._tracks, track_ids, np.asarray(track_frames).tolist(), self.encoders.info.embed_dim)
+            else:
+                raise ScoreError("give the music as windows or as track_ids with track_frames")
+            reward = similarity(z_flow, z_music)
+        except ScoreError as exc:
+            raise _service_error(exc) from None
         if not return_embeddings:
-            return RewardResult(similarity=similarity)
-        return RewardResult(similarity=similarity, z_flow=z_flow, z_music=z_music, h_flow=h_flow, h_music=h_music)
+            return RewardResult(similarity=reward)
+        return RewardResult(similarity=reward, z_flow=z_flow, z_music=z_music, h_flow=h_flow, h_music=h_music)
 
 
-def reward_scorer(reward_model: str | None, reward_url: str, api_key: str | None = None) -> RewardClient | LocalRewardModel:
+def _service_error(exc: ScoreError) -> ServiceError:
+    """The error the reward service's client raises for the same refusal."""
+    return ServiceError(str(exc), status=exc.status)
+
+
+def reward_scorer(reward_model: str | None, reward_url: str, api_key: str | None = None) -> RewardScorer:
     """The reward model in ``reward_model`` scored in this process when it is set, else a client of
     the reward service at ``reward_url``: what ``--reward-model`` / ``--reward-url`` select."""
     if reward_model:

@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from clients.rl.reward_client import RewardClient, TrackInfo
 from dance.data.store import MANIFEST
 from dance.music import AUDIO_SUFFIXES
-
+from flowdance_client import RewardScorer, TrackInfo
 
 
 class MusicLibraryError(ValueError):
@@ -78,7 +77,7 @@ class MusicLibrary:
         self.embedding_dim = dims.pop()
 
     @classmethod
-    def register(cls, client: RewardClient, files: Sequence[str | Path], progress: bool = True) -> MusicLibrary:
+    def register(cls, client: RewardScorer, files: Sequence[str | Path], progress: bool = True) -> MusicLibrary:
         """Register every file with the reward service and fetch its embeddings (once per file)."""
         tracks = []
         for path in tqdm(list(files), desc="registering music", unit="track", disable=not progress):

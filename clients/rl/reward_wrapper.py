@@ -1,7 +1,7 @@
 """The dance reward for a whole VecEnv, from one batched reward-service request per step.
 
 Workers only simulate and render; the reward client and the music library live here, in the main
-process (DESIGN.md: no model in forked workers). Each env reports its frame, its ``(track_id,
+process (docs/internals.md, pitfalls: no model in forked workers). Each env reports its frame, its ``(track_id,
 music_frame)`` and its ``penalty`` / ``reward_scale`` in ``info``; this wrapper
 
 - sends the frame pairs (previous, current) of all envs with their track references in **one**
@@ -24,7 +24,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from clients.rl.music_library import MusicLibrary
-from clients.rl.reward_client import FlowClient, RewardClient
+from flowdance_client import FlowClient, RewardScorer
 
 
 def dance_reward(similarity: np.ndarray, reward_scale: np.ndarray, penalty: np.ndarray) -> np.ndarray:
@@ -77,7 +77,7 @@ class DanceRewardVecEnv(DancerVecEnv):
     float32. Each step's info gains ``dance``: ``{"similarity", "penalty", "reward_scale"}``.
     """
 
-    def __init__(self, venv: VecEnv, client: RewardClient, library: MusicLibrary, flow_client: FlowClient | None = None):
+    def __init__(self, venv: VecEnv, client: RewardScorer, library: MusicLibrary, flow_client: FlowClient | None = None):
         super().__init__(venv, library.embedding_dim)
         self.client = client
         self.flow_client = flow_client

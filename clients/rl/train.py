@@ -37,12 +37,12 @@ from clients.rl.algorithms import ALGORITHM_CLASSES, algorithm_for
 from clients.rl.config import CONFIG_FILE, PRESETS, UR5E_RECOVERY_STARTS, ConfigError, TrainConfig, load_yaml, resolve_preset, service_api_key
 from clients.rl.envs import SHORT_NAMES, UR5E_ID, make_dance_env, resolve_env_id
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
-from clients.rl.local_reward import LocalRewardModel, reward_scorer
+from clients.rl.local_reward import reward_scorer
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
-from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from clients.rl.reward_wrapper import DanceRewardVecEnv
 from clients.rl.validation import ValidationCallback, validation_tracks
 from dance.data.store import StoreError
+from flowdance_client import FlowClient, RewardScorer, ServiceError
 
 ACTIVATIONS = {"gelu": torch.nn.GELU, "relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
 CHECKPOINT = re.compile(r"^model_(\d+)_steps\.zip$")
@@ -54,7 +54,7 @@ class TrainError(RuntimeError):
     """A problem the user can fix (bad env, nothing to resume); reported without a traceback."""
 
 
-def connect(config: TrainConfig) -> tuple[RewardClient | LocalRewardModel, FlowClient | None]:
+def connect(config: TrainConfig) -> tuple[RewardScorer, FlowClient | None]:
     """Clients of the services, once they answer ready (`ServiceUnavailable` otherwise), or the
     reward model loaded here with ``reward_model`` (which the config allows only without a flow URL)."""
     api_key = service_api_key(config.api_key)
@@ -67,7 +67,7 @@ def connect(config: TrainConfig) -> tuple[RewardClient | LocalRewardModel, FlowC
     return reward, flow
 
 
-def load_library(config: TrainConfig, client: RewardClient) -> MusicLibrary:
+def load_library(config: TrainConfig, client: RewardScorer) -> MusicLibrary:
     """Register the configured songs (the train split when the store says which those are)."""
     files = audio_files(config.music)
     if config.music_split is not None:
@@ -75,7 +75,7 @@ def load_library(config: TrainConfig, client: RewardClient) -> MusicLibrary:
     return MusicLibrary.register(client, files)
 
 
-def make_vec_env(config: TrainConfig, library: MusicLibrary, client: RewardClient, flow: FlowClient | None) -> VecEnv:
+def make_vec_env(config: TrainConfig, library: MusicLibrary, client: RewardScorer, flow: FlowClient | None) -> VecEnv:
     """``n_envs`` dancers (in subprocesses unless ``vec_env`` is dummy) under the reward wrapper."""
     make = functools.partial(
         make_dance_env, config.env, tracks=library.episodes(), frame_size=config.frame_size, max_steps=config.max_episode_steps,

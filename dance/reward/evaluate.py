@@ -25,16 +25,14 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-import onnx
-import onnxruntime as ort
 import torch
 from tqdm import tqdm
 
 from dance.reward.checkpoint import CheckpointError, load_checkpoint
 from dance.reward.dataset import DataError, PairSource, open_store
-from dance.reward.export import FLOW_FILE, MUSIC_FILE
 from dance.reward.model import RewardModel
 from dance.reward.preprocess import prepare_flow
+from dance.reward.runtime import ModelError, OnnxEncoders
 
 CHUNK = 256
 
@@ -67,27 +65,6 @@ class TorchEncoders:
     @torch.no_grad()
     def music_z(self, music: np.ndarray) -> np.ndarray:
         return self.model.encode_music(torch.from_numpy(music).to(self.device))[1].float().cpu().numpy()
-
-
-class OnnxEncoders:
-    """The exported model folder, run with onnxruntime on the CPU."""
-
-    def __init__(self, model_dir: str | Path) -> None:
-        model_dir = Path(model_dir)
-        paths = [model_dir / FLOW_FILE, model_dir / MUSIC_FILE]
-        missing = [str(p) for p in paths if not p.is_file()]
-        if missing:
-            raise DataError(f"model folder {model_dir} lacks {', '.join(missing)} (make it with python -m dance.reward.export)")
-        props = {p.key: p.value for p in onnx.load(str(paths[0]), load_external_data=False).metadata_props}
-        self.window, self.input_size = int(props["flowdance.window"]), int(props["flowdance.input_size"])
-        self.feature_version = props["flowdance.feature_version"]
-        self._flow, self._music = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in paths)
-
-    def flow_z(self, flow: np.ndarray) -> np.ndarray:
-        return self._flow.run(["z"], {"flow": flow})[0]
-
-    def music_z(self, music: np.ndarray) -> np.ndarray:
-        return self._music.run(["z"], {"music": music})[0]
 
 
 @dataclass(frozen=True)
@@ -249,11 +226,11 @@ def main(argv: list[str] | None = None) -> int:
             encoders: Encoders = TorchEncoders(checkpoint.model, checkpoint.feature_version)
             name = str(args.checkpoint)
         else:
-            encoders = OnnxEncoders(args.model_dir)
+            encoders = OnnxEncoders(args.model_dir, device="cpu")
             name = str(args.model_dir)
         source = PairSource(open_store(args.data, encoders.feature_version), args.split)
         results = evaluate(encoders, source, config, progress=True)
-    except (CheckpointError, DataError) as error:
+    except (CheckpointError, DataError, ModelError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     results.update(model=name, data=str(args.data), split=args.split, config=asdict(config))

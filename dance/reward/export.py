@@ -26,9 +26,8 @@ from dance.music import FEATURE_VERSION
 from dance.reward.checkpoint import CheckpointError, load_checkpoint
 from dance.reward.config import ConfigError, RewardConfig, config_names, load_config
 from dance.reward.model import RewardModel, build_model
+from dance.reward.runtime import FLOW_FILE, MUSIC_FILE
 
-FLOW_FILE = "flow_encoder.onnx"
-MUSIC_FILE = "music_encoder.onnx"
 CONFIG_FILE = "config.json"
 OPSET = 17
 PARITY_BATCHES = (1, 3, 16)

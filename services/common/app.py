@@ -13,7 +13,8 @@ from services.common import openapi
 from services.common.auth import BearerAuth
 from services.common.batcher import QueueFull
 from services.common.errors import ServiceError, error_response, install_error_handlers
-from services.common.health import Readiness, router as health_router
+from services.common.health import Readiness
+from services.common.health import router as health_router
 from services.common.metrics import ServiceMetrics
 from services.common.offload import Offload
 from services.common.settings import ServiceSettings

@@ -9,8 +9,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from proto import common_pb2
-from services.common import codec
+from flowdance_client import codec
+from flowdance_client.proto import common_pb2
 
 log = logging.getLogger("flowdance.services")
 

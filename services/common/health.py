@@ -5,8 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse, Response
 
-from proto import common_pb2
-from services.common import codec, openapi
+from flowdance_client import codec
+from flowdance_client.proto import common_pb2
+from services.common import openapi
 from services.common.errors import reply_media
 
 

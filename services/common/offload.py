@@ -18,7 +18,7 @@ from typing import Any
 
 from google.protobuf.message import Message
 
-from services.common import codec
+from flowdance_client import codec
 from services.common.errors import ServiceError
 
 INLINE_BYTES = 64 * 2**10

@@ -8,8 +8,8 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from google.protobuf.message import Message
 
-from proto import common_pb2
-from services.common import codec
+from flowdance_client import codec
+from flowdance_client.proto import common_pb2
 
 TENSOR_SCHEMA: dict[str, Any] = {
     "type": "object",

@@ -7,10 +7,10 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from proto import flow_pb2
+from flowdance_client.proto import flow_pb2
 from services.common.admission import Admission
 from services.common.app import service_app
-from services.flow.estimator import FlowEstimator
+from services.common.flow_estimator import FlowEstimator
 from services.flow.routers import flow as flow_router
 from services.flow.settings import FlowSettings
 

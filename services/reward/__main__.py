@@ -20,14 +20,14 @@ def main(argv: list[str] | None = None) -> None:
         argv,
     )
     # Imported after the flags are parsed, so that --help and flag errors answer at once.
-    from services.reward.app import build_scorer, create_app
-    from services.reward.scorer import ModelError
+    from dance.reward.runtime import ModelError
+    from services.reward.app import build_encoders, create_app
 
     try:
-        scorer = build_scorer(settings)
+        encoders = build_encoders(settings)
     except ModelError as exc:
         fail(PROG, str(exc))
-    serve(create_app(settings, scorer), settings)
+    serve(create_app(settings, encoders), settings)
 
 
 if __name__ == "__main__":

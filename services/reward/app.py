@@ -8,29 +8,30 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from proto import reward_pb2
+from dance.reward.runtime import OnnxEncoders
+from flowdance_client.proto import reward_pb2
 from services.common.app import service_app
-from services.reward.routers import reward as reward_router, tracks as tracks_router
-from services.reward.scorer import Scorer
+from services.reward.routers import reward as reward_router
+from services.reward.routers import tracks as tracks_router
 from services.reward.service import RemoteFlow, RewardService
 from services.reward.settings import RewardSettings
 
 log = logging.getLogger("flowdance.services.reward")
 
 
-def build_scorer(settings: RewardSettings) -> Scorer:
-    """The Scorer the settings describe; raises ModelError when the model folder cannot be served."""
-    return Scorer(settings.model_dir, intra_op_threads=settings.ort_intra_op_threads, inter_op_threads=settings.ort_inter_op_threads, device=settings.device)
+def build_encoders(settings: RewardSettings) -> OnnxEncoders:
+    """The encoders the settings describe; raises ModelError when the model folder cannot be served."""
+    return OnnxEncoders(settings.model_dir, intra_op_threads=settings.ort_intra_op_threads, inter_op_threads=settings.ort_inter_op_threads, device=settings.device)
 
 
-def create_app(settings: RewardSettings | None = None, scorer: Scorer | None = None) -> FastAPI:
-    """The app. The model is loaded at start-up (ModelError stops it) unless ``scorer`` is given;
+def create_app(settings: RewardSettings | None = None, encoders: OnnxEncoders | None = None) -> FastAPI:
+    """The app. The model is loaded at start-up (ModelError stops it) unless ``encoders`` are given;
     warm-up runs in the background and /readyz answers 200 once it is done."""
     settings = settings or RewardSettings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        service = RewardService(scorer or build_scorer(settings), settings, app.state.metrics, app.state.readiness)
+        service = RewardService(encoders or build_encoders(settings), settings, app.state.metrics, app.state.readiness)
         app.state.service = service
         service.start()
 

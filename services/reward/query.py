@@ -10,7 +10,6 @@ import numpy as np
 from dance.music import N_FEATURES
 from services.common.validation import SizeCheck, batch_count, finite_floats, frame_pairs, unprocessable
 
-
 MAX_TRACK_ID_CHARS = 64
 
 

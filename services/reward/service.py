@@ -3,54 +3,39 @@
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import logging
 import tempfile
 
 import httpx
 import numpy as np
 
-from clients.rl.reward_client import FlowClient, ServiceError as FlowServiceError, ServiceUnavailable as FlowUnavailable
 from dance.flow import FlowError
 from dance.music import N_FEATURES, MusicError, MusicFeatures, music_features, tempo_prior
 from dance.reward.preprocess import prepare_flow
+from dance.reward.runtime import OnnxEncoders, ScoreError, Track, similarity, track_id, track_rows
 from dance.reward.windows import track_windows
+from flowdance_client import FlowClient
+from flowdance_client import ServiceError as FlowServiceError
+from flowdance_client import ServiceUnavailable as FlowUnavailable
 from services.common.admission import Admission
 from services.common.batcher import MicroBatcher, QueueFull
 from services.common.errors import ServiceError
+from services.common.flow_estimator import FlowEstimator
 from services.common.health import Readiness
 from services.common.metrics import ServiceMetrics
 from services.common.validation import SizeCheck
-from services.flow.estimator import FlowEstimator
 from services.reward.query import RewardQuery
-from services.reward.scorer import Scorer
 from services.reward.settings import RewardSettings
-from services.reward.tracks import Track, TrackCache, TrackStore
+from services.reward.tracks import TrackCache, TrackStore
 from services.reward.upload import decode_audio, safe_filename
 
 log = logging.getLogger("flowdance.services.reward")
 
-TRACK_ID_CHARS = 32
 # The reward service's own calls to the flow service give up after this, so that an outage is
 # answered 503 at once and the caller's client does the waiting (with its own, longer deadline).
 FLOW_RETRY_S = 2.0
 FLOW_PROBE_TIMEOUT_S = 2.0
 MIB = 2**20
-# Keeps the zero vector's cosine at 0 instead of NaN.
-COSINE_EPS = 1e-12
-
-
-def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cosine similarity of (N, D) arrays -> (N,) float32."""
-    norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
-    return (np.sum(a * b, axis=1) / np.maximum(norms, COSINE_EPS)).astype(np.float32)
-
-
-def track_id(audio: bytes, filename: str) -> str:
-    """Content hash of the audio and of the tempo prior its name implies (which changes the beats)."""
-    digest = hashlib.sha256(audio)
-    digest.update(f"|prior={tempo_prior(filename)}".encode())
-    return digest.hexdigest()[:TRACK_ID_CHARS]
 
 
 class RemoteFlow:
@@ -114,15 +99,15 @@ class RemoteFlow:
 class RewardService:
     """The encoders behind two micro-batchers, admission at the door, the flow source and the tracks."""
 
-    def __init__(self, scorer: Scorer, settings: RewardSettings, metrics: ServiceMetrics, readiness: Readiness) -> None:
-        self.scorer = scorer
+    def __init__(self, encoders: OnnxEncoders, settings: RewardSettings, metrics: ServiceMetrics, readiness: Readiness) -> None:
+        self.encoders = encoders
         self.settings = settings
         batching = {"max_batch": settings.max_batch, "max_wait_ms": settings.max_wait_ms, "queue_size": settings.queue_size, "metrics": metrics}
-        self.flow_encoder = MicroBatcher("flow_encoder", scorer.encode_flow, **batching)
-        self.music_encoder = MicroBatcher("music_encoder", scorer.encode_music, **batching)
+        self.flow_encoder = MicroBatcher("flow_encoder", encoders.encode_flow, **batching)
+        self.music_encoder = MicroBatcher("music_encoder", encoders.encode_music, **batching)
         self.admission = Admission("reward", max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics)
         self.tracks = TrackCache(settings.track_cache_size, int(settings.track_cache_mb * MIB))
-        self.store = TrackStore(settings.track_store / scorer.fingerprint, int(settings.track_store_mb * MIB)) if settings.track_store else None
+        self.store = TrackStore(settings.track_store / encoders.fingerprint, int(settings.track_store_mb * MIB)) if settings.track_store else None
         self._registering = 0
         self._metrics = metrics
         self._retry = {"Retry-After": str(settings.retry_after_s)}
@@ -133,7 +118,7 @@ class RewardService:
 
     def describe(self) -> str:
         store = f"; tracks stored in {self.store.folder}" if self.store else ""
-        return f"{self.scorer.info.describe()} on {self.scorer.providers[0]}; {self.flow.description}{store}"
+        return f"{self.encoders.info.describe()} on {self.encoders.providers[0]}; {self.flow.description}{store}"
 
     def start(self) -> None:
         self.flow_encoder.start()
@@ -149,7 +134,7 @@ class RewardService:
 
     def warm_up(self) -> None:
         """A full batch through each encoder and one pair through the flow source (blocking)."""
-        info = self.scorer.info
+        info = self.encoders.info
         size, batch = info.input_size, self.settings.max_batch
         self.flow_encoder.run_sync(np.zeros((batch, 2, size, size), np.float32))
         self.music_encoder.run_sync(np.zeros((batch, 2 * info.window + 1, N_FEATURES), np.float32))
@@ -176,18 +161,11 @@ class RewardService:
 
     async def _track_rows(self, query: RewardQuery) -> tuple[np.ndarray, np.ndarray]:
         """Cached (h, z) rows of the query's track references; 404 unknown track, 422 bad frame."""
-        h = np.empty((query.n, self.scorer.info.embed_dim), np.float32)
-        z = np.empty_like(h)
-        tracks: dict[str, Track] = {}
-        for i, (tid, frame) in enumerate(zip(query.track_ids, query.track_frames)):
-            track = tracks.get(tid) or await self.track(tid)
-            if track is None:
-                raise ServiceError(404, f"unknown track_id {tid!r} (item {i}); register the audio with POST /tracks first")
-            tracks[tid] = track
-            if not 0 <= frame < track.frames:
-                raise ServiceError(422, f"track_frames[{i}] = {frame} is outside track {tid} (frames 0..{track.frames - 1})")
-            h[i], z[i] = track.h[frame], track.z[frame]
-        return h, z
+        tracks = {tid: await self.track(tid) for tid in dict.fromkeys(query.track_ids)}
+        try:
+            return track_rows(tracks, query.track_ids, query.track_frames, self.encoders.info.embed_dim)
+        except ScoreError as exc:
+            raise ServiceError(exc.status, str(exc)) from None
 
     async def _motion(self, query: RewardQuery) -> tuple[np.ndarray, np.ndarray]:
         if query.flows is not None:
@@ -197,7 +175,7 @@ class RewardService:
                 flows = await self.flow.estimate(query.frames_a, query.frames_b)
             except FlowError as exc:
                 raise ServiceError(422, f"flow backend refused the frames: {exc}") from None
-        prepared = await asyncio.to_thread(prepare_flow, flows, self.scorer.info.input_size)
+        prepared = await asyncio.to_thread(prepare_flow, flows, self.encoders.info.input_size)
         return await self.flow_encoder.run(prepared)
 
     async def score(self, query: RewardQuery) -> dict[str, np.ndarray]:
@@ -209,10 +187,10 @@ class RewardService:
             else:
                 h_music, z_music = await self._track_rows(query)
                 h_flow, z_flow = await self._motion(query)
-        similarity = cosine(z_flow, z_music)
-        if not np.isfinite(similarity).all():
-            raise ServiceError(422, "the inputs drove the encoders out of float32 range (the similarity came out NaN); send flow in pixels per frame and raw music features")
-        reply = {"similarity": similarity}
+        try:
+            reply = {"similarity": similarity(z_flow, z_music)}
+        except ScoreError as exc:
+            raise ServiceError(exc.status, str(exc)) from None
         if query.return_embeddings:
             reply.update(z_flow=z_flow, z_music=z_music, h_flow=h_flow, h_music=h_music)
         return reply
@@ -234,7 +212,7 @@ class RewardService:
             music = await asyncio.to_thread(_features, samples, rate, name)
             parts = []
             # One max_batch chunk at a time, so per-step requests interleave with a long track.
-            for chunk in track_windows(music.features, self.scorer.info.window, self.settings.max_batch):
+            for chunk in track_windows(music.features, self.encoders.info.window, self.settings.max_batch):
                 parts.append(await self.music_encoder.run(chunk))
         finally:
             self._registering -= 1

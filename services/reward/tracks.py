@@ -8,36 +8,17 @@ import logging
 import os
 import tempfile
 import threading
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from dance.music import MusicFeatures
+from dance.reward.runtime import Track
 
 log = logging.getLogger("flowdance.services.reward")
 STORE_SUFFIX = ".npz"
 # Track ids are content hashes (32 hex digits); anything longer is no id of ours and too long a file name.
 MAX_ID_CHARS = 64
-
-
-@dataclass(frozen=True)
-class Track:
-    """One registered track: its features and the music encoder's h, z for every frame (T, D)."""
-
-    track_id: str
-    filename: str
-    music: MusicFeatures
-    h: np.ndarray
-    z: np.ndarray
-
-    @property
-    def frames(self) -> int:
-        return len(self.music.features)
-
-    @property
-    def nbytes(self) -> int:
-        return int(self.h.nbytes + self.z.nbytes + self.music.features.nbytes)
 
 
 class TrackCache:

@@ -8,7 +8,7 @@ import httpx
 import pytest
 
 from bench.common import ServiceProcess
-from bench.fuzz import fuzz, problems_of, run_hostile, Request
+from bench.fuzz import Request, fuzz, problems_of, run_hostile
 
 EXAMPLES = 250  # ~10-25 s per service on the shared 2-core machine; derandomized, so the same every run
 

@@ -8,8 +8,7 @@ import pytest
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import maximum_bipartite_matching
 
-from dance.metrics import (beat_align_score, beat_f1, kinematic_beats, kinematic_speed,
-                           motion_music_scores, note_frames)
+from dance.metrics import beat_align_score, beat_f1, kinematic_beats, kinematic_speed, motion_music_scores, note_frames
 from dance.music import N_FEATURES, MusicFeatures
 
 

@@ -1,15 +1,14 @@
 """dance.music on real audio files: generated tracks with known beats, written as wav/flac/ogg/mp3."""
 
+import librosa
 import numpy as np
 import pytest
-import librosa
 import soundfile as sf
 
 import dance.beats
 import dance.music
 from dance.data.synth_music import synth_track
-from dance.music import (FEATURE_VERSION, FPS, HOP, N_FEATURES, SR, MusicError, MusicFeatures,
-                         music_features, tempo_prior)
+from dance.music import FEATURE_VERSION, FPS, HOP, N_FEATURES, SR, MusicError, MusicFeatures, music_features, tempo_prior
 
 WARM_UP_S = 2.0  # librosa's beat tracker drops weak beats at the very start ("trim")
 BEAT_TOLERANCE = 2  # frames

@@ -8,14 +8,6 @@ import onnxruntime as ort
 import pytest
 
 from dance.data.synth_music import synth_track
-from dance.reward import export
-
-
-@pytest.fixture(scope="session")
-def model_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("model")
-    assert export.main(["--config", "small", "--untrained", "--seed", "7", "--out", str(out)]) == 0
-    return out
 
 
 @pytest.fixture(scope="session")

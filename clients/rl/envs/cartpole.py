@@ -13,8 +13,8 @@ from typing import Any
 import cv2
 import gymnasium as gym
 import numpy as np
-from numpy.typing import ArrayLike
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from numpy.typing import ArrayLike
 
 from clients.rl.envs.frames import DEFAULT_FRAME_SIZE, backdrop
 from dance.data.synth_dancer import SUBPIXEL_SHIFT, subpixel_points

@@ -2,7 +2,7 @@
 
 The frame is rendered inside `step` (and `reset`) and handed over in ``info["frame"]``: a VecEnv
 resets a finished env before the wrapper sees it, so rendering afterwards would lose the terminal
-frame (DESIGN.md pitfalls).
+frame (docs/internals.md, pitfalls).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Paper §4.1 and its supplement: 7 DoF (6 arm joints + gripper), robosuite's joint-position
 controller with the joint torques clipped to 90 % of the actuator range ("between -0.9 and 0.9"
 of the maximum 1.0), random initial joints, -1 on every step where any link of the arm or
-gripper is lower than the arm's base. DESIGN.md pitfalls: the light EmptyArena scene, offscreen
+gripper is lower than the arm's base. As docs/internals.md (pitfalls) says: the light EmptyArena scene, offscreen
 images drawn upright, and robosuite's own horizon disabled (``ignore_done``) so that time
 limits are gymnasium truncations.
 

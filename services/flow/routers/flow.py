@@ -6,8 +6,8 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 
 from dance.flow import FlowError
-from proto import flow_pb2
-from services.common import codec, openapi
+from flowdance_client.proto import flow_pb2
+from services.common import openapi
 from services.common.app import require_ready
 from services.common.errors import ServiceError, read_body
 from services.common.validation import frame_pairs

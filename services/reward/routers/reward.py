@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 
-from proto import reward_pb2
-from services.common import codec, openapi
+from flowdance_client.proto import reward_pb2
+from services.common import openapi
 from services.common.app import require_ready
 from services.common.errors import read_body
 from services.reward.query import parse_reward_query
@@ -31,6 +31,6 @@ async def reward(request: Request) -> Response:
     settings = service.settings
     body, media = await read_body(request, settings.max_body_bytes)
     values = await offload.decode(body, reward_pb2.RewardRequest, media)
-    query = parse_reward_query(values, window=service.scorer.info.window, max_items=settings.queue_size, check_size=service.flow.check_size)
+    query = parse_reward_query(values, window=service.encoders.info.window, max_items=settings.queue_size, check_size=service.flow.check_size)
     reply = await service.score(query)
     return Response(await offload.encode(reply, reward_pb2.RewardResponse, media), media_type=media)

@@ -6,8 +6,9 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 
 from dance.music import FEATURE_VERSION
-from proto import reward_pb2
-from services.common import codec, openapi
+from flowdance_client import codec
+from flowdance_client.proto import reward_pb2
+from services.common import openapi
 from services.common.app import require_ready
 from services.common.errors import ServiceError, read_body, reply_media
 from services.reward.tracks import Track

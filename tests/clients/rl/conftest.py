@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from clients.rl.reward_client import FlowClient, RewardClient, ServiceUnavailable
 from dance.data.synth_music import synth_track
+from flowdance_client import FlowClient, RewardClient, ServiceUnavailable
 
 REPO = Path(__file__).resolve().parents[3]
 SONGS = (("mBR0", 80.0, "BR"), ("mPO1", 90.0, "PO"))  # at their AIST tempo priors

@@ -14,9 +14,9 @@ from clients.rl.envs import make_dance_env
 from clients.rl.evaluate import EvaluateConfig, evaluate, main
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
 from clients.rl.music_library import MusicLibrary, audio_files
-from clients.rl.reward_client import FlowClient, RewardClient
 from dance.metrics import beat_align_score
 from dance.music import music_features
+from flowdance_client import FlowClient, RewardClient
 
 SECONDS = 3.0
 SEEDS = [0, 1]
@@ -122,7 +122,7 @@ def test_the_table_has_every_row(evaluated):
         for kind in ("beat", "peak"):
             for key in ("f1_16", "f1_32", "f1_64", "align"):
                 assert 0.0 <= rows[label]["scores"][kind][key]["mean"] <= 1.0
-    # The paper's numbers as DESIGN.md lists them.
+    # The paper's Table 1 numbers (PAPER_TABLE).
     assert [rows["paper: Proposed w/ RM"]["scores"]["beat"][k]["mean"] for k in ("f1_16", "f1_32", "f1_64", "align")] == [0.395, 0.209, 0.100, 0.206]
     assert rows["paper: AIST++ dancers"]["scores"]["beat"]["align"]["mean"] == 0.259
     # CartPole's BPM control is reported only if it stays in view (the paper: it does not).

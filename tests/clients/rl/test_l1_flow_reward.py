@@ -10,9 +10,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import clients.rl.envs as envs
 from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance, make_l1_flow_wrapper
 from clients.rl.music_library import MusicLibrary, audio_files
-from clients.rl.reward_client import FlowClient, RewardClient
 from dance.data.store import Store
 from dance.music import MusicFeatures
+from flowdance_client import FlowClient, RewardClient
 
 FRAME = 32
 STORED_H, STORED_W = 16, 24

@@ -6,8 +6,8 @@ import pytest
 
 from clients.rl.envs.cartpole import draw_cartpole
 from clients.rl.local_reward import LocalRewardModel
-from clients.rl.reward_client import ServiceError
 from clients.rl.music_library import MusicLibrary, audio_files
+from flowdance_client import ServiceError
 
 
 def cartpole_pairs(n: int, size: int = 48) -> np.ndarray:
@@ -54,7 +54,7 @@ def test_rewards_match_the_service(local, reward_client, music_dir):
 
 def test_the_music_library_registers_through_it(local, music_dir):
     library = MusicLibrary.register(local, audio_files(music_dir), progress=False)
-    assert library.embedding_dim == local.scorer.info.embed_dim
+    assert library.embedding_dim == local.encoders.info.embed_dim
     assert all(track.frames > 0 for track in library.tracks.values())
 
 

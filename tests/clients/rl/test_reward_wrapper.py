@@ -7,8 +7,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import clients.rl.envs as envs
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files
-from clients.rl.reward_client import FlowClient
 from clients.rl.reward_wrapper import DanceRewardVecEnv
+from flowdance_client import FlowClient
 
 FRAME = 32
 N_ENVS = 3
@@ -24,7 +24,7 @@ def requests_served(url: str, endpoint: str) -> float:
 
 @pytest.fixture(scope="module")
 def library(reward_url, music_dir):
-    from clients.rl.reward_client import RewardClient
+    from flowdance_client import RewardClient
 
     with RewardClient(reward_url) as client:
         return MusicLibrary.register(client, audio_files(music_dir), progress=False)

@@ -12,7 +12,6 @@ from clients.rl import train
 from clients.rl.algorithms import algorithm_for
 from clients.rl.config import ConfigError, TrainConfig
 
-
 SHORT_PPO = ["--n-envs", "4", "--vec-env", "dummy", "--frame-size", "32", "--ppo-n-steps", "128", "--batch-size", "256",
              "--ppo-n-epochs", "1", "--net-arch", "32,32", "--checkpoint-every", "512"]
 

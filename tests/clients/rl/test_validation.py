@@ -9,8 +9,8 @@ from stable_baselines3 import PPO
 from clients.rl import train
 from clients.rl.config import ConfigError, TrainConfig
 from clients.rl.music_library import LibraryTrack, MusicLibrary
-from clients.rl.reward_client import TrackInfo
 from clients.rl.validation import BEST_MODEL, LOG, ValidationRound, validation_tracks
+from flowdance_client import TrackInfo
 
 SHORT = ["--n-envs", "4", "--vec-env", "dummy", "--frame-size", "32", "--ppo-n-steps", "64", "--batch-size", "256",
          "--ppo-n-epochs", "1", "--net-arch", "16,16", "--checkpoint-every", "256", "--validate-every", "256",

@@ -5,6 +5,7 @@ import pytest
 
 from dance.data import extract, synth
 
+
 @pytest.fixture(scope="session")
 def tiny_store(tmp_path_factory):
     """A real store from the real pipeline: 12 synthetic songs of 6 s, one dancer each, 3 held out."""

@@ -11,7 +11,7 @@ import torch
 from dance.music import FEATURE_VERSION
 from dance.reward import export
 from dance.reward.config import load_config
-from dance.reward.export import ExportError, check_parity, export_onnx, Provenance
+from dance.reward.export import ExportError, Provenance, check_parity, export_onnx
 from dance.reward.model import build_model
 
 REQUIRED_PROPS = {

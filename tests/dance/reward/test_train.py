@@ -16,7 +16,7 @@ from dance.reward import export, train
 from dance.reward.checkpoint import load_checkpoint, save_checkpoint
 from dance.reward.config import load_config
 from dance.reward.dataset import PairSource, open_store
-from dance.reward.evaluate import EvalConfig, OnnxEncoders, TorchEncoders, evaluate
+from dance.reward.evaluate import EvalConfig, TorchEncoders, evaluate
 from dance.reward.train import Trainer, lr_factor
 
 TINY_CONFIG = Path(__file__).parent / "tiny.yaml"  # a model that trains 400 steps in about a minute

@@ -9,11 +9,10 @@ import httpx
 import numpy as np
 import pytest
 
-from clients.rl.reward_client import FlowClient, RewardClient, ServiceError
 from dance.flow import get_backend
 from dance.reward.preprocess import prepare_flow
-from proto import common_pb2, flow_pb2
-from services.common import codec
+from flowdance_client import FlowClient, RewardClient, ServiceError, codec
+from flowdance_client.proto import common_pb2, flow_pb2
 from services.common.server import ServerThread
 from services.flow.app import create_app
 from services.flow.settings import FlowSettings

@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from clients.rl.reward_client import RewardClient
 from dance.data.synth_music import synth_track
-from proto import common_pb2, reward_pb2
-from services.common import codec
+from flowdance_client import RewardClient, codec
+from flowdance_client.proto import common_pb2, reward_pb2
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.settings import RewardSettings

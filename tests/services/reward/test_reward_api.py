@@ -11,16 +11,15 @@ import httpx
 import numpy as np
 import pytest
 
-from clients.rl.reward_client import RewardClient, ServiceError
 from dance.flow import get_backend
 from dance.music import music_features
 from dance.reward.preprocess import prepare_flow
+from dance.reward.runtime import OnnxEncoders
 from dance.reward.windows import music_windows
-from proto import common_pb2, reward_pb2
-from services.common import codec
+from flowdance_client import RewardClient, ServiceError, codec
+from flowdance_client.proto import common_pb2, reward_pb2
 from services.common.server import ServerThread
 from services.reward.app import create_app
-from services.reward.scorer import Scorer
 from services.reward.settings import RewardSettings
 
 TOLERANCE = 1e-5
@@ -278,8 +277,8 @@ def test_openapi_documents_the_json_form(server):
     assert set(schemas["Tensor"]["properties"]) == {"dtype", "shape", "data", "b64"}
 
 
-class GatedScorer(Scorer):
-    """The real scorer, whose first flow execution (the warm-up) waits for the test's go."""
+class GatedEncoders(OnnxEncoders):
+    """The real encoders, whose first flow execution (the warm-up) waits for the test's go."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -291,14 +290,14 @@ class GatedScorer(Scorer):
 
 
 def test_readyz_says_not_ready_until_warm_up_finishes(model_dir):
-    scorer = GatedScorer(model_dir, intra_op_threads=1)
-    with ServerThread(create_app(settings_for(model_dir), scorer)) as running:
+    encoders = GatedEncoders(model_dir, intra_op_threads=1)
+    with ServerThread(create_app(settings_for(model_dir), encoders)) as running:
         assert httpx.get(f"{running.url}/healthz").status_code == 200
         not_ready = httpx.get(f"{running.url}/readyz")
         assert not_ready.status_code == 503 and not_ready.json() == {"status": "warming up", "ready": False, "detail": ""}
         early = httpx.post(f"{running.url}/reward", json=_good())
         assert early.status_code == 503 and early.headers["retry-after"] == "1" and "not ready" in early.json()["message"]
-        scorer.gate.set()
+        encoders.gate.set()
         with RewardClient(running.url) as client:
             client.wait_ready(30)
         ready = httpx.get(f"{running.url}/readyz").json()
@@ -306,8 +305,8 @@ def test_readyz_says_not_ready_until_warm_up_finishes(model_dir):
         _assert_still_serving(running.url)
 
 
-class HeldScorer(Scorer):
-    """The real scorer whose flow executions wait while ``hold`` is clear."""
+class HeldEncoders(OnnxEncoders):
+    """The real encoders whose flow executions wait while ``hold`` is clear."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -327,12 +326,12 @@ def wait_for_metric(url: str, name: str, value: float, timeout: float = 30.0, **
 
 
 def test_requests_beyond_the_admitted_rows_get_503_with_retry_after_at_the_door_and_it_recovers(model_dir):
-    scorer = HeldScorer(model_dir, intra_op_threads=1)
+    encoders = HeldEncoders(model_dir, intra_op_threads=1)
     settings = settings_for(model_dir, max_batch=2, queue_size=2, max_wait_ms=0.0, retry_after_s=2)
-    with ServerThread(create_app(settings, scorer)) as running:
+    with ServerThread(create_app(settings, encoders)) as running:
         with RewardClient(running.url) as client:
             client.wait_ready(30)
-        scorer.hold.clear()
+        encoders.hold.clear()
         first: dict[str, int] = {}
         blocker = threading.Thread(target=lambda: first.update(status=httpx.post(f"{running.url}/reward", json=_good(), timeout=30).status_code))
         blocker.start()
@@ -344,7 +343,7 @@ def test_requests_beyond_the_admitted_rows_get_503_with_retry_after_at_the_door_
         # Refused before any work: nothing but the first request's rows reached an encoder.
         assert metric(running.url, "flowdance_queue_rejections_total", model="reward") == 5
         assert metric(running.url, "flowdance_pending_items", model="music_encoder") == 0
-        scorer.hold.set()
+        encoders.hold.set()
         blocker.join()
         assert first["status"] == 200
         _assert_still_serving(running.url)

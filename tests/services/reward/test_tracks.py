@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from dance.music import MusicFeatures
-from services.reward.tracks import Track, TrackCache, TrackStore
+from dance.reward.runtime import Track
+from services.reward.tracks import TrackCache, TrackStore
 
 
 def track(name: str, frames: int = 3) -> Track:

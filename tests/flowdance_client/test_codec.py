@@ -8,8 +8,8 @@ import struct
 import numpy as np
 import pytest
 
-from proto import common_pb2, reward_pb2
-from services.common import codec
+from flowdance_client import codec
+from flowdance_client.proto import common_pb2, reward_pb2
 
 
 def test_tensor_proto_holds_little_endian_c_order_bytes():

@@ -1,4 +1,4 @@
-"""The Scorer refuses model folders whose ONNX files do not belong together or to this code."""
+"""OnnxEncoders refuses model folders whose ONNX files do not belong together or to this code."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import onnx
 import pytest
 
-from services.reward.scorer import ModelError, Scorer, providers
+from dance.reward.runtime import ModelError, OnnxEncoders, providers
 
 
 def copy_with(model_dir, tmp_path, file: str, **props: str):
@@ -24,10 +24,10 @@ def copy_with(model_dir, tmp_path, file: str, **props: str):
 
 
 def test_loads_the_exported_pair_and_reads_its_metadata(model_dir):
-    scorer = Scorer(model_dir, intra_op_threads=1)
-    assert (scorer.info.config_name, scorer.info.window, scorer.info.input_size, scorer.info.embed_dim) == ("small", 60, 64, 512)
-    assert scorer.providers == ["CPUExecutionProvider"]  # this machine's onnxruntime has no CUDA
-    h, z = scorer.encode_music(np.zeros((2, 121, 35), np.float32))
+    encoders = OnnxEncoders(model_dir, intra_op_threads=1)
+    assert (encoders.info.config_name, encoders.info.window, encoders.info.input_size, encoders.info.embed_dim) == ("small", 60, 64, 512)
+    assert encoders.providers == ["CPUExecutionProvider"]  # this machine's onnxruntime has no CUDA
+    h, z = encoders.encode_music(np.zeros((2, 121, 35), np.float32))
     assert h.shape == z.shape == (2, 512)
 
 
@@ -40,7 +40,7 @@ def test_loads_the_exported_pair_and_reads_its_metadata(model_dir):
 )
 def test_files_from_different_exports_are_refused(model_dir, tmp_path, file, props, message):
     with pytest.raises(ModelError, match="different exports") as error:
-        Scorer(copy_with(model_dir, tmp_path, file, **props))
+        OnnxEncoders(copy_with(model_dir, tmp_path, file, **props))
     assert message in str(error.value)
 
 
@@ -48,7 +48,7 @@ def test_a_model_of_another_feature_version_is_refused(model_dir, tmp_path):
     changed = copy_with(model_dir, tmp_path, "flow_encoder.onnx", **{"flowdance.feature_version": "aist35-v0"})
     changed = copy_with(changed, tmp_path / "again", "music_encoder.onnx", **{"flowdance.feature_version": "aist35-v0"})
     with pytest.raises(ModelError, match="trained on music features 'aist35-v0', but this dance.music computes 'aist35-v1'"):
-        Scorer(changed)
+        OnnxEncoders(changed)
 
 
 def test_missing_and_corrupt_files_are_named(model_dir, tmp_path):
@@ -56,12 +56,12 @@ def test_missing_and_corrupt_files_are_named(model_dir, tmp_path):
         empty = tmp_path / "empty"
         empty.mkdir()
         shutil.copy(model_dir / "flow_encoder.onnx", empty)
-        Scorer(empty)
+        OnnxEncoders(empty)
     broken = tmp_path / "broken"
     shutil.copytree(model_dir, broken)
     (broken / "music_encoder.onnx").write_bytes(b"not onnx")
     with pytest.raises(ModelError, match="music_encoder.onnx is not a loadable ONNX model"):
-        Scorer(broken)
+        OnnxEncoders(broken)
 
 
 def test_asking_for_cuda_without_it_is_an_error():

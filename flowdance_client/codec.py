@@ -18,7 +18,7 @@ import numpy as np
 from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import DecodeError, Message
 
-from proto import common_pb2
+from flowdance_client.proto import common_pb2
 
 PROTOBUF = "application/x-protobuf"
 JSON = "application/json"

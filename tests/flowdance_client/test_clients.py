@@ -17,13 +17,14 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from clients.rl.reward_client import RETRY_DEADLINE_S, RewardClient, ServiceError, ServiceUnavailable
 from dance.data.synth_music import synth_track
 from dance.reward import export
 from dance.reward.preprocess import prepare_flow
+from dance.reward.runtime import OnnxEncoders
+from flowdance_client import RewardClient, ServiceError, ServiceUnavailable
+from flowdance_client.clients import RETRY_DEADLINE_S
 from services.common.server import ServerThread
 from services.reward.app import create_app
-from services.reward.scorer import Scorer
 from services.reward.settings import RewardSettings
 
 REPO = Path(__file__).resolve().parents[3]
@@ -45,8 +46,8 @@ def expected(model_dir, flows: np.ndarray, windows: np.ndarray) -> np.ndarray:
     return (z_f * z_m).sum(1) / np.linalg.norm(z_f, axis=1) / np.linalg.norm(z_m, axis=1)
 
 
-class HeldScorer(Scorer):
-    """The real scorer whose flow executions wait while ``hold`` is clear."""
+class HeldEncoders(OnnxEncoders):
+    """The real encoders whose flow executions wait while ``hold`` is clear."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -73,12 +74,12 @@ def _wait_until_admitted(url: str, rows: int, timeout: float = 30.0) -> None:
 
 
 def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
-    scorer = HeldScorer(model_dir, intra_op_threads=1)
+    encoders = HeldEncoders(model_dir, intra_op_threads=1)
     settings = RewardSettings(model_dir=model_dir, max_batch=1, queue_size=1, max_wait_ms=0.0, retry_after_s=2, log_level="warning")
-    with ServerThread(create_app(settings, scorer)) as server:
+    with ServerThread(create_app(settings, encoders)) as server:
         with RewardClient(server.url) as client:
             client.wait_ready(30)
-        scorer.hold.clear()
+        encoders.hold.clear()
         blocker = threading.Thread(target=lambda: RewardClient(server.url).reward(flows=inputs(0)[0], windows=inputs(0)[1]))
         blocker.start()
         _wait_until_admitted(server.url, 1)
@@ -103,7 +104,7 @@ def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
         waiter = threading.Thread(target=patient)
         waiter.start()
         time.sleep(0.5)
-        scorer.hold.set()
+        encoders.hold.set()
         waiter.join()
         blocker.join()
     np.testing.assert_allclose(results[1], expected(model_dir, *inputs(1)), atol=1e-5)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import random
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +19,9 @@ import httpx
 import numpy as np
 from google.protobuf.message import Message
 
-from proto import common_pb2, flow_pb2, reward_pb2
-from services.common import codec
+from flowdance_client import codec
+from flowdance_client.api import RewardResult, ServiceError, ServiceUnavailable, TrackInfo
+from flowdance_client.proto import common_pb2, flow_pb2, reward_pb2
 
 PROTOCOLS = {"protobuf": codec.PROTOBUF, "json": codec.JSON}
 # Failures worth another try: the server restarting or killed mid-request, a dropped keep-alive
@@ -35,42 +35,6 @@ BACKOFF_MAX_S = 5.0
 # Longer than a service takes to restart (10-15 s with a model to load), so a restart is ridden out.
 RETRY_DEADLINE_S = 60.0
 READY_POLL_S = 0.25
-
-
-class ServiceError(RuntimeError):
-    """A service answered with an error; ``status`` is its HTTP status."""
-
-    def __init__(self, message: str, status: int | None = None) -> None:
-        super().__init__(message)
-        self.status = status
-
-
-class ServiceUnavailable(ServiceError):
-    """The service is unreachable, not ready, or still busy after every retry."""
-
-
-@dataclass(frozen=True)
-class TrackInfo:
-    """A track registered with POST /tracks; beats and peaks are frame indices at ``fps``."""
-
-    track_id: str
-    frames: int
-    bpm: float
-    beats: np.ndarray
-    fps: float
-    peaks: np.ndarray
-    filename: str = ""
-
-
-@dataclass(frozen=True)
-class RewardResult:
-    """similarity (N,) float32; with return_embeddings also z_flow, z_music, h_flow, h_music (N, 512)."""
-
-    similarity: np.ndarray
-    z_flow: np.ndarray | None = None
-    z_music: np.ndarray | None = None
-    h_flow: np.ndarray | None = None
-    h_music: np.ndarray | None = None
 
 
 class _ServiceClient:

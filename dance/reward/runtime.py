@@ -1,19 +1,30 @@
-"""The exported encoder pair in onnxruntime, with its metadata checked against this code."""
+"""The reward runtime: an exported encoder pair in onnxruntime (its metadata checked against this
+code), track ids, per-frame track embeddings and the cosine that makes them a reward.
+
+The reward service (`services.reward`), the in-process scorer (`clients.rl.local_reward`) and the
+held-out evaluation (`dance.reward.evaluate`) all score through this module, so that one model
+folder gives one reward wherever it runs."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
-from dance.music import FEATURE_VERSION, N_FEATURES
-from dance.reward.export import FLOW_FILE, MUSIC_FILE
+from dance.music import FEATURE_VERSION, N_FEATURES, MusicFeatures, tempo_prior
 
 REQUIRED_METADATA = ("flowdance.config", "flowdance.config_name", "flowdance.feature_version", "flowdance.window", "flowdance.input_size", "flowdance.embed_dim")
+# What dance.reward.export writes into a model folder.
+FLOW_FILE = "flow_encoder.onnx"
+MUSIC_FILE = "music_encoder.onnx"
+TRACK_ID_CHARS = 32
+# Keeps the zero vector's cosine at 0 instead of NaN.
+COSINE_EPS = 1e-12
 EXPORT_HINT = "make one with: python -m dance.reward.export --config small --untrained --out <model dir> (or --checkpoint <run>/last.pt)"
 
 
@@ -84,10 +95,12 @@ def _check_io(session: ort.InferenceSession, path: Path, input_name: str, tail: 
         raise ModelError(f"{path} must have outputs h and z, has {outputs}")
 
 
-class Scorer:
+class OnnxEncoders:
     """flow_encoder.onnx and music_encoder.onnx of one model folder, checked to belong together.
 
     encode_flow: float32 (N, 2, S, S) -> h, z (N, D); encode_music: float32 (N, 2w+1, 35) -> h, z.
+    ``flow_z``/``music_z`` and ``window``/``input_size``/``feature_version`` make it the
+    `dance.reward.evaluate.Encoders` that evaluation takes.
     """
 
     def __init__(self, model_dir: str | Path, *, intra_op_threads: int = 0, inter_op_threads: int = 1, device: str = "auto") -> None:
@@ -149,3 +162,98 @@ class Scorer:
         """float32 (N, 2w+1, 35) raw feature windows -> h (N, D), z (N, D)."""
         h, z = self._music.run(["h", "z"], {"music": music})
         return h, z
+
+    @property
+    def window(self) -> int:
+        return self.info.window
+
+    @property
+    def input_size(self) -> int:
+        return self.info.input_size
+
+    @property
+    def feature_version(self) -> str:
+        return self.info.feature_version
+
+    def flow_z(self, flow: np.ndarray) -> np.ndarray:
+        """float32 (N, 2, S, S) prepared flow -> z (N, D)."""
+        return self._flow.run(["z"], {"flow": flow})[0]
+
+    def music_z(self, music: np.ndarray) -> np.ndarray:
+        """float32 (N, 2w+1, 35) raw feature windows -> z (N, D)."""
+        return self._music.run(["z"], {"music": music})[0]
+
+
+class ScoreError(ValueError):
+    """A request the reward model cannot score; ``status`` is the HTTP status the service answers."""
+
+    status = 422
+
+
+class UnknownTrack(ScoreError):
+    """A track id that was never registered (or was dropped since)."""
+
+    status = 404
+
+    def __init__(self, track_id: str, item: int | None = None) -> None:
+        where = f" (item {item})" if item is not None else ""
+        super().__init__(f"unknown track_id {track_id!r}{where}; register the audio with POST /tracks first")
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cosine similarity of (N, D) arrays -> (N,) float32."""
+    norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    return (np.sum(a * b, axis=1) / np.maximum(norms, COSINE_EPS)).astype(np.float32)
+
+
+def similarity(z_flow: np.ndarray, z_music: np.ndarray) -> np.ndarray:
+    """The reward: cosine of (N, D) z_flow and z_music -> (N,) float32; ScoreError when it is not finite."""
+    reward = cosine(z_flow, z_music)
+    if not np.isfinite(reward).all():
+        raise ScoreError(
+            "the inputs drove the encoders out of float32 range (the similarity came out NaN); "
+            "send flow in pixels per frame and raw music features"
+        )
+    return reward
+
+
+def track_id(audio: bytes, filename: str) -> str:
+    """Content hash of the audio and of the tempo prior its name implies (which changes the beats)."""
+    digest = hashlib.sha256(audio)
+    digest.update(f"|prior={tempo_prior(filename)}".encode())
+    return digest.hexdigest()[:TRACK_ID_CHARS]
+
+
+@dataclass(frozen=True)
+class Track:
+    """One registered track: its features and the music encoder's h, z for every frame (T, D)."""
+
+    track_id: str
+    filename: str
+    music: MusicFeatures
+    h: np.ndarray
+    z: np.ndarray
+
+    @property
+    def frames(self) -> int:
+        return len(self.music.features)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.h.nbytes + self.z.nbytes + self.music.features.nbytes)
+
+
+def track_rows(tracks: Mapping[str, Track | None], track_ids: Sequence[str], track_frames: Sequence[int], dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """The music encoder's (h, z) rows, (N, ``dim``) each, of N (track id, frame) references into
+    ``tracks`` (None for an id that is not registered): UnknownTrack, or ScoreError for a frame
+    outside its track, naming the first bad item."""
+    h = np.empty((len(track_ids), dim), np.float32)
+    z = np.empty_like(h)
+    for i, (tid, frame) in enumerate(zip(track_ids, track_frames, strict=True)):
+        track = tracks.get(tid)
+        if track is None:
+            raise UnknownTrack(tid, i)
+        if not 0 <= frame < track.frames:
+            raise ScoreError(f"track_frames[{i}] = {frame} is outside track {tid} (frames 0..{track.frames - 1})")
+        h[i], z[i] = track.h[frame], track.z[frame]
+    return h, z

@@ -1,0 +1,10 @@
+"""The flowdance client SDK: HTTP clients of the reward and flow services, the wire codec and the
+generated protobuf messages. Needs only httpx, numpy and protobuf (``pip install 'flowdance[client]'``).
+
+    from flowdance_client import RewardClient
+"""
+
+from flowdance_client.api import RewardResult, RewardScorer, ServiceError, ServiceUnavailable, TrackInfo
+from flowdance_client.clients import FlowClient, RewardClient
+
+__all__ = ["FlowClient", "RewardClient", "RewardResult", "RewardScorer", "ServiceError", "ServiceUnavailable", "TrackInfo"]
