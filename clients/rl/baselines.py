@@ -1,4 +1,4 @@
-"""Baseline dancers of the paper's Table 1, as SB3-like policies that `clients.rl.dance.perform` can drive.
+"""Baseline dancers of the paper's Table 1, as SB3-like policies that `clients.rl.rollouts.perform` can drive.
 
 - `BPMPolicy`: "BPM-based control" (paper §4.3.1): a constant command, re-drawn at random on every
   quarter-note beat of the music. On the UR5e the command is a joint-position delta per step at

@@ -2,7 +2,7 @@
 
 For one agent and each method — trained policies (``--policy rm=CKPT``: Proposed w/ RM,
 ``--policy no-rm=CKPT``: Proposed w/o RM), BPM-based control and a random policy — each held-out
-song is performed (``clients.rl.dance.perform``) once per seed, and the kinematic beats of the
+song is performed (``clients.rl.rollouts.perform``) once per seed, and the kinematic beats of the
 dance are scored against the song's beats and onset peaks (F1@1/16, F1@1/32, F1@1/64 and
 AlignScore, `dance.metrics.motion_music_scores`), reported as mean ± standard error over songs
 and seeds. Reference rows: the paper's own numbers, the dataset's own dancers (kinematic beats of
@@ -23,7 +23,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import subprocess
 import sys
 import zlib
 from collections.abc import Sequence
@@ -31,51 +30,31 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import gymnasium as gym
 import numpy as np
-import soundfile as sf
 from tqdm import tqdm
 
 from clients.rl.baselines import BPMPolicy, RandomPolicy
 from clients.rl.config import service_api_key
-from clients.rl.dance import DanceError, Performance, find_run_config, load_policy, perform, write_video
 from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance
 from clients.rl.local_reward import reward_scorer
+from clients.rl.media import MediaError, cut_song, hstack_videos, labelled, write_video
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
+from clients.rl.rollouts import DanceError, Performance, find_run_config, load_policy, perform
+from clients.rl.table import METHOD_LABELS, TableRow, dataset_rows, markdown_table, paper_rows, row, score_record
 from dance.data.real_music import RealMusicError, beats_file_for, read_beats_file
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
-from dance.metrics import kinematic_beats, motion_music_scores
-from dance.music import AUDIO_SUFFIXES, FPS, N_FEATURES, MusicError, MusicFeatures, music_features, read_audio
+from dance.music import AUDIO_SUFFIXES, N_FEATURES, MusicError, MusicFeatures, music_features
 from dance.reward.preprocess import prepare_flow
 from flowdance_client import FlowClient, RewardScorer, ServiceError
 
 CONFIG_FILE = "evaluate_config.json"
-SCORE_KEYS = ("f1_16", "f1_32", "f1_64", "align")
-KINDS = ("beat", "peak")
 BUILTIN_METHODS = ("bpm", "random")
-METHOD_LABELS = {"rm": "Proposed w/ RM", "no-rm": "Proposed w/o RM", "bpm": "BPM-based control", "random": "Random policy"}
 METHOD_ORDER = ("rm", "no-rm", "bpm", "random")
-VIDEO_LABEL_SCALE = 0.4
 FLOW_CHUNK = 64
 """Frame pairs per flow request when measuring a finished dance's L1 distance to a human video."""
-
-PAPER_TABLE = {
-    "aist": ("AIST++ dancers", {"beat": (0.269, 0.164, 0.087, 0.259), "peak": (0.290, 0.173, 0.087, 0.588)}),
-    "ur5": {
-        "bpm": {"beat": (0.612, 0.353, 0.175, 0.247), "peak": (0.766, 0.463, 0.233, 0.545)},
-        "no-rm": {"beat": (0.586, 0.311, 0.142, 0.210), "peak": (0.807, 0.499, 0.247, 0.539)},
-        "rm": {"beat": (0.571, 0.304, 0.152, 0.208), "peak": (0.806, 0.499, 0.248, 0.542)},
-    },
-    "cartpole": {
-        "no-rm": {"beat": (0.400, 0.181, 0.073, 0.184), "peak": (0.505, 0.271, 0.122, 0.517)},
-        "rm": {"beat": (0.395, 0.209, 0.100, 0.206), "peak": (0.503, 0.290, 0.137, 0.536)},
-    },
-}
-"""The paper's Table 1 (F1@1/16, F1@1/32, F1@1/64, AlignScore), reported next to ours."""
-
 
 class EvaluateError(RuntimeError):
     """A problem the user can fix (no songs, bad flag); reported without a traceback."""
@@ -202,38 +181,6 @@ def held_out_audio(config: EvaluateConfig) -> list[Path]:
     return found
 
 
-def cut_song(audio: Path, out: Path, max_seconds: float) -> Path:
-    """``audio``'s first ``max_seconds`` as a mono 16-bit wav in ``out`` (kept from an earlier run)."""
-    path = out / f"{audio.stem}.wav"
-    if not path.is_file():
-        samples, rate = read_audio(audio, max_seconds=max_seconds)
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp.wav")
-        sf.write(str(tmp), samples, rate, subtype="PCM_16")
-        tmp.replace(path)
-    return path
-
-
-def score_record(beats: np.ndarray, music: MusicFeatures, frames: int) -> dict[str, dict[str, float]]:
-    """Table 1 scores of kinematic beats ``(B,)`` against ``music`` cut to the ``frames`` both last."""
-    frames = min(frames, len(music.features))
-    beats = np.asarray(beats)
-    cut = dataclasses.replace(music, features=music.features[:frames], beats=music.beats[music.beats < frames], peaks=music.peaks[music.peaks < frames])
-    return motion_music_scores(beats[beats < frames], cut)
-
-
-def summarise(scores: Sequence[dict[str, dict[str, float]]]) -> dict[str, dict[str, dict[str, float]]]:
-    """Mean and standard error (``std(ddof=1) / sqrt(n)``, None for one sample) of each score over runs."""
-    summary: dict[str, dict[str, dict[str, float]]] = {}
-    for kind in KINDS:
-        summary[kind] = {}
-        for key in SCORE_KEYS:
-            values = np.array([s[kind][key] for s in scores], dtype=np.float64)
-            se = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else None
-            summary[kind][key] = {"mean": float(values.mean()), "se": se}
-    return summary
-
-
 class Evaluation:
     """One agent's evaluation: performs every (method, song, seed) not cached yet, then builds the table."""
 
@@ -357,35 +304,6 @@ class Evaluation:
         return written
 
 
-def labelled(performance: Performance, label: str) -> Performance:
-    """The performance with ``label`` written in the top-left corner of every frame."""
-    frames = performance.frames.copy()
-    thickness = max(1, frames.shape[2] // 256)
-    scale = VIDEO_LABEL_SCALE * frames.shape[2] / 128
-    for frame in frames:
-        cv2.putText(frame, label, (3, int(14 * frames.shape[2] / 128)), cv2.FONT_HERSHEY_SIMPLEX, scale, (200, 30, 30), thickness, cv2.LINE_AA)
-    return dataclasses.replace(performance, frames=frames)
-
-
-def hstack_videos(parts: Sequence[Path], audio: Path, out: Path) -> Path:
-    """Videos of equal height side by side, with ``audio`` muxed in, as H.264 + AAC MP4 (imageio-ffmpeg)."""
-    import imageio_ffmpeg
-
-    inputs = [arg for part in parts for arg in ("-i", str(part))]
-    streams = "".join(f"[{i}:v]" for i in range(len(parts)))
-    graph = f"{streams}hstack=inputs={len(parts)}[v]" if len(parts) > 1 else "[0:v]null[v]"
-    command = [
-        imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", *inputs, "-i", str(audio),
-        "-filter_complex", graph, "-map", "[v]", "-map", f"{len(parts)}:a", "-c:v", "libx264", "-pix_fmt", "yuv420p",
-        "-c:a", "aac", "-shortest", str(out),
-    ]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    result = subprocess.run(command, capture_output=True, text=True)
-    if result.returncode != 0:
-        raise EvaluateError(f"ffmpeg could not write {out}: {result.stderr.strip()[-500:]}")
-    return out
-
-
 def other_song(songs: Sequence[Song], name: str) -> Song | None:
     """The control's song for ``name``: the next song in the list (cyclically), None when there is only one."""
     names = [s.name for s in songs]
@@ -394,7 +312,7 @@ def other_song(songs: Sequence[Song], name: str) -> Song | None:
     return songs[(names.index(name) + 1) % len(songs)]
 
 
-def method_rows(method: Method, records: Sequence[dict[str, Any]], songs: Sequence[Song], failure: str | None, agent: str) -> list[dict[str, Any]]:
+def method_rows(method: Method, records: Sequence[dict[str, Any]], songs: Sequence[Song], failure: str | None, agent: str) -> list[TableRow]:
     """The method's own row and its other-song control row."""
     by_name = {s.name: s for s in songs}
     records = [r for r in records if r["song"] in by_name]
@@ -418,93 +336,24 @@ def method_rows(method: Method, records: Sequence[dict[str, Any]], songs: Sequen
     control_note = note if status != "ok" else ("needs two songs or more" if not controls else "scored against the next song's beats")
     rows.append(row("control", f"{method.label} vs other song", controls, status if status != "ok" else ("ok" if controls else "n/a"), control_note))
     for r in rows:
-        r["method"] = method.name
-        own_row = records and r["group"] == "ours"
-        r["similarity_mean"] = float(np.mean([x["similarity_mean"] for x in records])) if own_row else None
+        r.method = method.name
+        own_row = records and r.group == "ours"
+        r.similarity_mean = float(np.mean([x["similarity_mean"] for x in records])) if own_row else None
         l1 = [x["l1_to_human"] for x in records if x.get("l1_to_human") is not None]
-        r["l1_to_human_mean"] = float(np.mean(l1)) if own_row and l1 else None
-        if own_row and r["status"] == "ok":
-            extra = f"RM similarity {r['similarity_mean']:.3f}" + (f", L1 to human flow {r['l1_to_human_mean']:.3f} px/frame" if l1 else "")
+        r.l1_to_human_mean = float(np.mean(l1)) if own_row and l1 else None
+        if own_row and r.status == "ok":
+            extra = f"RM similarity {r.similarity_mean:.3f}" + (f", L1 to human flow {r.l1_to_human_mean:.3f} px/frame" if l1 else "")
             # Results cached by an older version did not count penalties: leave them out, not as zeros.
             penalised = [x["penalised_fraction"] for x in records if "penalised_fraction" in x]
             if penalised:
-                r["penalised_fraction"] = float(np.mean(penalised))
-                extra += f", penalty on {100 * r['penalised_fraction']:.1f}% of steps"
+                r.penalised_fraction = float(np.mean(penalised))
+                extra += f", penalty on {100 * r.penalised_fraction:.1f}% of steps"
             restarts = np.mean([len(x["restarts"]) for x in records])
             if restarts:
                 # Each restart puts the agent back at rest: a speed minimum the policy did not dance.
                 extra += f", restarted {restarts:.1f} times per dance (episode ended early)"
-            r["note"] = f"{r['note']}; {extra}" if r["note"] else extra
+            r.note = f"{r.note}; {extra}" if r.note else extra
     return rows
-
-
-def dataset_rows(data: str, max_seconds: float) -> list[dict[str, Any]]:
-    """The store's own test dancers (kinematic beats of their joints) and their other-song control."""
-    try:
-        store = Store(data)
-    except StoreError as exc:
-        note = f"no store: {exc}"
-        return [row("reference", "Dataset dancers (joints)", [], "n/a", note), row("control", "Dataset dancers vs other song", [], "n/a", note)]
-    videos = [v for v in store.videos("test") if v.get("joints")]
-    music_ids = sorted({v["music_id"] for v in videos})
-    music = {m: store.music(m) for m in music_ids}
-    own, controls = [], []
-    for v in videos:
-        joints = store.joints(v["video_id"])
-        frames = min(int(round(max_seconds * FPS)), len(joints))
-        beats = kinematic_beats(joints[:frames])
-        own.append(score_record(beats, music[v["music_id"]], frames))
-        if len(music_ids) > 1:
-            other = music_ids[(music_ids.index(v["music_id"]) + 1) % len(music_ids)]
-            controls.append(score_record(beats, music[other], frames))
-    note = "" if videos else "the store's test split has no videos with joints"
-    return [
-        row("reference", "Dataset dancers (joints)", own, "ok" if own else "n/a", note),
-        row("control", "Dataset dancers vs other song", controls, "ok" if controls else "n/a", note or ("" if controls else "needs two songs or more")),
-    ]
-
-
-def paper_rows(agent: str) -> list[dict[str, Any]]:
-    """The paper's Table 1 rows for this agent and its AIST++ row (`PAPER_TABLE`)."""
-    name, scores = PAPER_TABLE["aist"]
-    rows = [_paper_row(f"paper: {name}", scores)]
-    key = "cartpole" if resolve_env_id(agent) == resolve_env_id("cartpole") else "ur5" if resolve_env_id(agent) == resolve_env_id("ur5") else None
-    for method, values in PAPER_TABLE.get(key, {}).items():
-        rows.append(_paper_row(f"paper: {METHOD_LABELS[method]}", values))
-    return rows
-
-
-def _paper_row(label: str, values: dict[str, tuple[float, ...]]) -> dict[str, Any]:
-    scores = {kind: {key: {"mean": v, "se": None} for key, v in zip(SCORE_KEYS, values[kind], strict=True)} for kind in KINDS}
-    return {"group": "paper", "label": label, "status": "ok", "note": "paper Table 1", "n": None, "scores": scores}
-
-
-def row(group: str, label: str, scores: Sequence[dict[str, dict[str, float]]], status: str, note: str) -> dict[str, Any]:
-    """A table row: mean ± SE over ``scores`` (one per song and seed), or none when ``status`` is not ok."""
-    return {"group": group, "label": label, "status": status, "note": note, "n": len(scores),
-            "scores": summarise(scores) if scores and status == "ok" else None}
-
-
-def markdown_table(rows: Sequence[dict[str, Any]], title: str) -> str:
-    """Table 1's layout: a Beat and a Peak line per row, ``mean ± SE`` (n = songs x seeds)."""
-    lines = [f"## {title}", "", "| Method | | F1@1/16 | F1@1/32 | F1@1/64 | AlignScore | n | note |", "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        for kind in KINDS:
-            first = kind == KINDS[0]
-            if r["scores"] is None:
-                cells = [r["status"]] * len(SCORE_KEYS)
-            else:
-                cells = [_cell(r["scores"][kind][key]) for key in SCORE_KEYS]
-            label = f"**{r['label']}**" if first else ""
-            n = "" if not first or r["n"] is None else str(r["n"])
-            note = r["note"] if first else ""
-            lines.append(f"| {label} | {kind.capitalize()} | " + " | ".join(cells) + f" | {n} | {note} |")
-    return "\n".join(lines) + "\n"
-
-
-def _cell(value: dict[str, float | None]) -> str:
-    se = value["se"]
-    return f"{value['mean']:.3f}" if se is None else f"{value['mean']:.3f} ± {se:.3f}"
 
 
 def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
@@ -537,7 +386,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     table = {
         "agent": config.agent, "env": evaluation.env_id, "songs": [s.name for s in songs], "seeds": config.seeds,
         "beats": {s.name: s.beats for s in songs},
-        "max_seconds": config.max_seconds, "rows": rows, "videos": [str(v) for v in videos],
+        "max_seconds": config.max_seconds, "rows": [r.to_json() for r in rows], "videos": [str(v) for v in videos],
     }
     save_json(out / "table.json", table)
     title = f"{config.agent}: {len(songs)} held-out songs x {len(config.seeds)} seeds, up to {config.max_seconds:g} s each"
@@ -598,7 +447,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         table = evaluate(config)
-    except (EvaluateError, DanceError, ConfigMismatch, MusicError, MusicLibraryError, ServiceError, StoreError, gym.error.Error) as exc:
+    except (EvaluateError, DanceError, MediaError, ConfigMismatch, MusicError, MusicLibraryError, ServiceError, StoreError, gym.error.Error) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     failed = [r["label"] for r in table["rows"] if r["status"] == "failed"]

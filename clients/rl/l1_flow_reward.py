@@ -161,7 +161,7 @@ def make_l1_flow_wrapper(venv: VecEnv, flow_client: FlowClient, store: str | Pat
 class RawMusicPolicy:
     """Lets a w/o RM policy (trained on ``[m_t ; s_t]``) dance where observations are ``[h^m_t ; s_t]``.
 
-    `clients.rl.dance.perform` builds reward-model observations; this adapter keeps the music clock
+    `clients.rl.rollouts.perform` builds reward-model observations; this adapter keeps the music clock
     (one `predict` per music frame from frame 0, see `clients.rl.baselines`), drops the leading
     ``h^m`` columns and puts the raw feature row ``features[frame]`` ``(35,)`` in their place.
     """

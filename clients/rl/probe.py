@@ -36,12 +36,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from clients.rl.dance import frame_similarity
 from clients.rl.envs.cartpole import FPS, DancingCartPoleEnv, cartpole_speed, draw_cartpole
 from clients.rl.envs.ur5e import FPS as UR5E_FPS
 from clients.rl.envs.ur5e import DancingUR5eEnv
 from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
+from clients.rl.rollouts import frame_similarity
 from dance.data.synth_dancer import interpolate_poses
 from dance.metrics import beat_align_score, beat_f1, kinematic_beats, note_frames
 from flowdance_client import ServiceError, TrackInfo

@@ -24,10 +24,10 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm import tqdm
 
-from clients.rl.dance import rollout
 from clients.rl.envs import make_dance_env
-from clients.rl.evaluate import score_record
 from clients.rl.music_library import LibraryTrack, MusicLibrary
+from clients.rl.rollouts import rollout
+from clients.rl.table import score_record
 from dance.metrics import kinematic_beats
 from dance.music import FPS, MusicFeatures, music_features
 

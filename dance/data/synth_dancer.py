@@ -99,7 +99,7 @@ class Dancer:
 
 
 @dataclass(frozen=True)
-class DanceConfig:
+class SynthDancerConfig:
     """How a choreography is made from beats."""
 
     phrase_beats: int = 4
@@ -142,7 +142,7 @@ def key_poses(
     energy: Callable[[np.ndarray], np.ndarray],
     genre: str,
     dancer: Dancer,
-    config: DanceConfig = DanceConfig(),
+    config: SynthDancerConfig = SynthDancerConfig(),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Key times (K,) in seconds and key poses (K, N_POSE): one key per beat, plus off-beat keys
     in the occasional double-time phrase; the first key is REST at t=0."""
@@ -313,7 +313,7 @@ def dance(
     genre: str,
     dancer: Dancer,
     n_frames: int,
-    config: DanceConfig = DanceConfig(),
+    config: SynthDancerConfig = SynthDancerConfig(),
 ) -> np.ndarray:
     """The dancer's joints (n_frames, N_JOINTS, 2) float32 pixels dancing to the given beats."""
     key_times, poses = key_poses(beat_times, accents, energy, genre, dancer, config)

@@ -21,7 +21,7 @@ _HOMES = {
     "ConfigError": "config",
     "ModelConfig": "config",
     "RewardConfig": "config",
-    "TrainConfig": "config",
+    "RewardTrainConfig": "config",
     "load_config": "config",
     "ExportError": "export",
     "Provenance": "export",

@@ -67,7 +67,7 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class RewardTrainConfig:
     """Optimisation and sampling for ``python -m dance.reward.train``."""
 
     steps: int = 20000
@@ -118,7 +118,7 @@ class RewardConfig:
 
     name: str
     model: ModelConfig = field(default_factory=ModelConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
+    train: RewardTrainConfig = field(default_factory=RewardTrainConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -142,7 +142,7 @@ class RewardConfig:
         return cls(
             name=str(data.get("name") or name or "custom"),
             model=_build(ModelConfig, data.get("model") or {}, "model"),
-            train=_build(TrainConfig, data.get("train") or {}, "train"),
+            train=_build(RewardTrainConfig, data.get("train") or {}, "train"),
         )
 
 

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from dance.music import FEATURE_VERSION, N_CHROMA, N_MFCC
 from dance.reward.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
-from dance.reward.config import ConfigError, RewardConfig, TrainConfig, config_names, load_config
+from dance.reward.config import ConfigError, RewardConfig, RewardTrainConfig, config_names, load_config
 from dance.reward.dataset import DataError, PairSource, open_store
 from dance.reward.evaluate import EvalConfig, TorchEncoders, evaluate
 from dance.reward.loss import info_nce, same_moment_mask
@@ -39,7 +39,7 @@ LAST = "last.pt"
 TIMBRE_GROUPS = (slice(1, 1 + N_MFCC), slice(1 + N_MFCC, 1 + N_MFCC + N_CHROMA))
 
 
-def lr_factor(step: int, train: TrainConfig) -> float:
+def lr_factor(step: int, train: RewardTrainConfig) -> float:
     """Multiplier of the base learning rate at ``step``: linear warmup, then cosine down to
     ``min_lr_ratio`` at ``train.steps``."""
     if step < train.warmup_steps:
@@ -48,7 +48,7 @@ def lr_factor(step: int, train: TrainConfig) -> float:
     return train.min_lr_ratio + (1 - train.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-def make_optimizer(model: RewardModel, train: TrainConfig) -> torch.optim.AdamW:
+def make_optimizer(model: RewardModel, train: RewardTrainConfig) -> torch.optim.AdamW:
     """AdamW; weight decay only on weight matrices and conv kernels (not biases, norms, the
     positional table or the temperature)."""
     decay, no_decay = [], []
@@ -144,7 +144,7 @@ def _device(name: str) -> torch.device:
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
-    defaults = TrainConfig()
+    defaults = RewardTrainConfig()
     parser = argparse.ArgumentParser(
         prog="python -m dance.reward.train",
         description="Train the flow/music reward model contrastively (symmetric InfoNCE) on an extracted store. "

@@ -12,7 +12,7 @@ from google.protobuf.message import Message
 from services.common import openapi
 from services.common.auth import BearerAuth
 from services.common.batcher import QueueFull
-from services.common.errors import ServiceError, error_response, install_error_handlers
+from services.common.errors import ApiError, error_response, install_error_handlers
 from services.common.health import Readiness
 from services.common.health import router as health_router
 from services.common.metrics import ServiceMetrics
@@ -66,4 +66,4 @@ def require_ready(request: Request) -> None:
     readiness: Readiness = request.app.state.readiness
     if not readiness.serving:
         retry = str(request.app.state.settings.retry_after_s)
-        raise ServiceError(503, f"service is not ready ({readiness.status}) {readiness.detail}".strip(), {"Retry-After": retry})
+        raise ApiError(503, f"service is not ready ({readiness.status}) {readiness.detail}".strip(), {"Retry-After": retry})

@@ -15,8 +15,9 @@ from flowdance_client.proto import common_pb2
 log = logging.getLogger("flowdance.services")
 
 
-class ServiceError(Exception):
-    """An answer other than 200: ``status`` and a message for the caller."""
+class ApiError(Exception):
+    """An answer other than 200: ``status`` and a message for the caller. Server side only; what a
+    client raises for it is `flowdance_client.ServiceError` (message first)."""
 
     def __init__(self, status: int, message: str, headers: dict[str, str] | None = None) -> None:
         super().__init__(message)
@@ -45,8 +46,8 @@ def install_error_handlers(app: FastAPI) -> None:
     """Every error leaves as a flowdance.Error (unexpected exceptions become a logged 500 in the
     metrics middleware, services.common.metrics)."""
 
-    @app.exception_handler(ServiceError)
-    async def _service_error(request: Request, exc: ServiceError) -> Response:
+    @app.exception_handler(ApiError)
+    async def _service_error(request: Request, exc: ApiError) -> Response:
         return error_response(request, exc.status, exc.message, exc.headers)
 
     @app.exception_handler(StarletteHTTPException)
@@ -66,16 +67,16 @@ async def read_body(request: Request, limit: int, accepted: tuple[str, ...] = co
     """The request body and its media type: 415 for a type not in ``accepted``, 413 over ``limit`` bytes."""
     media = codec.media_type(request.headers.get("content-type"))
     if media not in accepted:
-        raise ServiceError(
+        raise ApiError(
             415, f"unsupported Content-Type {media or '(none)'!r}; send one of {', '.join(accepted)}"
         )
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise ServiceError(413, f"body of {declared} bytes is over the limit of {limit} bytes")
+        raise ApiError(413, f"body of {declared} bytes is over the limit of {limit} bytes")
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
         if size > limit:
-            raise ServiceError(413, f"body is over the limit of {limit} bytes")
+            raise ApiError(413, f"body is over the limit of {limit} bytes")
         chunks.append(chunk)
     return b"".join(chunks), media

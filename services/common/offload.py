@@ -19,7 +19,7 @@ from typing import Any
 from google.protobuf.message import Message
 
 from flowdance_client import codec
-from services.common.errors import ServiceError
+from services.common.errors import ApiError
 
 INLINE_BYTES = 64 * 2**10
 # Rows of a tensor answer above which JSON encoding goes to the worker process.
@@ -73,7 +73,7 @@ class Offload:
             # The worker died (e.g. out of memory on a huge body): a fresh one serves the next request.
             self.stop()
             self.start()
-            raise ServiceError(503, "the JSON worker process failed on this body; retry, or send protobuf", {"Retry-After": "1"}) from None
+            raise ApiError(503, "the JSON worker process failed on this body; retry, or send protobuf", {"Retry-After": "1"}) from None
 
     async def decode(self, body: bytes, message_cls: type[Message], media: str) -> dict[str, Any]:
         """codec.decode: a malformed body is answered 400, a malformed field 422."""
@@ -84,9 +84,9 @@ class Offload:
                 return await asyncio.to_thread(codec.decode, body, message_cls, media)
             return await self._in_worker(_decode_in_worker, body, _ref(message_cls), media)
         except codec.MalformedBodyError as exc:
-            raise ServiceError(400, str(exc)) from None
+            raise ApiError(400, str(exc)) from None
         except codec.WireFormatError as exc:
-            raise ServiceError(422, str(exc)) from None
+            raise ApiError(422, str(exc)) from None
 
     async def encode(self, values: dict[str, Any], message_cls: type[Message], media: str) -> bytes:
         size = _size(values)

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from services.common.errors import ServiceError
+from services.common.errors import ApiError
 
 FLOAT_DTYPES = ("float16", "float32", "float64")
 # Smaller frames carry no usable motion; the flow backend may refuse more sizes (check_size).
@@ -17,15 +17,15 @@ MAX_ABS_VALUE = 1e6
 SizeCheck = Callable[[int, int], None]
 
 
-def unprocessable(message: str) -> ServiceError:
-    return ServiceError(422, message)
+def unprocessable(message: str) -> ApiError:
+    return ApiError(422, message)
 
 
 def batch_count(n: int, name: str, max_items: int) -> int:
     if n < 1:
         raise unprocessable(f"{name} holds no items; send at least one")
     if n > max_items:
-        raise ServiceError(413, f"{name} holds {n} items; at most {max_items} per request (split the batch)")
+        raise ApiError(413, f"{name} holds {n} items; at most {max_items} per request (split the batch)")
     return n
 
 

@@ -29,7 +29,7 @@ class RewardQuery:
 
 
 def parse_reward_query(values: dict[str, Any], *, window: int, max_items: int, check_size: SizeCheck | None = None) -> RewardQuery:
-    """The query of decoded /reward values; ServiceError 422/413 saying what is wrong.
+    """The query of decoded /reward values; ApiError 422/413 saying what is wrong.
     ``check_size``: the flow backend's frame-size rule, for frame pairs."""
     has_frames = "frames_a" in values or "frames_b" in values
     has_flows = "flows" in values

@@ -19,7 +19,7 @@ from flowdance_client import ServiceError as FlowServiceError
 from flowdance_client import ServiceUnavailable as FlowUnavailable
 from services.common.admission import Admission
 from services.common.batcher import MicroBatcher, QueueFull
-from services.common.errors import ServiceError
+from services.common.errors import ApiError
 from services.common.flow_estimator import FlowEstimator
 from services.common.health import Readiness
 from services.common.metrics import ServiceMetrics
@@ -84,16 +84,16 @@ class RemoteFlow:
     async def estimate(self, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
         problem = self._readiness.outage("flow")
         if problem:
-            raise ServiceError(503, f"{problem}; retry later (frames need it; flows do not)", self._retry)
+            raise ApiError(503, f"{problem}; retry later (frames need it; flows do not)", self._retry)
         try:
             return await asyncio.to_thread(self._client.flow, frames_a, frames_b)
         except FlowUnavailable as exc:
             self._readiness.set_outage("flow", f"flow service {self.url} unavailable")
-            raise ServiceError(503, f"the flow service at {self.url} is unavailable: {exc}; retry later", self._retry) from None
+            raise ApiError(503, f"the flow service at {self.url} is unavailable: {exc}; retry later", self._retry) from None
         except FlowServiceError as exc:
             if exc.status in (413, 422):
-                raise ServiceError(exc.status, f"the flow service refused the frames: {exc}") from None
-            raise ServiceError(502, f"the flow service at {self.url} failed: {exc}", self._retry) from None
+                raise ApiError(exc.status, f"the flow service refused the frames: {exc}") from None
+            raise ApiError(502, f"the flow service at {self.url} failed: {exc}", self._retry) from None
 
 
 class RewardService:
@@ -165,7 +165,7 @@ class RewardService:
         try:
             return track_rows(tracks, query.track_ids, query.track_frames, self.encoders.info.embed_dim)
         except ScoreError as exc:
-            raise ServiceError(exc.status, str(exc)) from None
+            raise ApiError(exc.status, str(exc)) from None
 
     async def _motion(self, query: RewardQuery) -> tuple[np.ndarray, np.ndarray]:
         if query.flows is not None:
@@ -174,7 +174,7 @@ class RewardService:
             try:
                 flows = await self.flow.estimate(query.frames_a, query.frames_b)
             except FlowError as exc:
-                raise ServiceError(422, f"flow backend refused the frames: {exc}") from None
+                raise ApiError(422, f"flow backend refused the frames: {exc}") from None
         prepared = await asyncio.to_thread(prepare_flow, flows, self.encoders.info.input_size)
         return await self.flow_encoder.run(prepared)
 
@@ -190,7 +190,7 @@ class RewardService:
         try:
             reply = {"similarity": similarity(z_flow, z_music)}
         except ScoreError as exc:
-            raise ServiceError(exc.status, str(exc)) from None
+            raise ApiError(exc.status, str(exc)) from None
         if query.return_embeddings:
             reply.update(z_flow=z_flow, z_music=z_music, h_flow=h_flow, h_music=h_music)
         return reply
@@ -238,6 +238,6 @@ def _features(samples: np.ndarray, rate: int, name: str) -> MusicFeatures:
         try:
             music = music_features(samples, sr=rate, bpm=tempo_prior(name), cache_dir=folder)
         except MusicError as exc:
-            raise ServiceError(422, f"cannot read the uploaded audio {name!r}: {str(exc).removeprefix('audio array: ')}") from None
+            raise ApiError(422, f"cannot read the uploaded audio {name!r}: {str(exc).removeprefix('audio array: ')}") from None
     music.source = name
     return music

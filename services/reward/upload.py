@@ -11,7 +11,7 @@ import numpy as np
 import soundfile as sf
 
 from dance.music import SR, ffmpeg_decode
-from services.common.errors import ServiceError
+from services.common.errors import ApiError
 
 MAX_FILENAME_BYTES = 255
 # Below telephone quality there is no music to find beats in; above this no real recording goes.
@@ -26,15 +26,15 @@ def safe_filename(filename: str) -> str:
     The name only picks the decoder and the AIST tempo prior, so it never becomes a path."""
     name = filename.replace("\\", "/").rsplit("/", 1)[-1].strip()
     if name in ("", ".", ".."):
-        raise ServiceError(422, f"filename {filename[:100]!r} has no file name in it; give one such as 'song.wav'")
+        raise ApiError(422, f"filename {filename[:100]!r} has no file name in it; give one such as 'song.wav'")
     if "\x00" in name or any(ord(c) < 32 for c in name):
-        raise ServiceError(422, "filename holds control characters (e.g. NUL); give a plain name such as 'song.wav'")
+        raise ApiError(422, "filename holds control characters (e.g. NUL); give a plain name such as 'song.wav'")
     try:
         encoded = name.encode("utf-8")
     except UnicodeEncodeError:
-        raise ServiceError(422, "filename is not valid Unicode (it holds a lone surrogate); give a plain name such as 'song.wav'") from None
+        raise ApiError(422, "filename is not valid Unicode (it holds a lone surrogate); give a plain name such as 'song.wav'") from None
     if len(encoded) > MAX_FILENAME_BYTES:
-        raise ServiceError(422, f"filename is {len(encoded)} bytes long; at most {MAX_FILENAME_BYTES}")
+        raise ApiError(422, f"filename is {len(encoded)} bytes long; at most {MAX_FILENAME_BYTES}")
     return name
 
 
@@ -46,13 +46,13 @@ def decode_audio(audio: bytes, filename: str, max_seconds: float) -> tuple[np.nd
         with sf.SoundFile(io.BytesIO(audio)) as sound:
             rate, channels = int(sound.samplerate), int(sound.channels)
             if not MIN_SAMPLE_RATE <= rate <= MAX_SAMPLE_RATE:
-                raise ServiceError(422, f"the uploaded audio {filename!r} has a sample rate of {rate} Hz; {MIN_SAMPLE_RATE}-{MAX_SAMPLE_RATE} Hz are accepted")
+                raise ApiError(422, f"the uploaded audio {filename!r} has a sample rate of {rate} Hz; {MIN_SAMPLE_RATE}-{MAX_SAMPLE_RATE} Hz are accepted")
             if not 1 <= channels <= MAX_CHANNELS:
-                raise ServiceError(422, f"the uploaded audio {filename!r} has {channels} channels; at most {MAX_CHANNELS}")
+                raise ApiError(422, f"the uploaded audio {filename!r} has {channels} channels; at most {MAX_CHANNELS}")
             limit = int(max_seconds * rate)
             declared = sound.frames
             if 0 < declared < 2**62 and declared > limit:
-                raise ServiceError(422, _too_long(filename, declared / rate, max_seconds))
+                raise ApiError(422, _too_long(filename, declared / rate, max_seconds))
             parts, total = [], 0
             while True:
                 block = sound.read(BLOCK_FRAMES, dtype="float32", always_2d=True)
@@ -60,7 +60,7 @@ def decode_audio(audio: bytes, filename: str, max_seconds: float) -> tuple[np.nd
                     break
                 total += len(block)
                 if total > limit:
-                    raise ServiceError(422, _too_long(filename, None, max_seconds))
+                    raise ApiError(422, _too_long(filename, None, max_seconds))
                 parts.append(block.mean(axis=1))
     except (sf.LibsndfileError, RuntimeError, TypeError) as exc:
         return _decode_with_ffmpeg(audio, filename, max_seconds, exc)
@@ -76,9 +76,9 @@ def _decode_with_ffmpeg(audio: bytes, filename: str, max_seconds: float, error: 
         path.write_bytes(audio)
         samples = ffmpeg_decode(path, max_seconds=max_seconds + 1.0)
     if samples is None or not len(samples):
-        raise ServiceError(422, f"cannot read the uploaded audio {filename!r}: not a wav, flac, ogg, mp3 or m4a file it can decode ({error})"[:400])
+        raise ApiError(422, f"cannot read the uploaded audio {filename!r}: not a wav, flac, ogg, mp3 or m4a file it can decode ({error})"[:400])
     if len(samples) > max_seconds * SR:
-        raise ServiceError(422, _too_long(filename, None, max_seconds))
+        raise ApiError(422, _too_long(filename, None, max_seconds))
     return samples, SR
 
 

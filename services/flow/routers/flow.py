@@ -9,7 +9,7 @@ from dance.flow import FlowError
 from flowdance_client.proto import flow_pb2
 from services.common import openapi
 from services.common.app import require_ready
-from services.common.errors import ServiceError, read_body
+from services.common.errors import ApiError, read_body
 from services.common.validation import frame_pairs
 
 FLOW_DTYPES = ("float32", "float16")
@@ -34,12 +34,12 @@ async def flow(request: Request) -> Response:
     values = await offload.decode(body, flow_pb2.FlowRequest, media)
     dtype = values.get("dtype") or "float32"
     if dtype not in FLOW_DTYPES:
-        raise ServiceError(422, f"dtype must be one of {', '.join(FLOW_DTYPES)}, got {dtype[:50]!r}")
+        raise ApiError(422, f"dtype must be one of {', '.join(FLOW_DTYPES)}, got {dtype[:50]!r}")
     frames_a, frames_b = frame_pairs(values.get("frames_a"), values.get("frames_b"), settings.queue_size, estimator.check_size)
     with request.app.state.admission.admit(len(frames_a)):
         try:
             result = await estimator.estimate(frames_a, frames_b)
         except FlowError as exc:
-            raise ServiceError(422, f"flow backend refused the frames: {exc}") from None
+            raise ApiError(422, f"flow backend refused the frames: {exc}") from None
     reply = await offload.encode({"flow": result.astype(dtype)}, flow_pb2.FlowResponse, media)
     return Response(reply, media_type=media)

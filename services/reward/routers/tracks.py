@@ -10,7 +10,7 @@ from flowdance_client import codec
 from flowdance_client.proto import reward_pb2
 from services.common import openapi
 from services.common.app import require_ready
-from services.common.errors import ServiceError, read_body, reply_media
+from services.common.errors import ApiError, read_body, reply_media
 from services.reward.tracks import Track
 
 # Raw audio bodies, for `curl --data-binary @song.wav -H 'Content-Type: audio/wav'`.
@@ -54,7 +54,7 @@ async def register_track(request: Request, filename: str = Query("upload.wav", d
     else:
         audio, name = body, filename
     if not audio:
-        raise ServiceError(422, "no audio in the request: send the file's bytes")
+        raise ApiError(422, "no audio in the request: send the file's bytes")
     track = await service.register_track(audio, name)
     out = reply_media(request)
     return Response(await request.app.state.offload.encode(_info(track, False), reward_pb2.TrackInfo, out), media_type=out)
@@ -70,6 +70,6 @@ async def get_track(request: Request, track_id: str, embeddings: bool = Query(Fa
     track = await service.track(track_id)
     if track is None:
         kept = "the track store and " if service.store else ""
-        raise ServiceError(404, f"unknown track_id {track_id[:100]!r}: register the audio with POST /tracks ({kept}the cache keep the {service.tracks.capacity} most recently used)")
+        raise ApiError(404, f"unknown track_id {track_id[:100]!r}: register the audio with POST /tracks ({kept}the cache keep the {service.tracks.capacity} most recently used)")
     out = reply_media(request)
     return Response(await request.app.state.offload.encode(_info(track, embeddings), reward_pb2.TrackInfo, out), media_type=out)

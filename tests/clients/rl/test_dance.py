@@ -7,8 +7,9 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from clients.rl import dance, train
-from clients.rl.dance import Performance, flow_speed, media_streams, plot_speed, write_video
+from clients.rl import dance, rollouts, train
+from clients.rl.media import media_streams, plot_speed, write_video
+from clients.rl.rollouts import Performance, flow_speed
 from dance.music import MusicFeatures
 
 
@@ -122,7 +123,7 @@ def test_penalised_steps_are_the_steps_the_env_punished(reward_client, music_dir
         def predict(self, observation, deterministic=True):
             return np.ones(len(observation), dtype=np.int64), None
 
-    performance = dance.perform(PushRight(), "cartpole", music_dir / "mBR0.wav", client=reward_client,
+    performance = rollouts.perform(PushRight(), "cartpole", music_dir / "mBR0.wav", client=reward_client,
                                 frame_size=32, video_size=32, progress=False)
     scores = performance.scores()
     # From rest, 1 s of pushing takes the cart 2.4 m to the edge: several restarts in the song.
@@ -141,7 +142,7 @@ def test_photoreal_is_for_the_ur5e_only(policy, reward_url, music_dir, tmp_path,
 PHOTOREAL_CHECK = """
 import sys
 import numpy as np
-from clients.rl import dance
+from clients.rl import rollouts
 from clients.rl.envs.ur5e import DancingUR5eEnv
 from clients.rl.local_reward import LocalRewardModel
 
@@ -150,7 +151,7 @@ class HoldStill:
         return np.zeros((len(observation), 7), dtype=np.float32), None
 
 with LocalRewardModel(sys.argv[1]) as model:
-    performance = dance.perform(HoldStill(), "ur5", sys.argv[2], client=model, frame_size=32, video_size=32,
+    performance = rollouts.perform(HoldStill(), "ur5", sys.argv[2], client=model, frame_size=32, video_size=32,
                                 progress=False, env_options={"renderer": "mujoco"})
 photoreal, drawn = DancingUR5eEnv(frame_size=32, renderer="mujoco"), DancingUR5eEnv(frame_size=32)
 expected, silhouettes = photoreal.reset(seed=0)[1]["frame"], drawn.reset(seed=0)[1]["frame"]
@@ -181,8 +182,8 @@ def test_a_policy_away_from_its_run_folder_loads_with_its_own_algorithm(tmp_path
     ppo, sac = tmp_path / "ppo.zip", tmp_path / "sac.zip"
     PPO("MlpPolicy", "Pendulum-v1", n_steps=16, batch_size=16, device="cpu").save(ppo)
     SAC("MlpPolicy", "Pendulum-v1", buffer_size=100, device="cpu").save(sac)
-    assert type(dance.load_policy(ppo, "Pendulum-v1", None)) is PPO
-    assert type(dance.load_policy(sac, "Pendulum-v1", None)) is SAC
+    assert type(rollouts.load_policy(ppo, "Pendulum-v1", None)) is PPO
+    assert type(rollouts.load_policy(sac, "Pendulum-v1", None)) is SAC
 
 
 def test_the_dance_goes_beside_its_run_and_the_api_key_into_no_file(policy, model_dir, music_dir, tmp_path, monkeypatch):

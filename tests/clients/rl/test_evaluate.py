@@ -9,10 +9,10 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from clients.rl import evaluate as evaluate_module
 from clients.rl import train
-from clients.rl.dance import media_streams
 from clients.rl.envs import make_dance_env
 from clients.rl.evaluate import EvaluateConfig, evaluate, main
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
+from clients.rl.media import media_streams
 from clients.rl.music_library import MusicLibrary, audio_files
 from dance.metrics import beat_align_score
 from dance.music import music_features

@@ -197,11 +197,12 @@ def test_clients_rl_train_trains_the_w_o_rm_baseline(reward_url, flow_url, music
 
     # clients.rl.dance performs it on the raw music features it was trained on.
     from clients.rl import dance
+    from clients.rl.media import media_streams
 
     danced = tmp_path / "dance"
     assert dance.main(["--policy", str(out / "model.zip"), "--audio", str(music_dir / "mBR0.wav"), "--out", str(danced),
                        "--reward-url", reward_url, "--video-size", "64"]) == 0
-    assert dance.media_streams(danced / "dance.mp4") == ["Video", "Audio"]
+    assert media_streams(danced / "dance.mp4") == ["Video", "Audio"]
     assert json.loads((danced / "metrics.json").read_text())["frames"] == MUSIC_FRAMES
 
 

@@ -1,0 +1,119 @@
+"""Media of a performance: the video with its song, side-by-side videos, the speed plot (paper
+Fig. 4), and songs cut to the seconds that are danced. ffmpeg is imageio-ffmpeg's binary."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import subprocess
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import soundfile as sf
+
+from clients.rl.rollouts import Performance
+from dance.music import read_audio
+
+
+class MediaError(RuntimeError):
+    """ffmpeg could not write a file; the message has the end of its report."""
+
+
+def write_video(performance: Performance, path: str | Path) -> Path:
+    """H.264 MP4 of the frames at 60 FPS with the song muxed in as AAC (imageio-ffmpeg's binary).
+
+    The file lasts exactly as long as the frames: a longer song is cut, and a song shorter by
+    the last partial music frame does not cost the last video frame (as ``-shortest`` would).
+    """
+    import imageio_ffmpeg
+
+    path = Path(path)
+    height, width = performance.frames.shape[1:3]
+    writer = imageio_ffmpeg.write_frames(
+        str(path), (width, height), fps=performance.fps, audio_path=str(performance.audio), audio_codec="aac",
+        macro_block_size=1, output_params=["-t", f"{len(performance.frames) / performance.fps:.4f}"], ffmpeg_log_level="error",
+    )
+    writer.send(None)
+    for frame in performance.frames:
+        writer.send(np.ascontiguousarray(frame))
+    writer.close()
+    return path
+
+
+def media_streams(path: str | Path) -> list[str]:
+    """Stream kinds (``"Video"``, ``"Audio"``) in a media file, read from ``ffmpeg -i``'s report."""
+    import imageio_ffmpeg
+
+    report = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)], capture_output=True, text=True).stderr
+    return re.findall(r"Stream #\d+:\d+.*?: (Video|Audio):", report)
+
+
+def plot_speed(performance: Performance, path: str | Path, title: str = "") -> Path:
+    """Fig. 4: kinematic speed (grey), kinematic beats (dashed grey) and music beats (red) over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    seconds = np.arange(len(performance.speeds)) / performance.fps
+    fig, ax = plt.subplots(figsize=(12, 3.5))
+    for i, beat in enumerate(performance.music.beats / performance.fps):
+        ax.axvline(beat, color="tab:red", linewidth=1.2, alpha=0.8, label="music beat" if i == 0 else None)
+    for i, beat in enumerate(performance.kinematic_beats() / performance.fps):
+        ax.axvline(beat, color="grey", linestyle="--", linewidth=0.9, label="kinematic beat" if i == 0 else None)
+    ax.plot(seconds, performance.speeds, color="dimgrey", linewidth=1.2, label=f"kinematic speed ({performance.speed_source})")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("speed")
+    ax.set_xlim(0, seconds[-1] if len(seconds) > 1 else 1)
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+VIDEO_LABEL_SCALE = 0.4
+
+
+def cut_song(audio: Path, out: Path, max_seconds: float) -> Path:
+    """``audio``'s first ``max_seconds`` as a mono 16-bit wav in ``out`` (kept from an earlier run)."""
+    path = out / f"{audio.stem}.wav"
+    if not path.is_file():
+        samples, rate = read_audio(audio, max_seconds=max_seconds)
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp.wav")
+        sf.write(str(tmp), samples, rate, subtype="PCM_16")
+        tmp.replace(path)
+    return path
+
+
+def labelled(performance: Performance, label: str) -> Performance:
+    """The performance with ``label`` written in the top-left corner of every frame."""
+    frames = performance.frames.copy()
+    thickness = max(1, frames.shape[2] // 256)
+    scale = VIDEO_LABEL_SCALE * frames.shape[2] / 128
+    for frame in frames:
+        cv2.putText(frame, label, (3, int(14 * frames.shape[2] / 128)), cv2.FONT_HERSHEY_SIMPLEX, scale, (200, 30, 30), thickness, cv2.LINE_AA)
+    return dataclasses.replace(performance, frames=frames)
+
+
+def hstack_videos(parts: Sequence[Path], audio: Path, out: Path) -> Path:
+    """Videos of equal height side by side, with ``audio`` muxed in, as H.264 + AAC MP4 (imageio-ffmpeg)."""
+    import imageio_ffmpeg
+
+    inputs = [arg for part in parts for arg in ("-i", str(part))]
+    streams = "".join(f"[{i}:v]" for i in range(len(parts)))
+    graph = f"{streams}hstack=inputs={len(parts)}[v]" if len(parts) > 1 else "[0:v]null[v]"
+    command = [
+        imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", *inputs, "-i", str(audio),
+        "-filter_complex", graph, "-map", "[v]", "-map", f"{len(parts)}:a", "-c:v", "libx264", "-pix_fmt", "yuv420p",
+        "-c:a", "aac", "-shortest", str(out),
+    ]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result = subprocess.run(command, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise MediaError(f"ffmpeg could not write {out}: {result.stderr.strip()[-500:]}")
+    return out
