@@ -90,6 +90,15 @@ def test_models_volume_is_declared_and_mounted_at_the_model_dir():
 
 
 @pytest.mark.parametrize("name", list(SERVICES))
+def test_images_hold_the_services_and_install_only_their_extra(name):
+    copied = [source for op, args in dockerfile(name) if op == "COPY" for source in shlex.split(args)[:-1]]
+    assert "clients" not in copied and "bench" not in copied
+    assert {"flowdance_client", "dance", "services"} <= set(copied)
+    installs = [args for op, args in dockerfile(name) if op == "RUN" and "pip install" in args and "uninstall" not in args]
+    assert installs == ["pip install '.[serve]'"]
+
+
+@pytest.mark.parametrize("name", list(SERVICES))
 def test_every_path_the_dockerfile_copies_or_runs_exists(name):
     assert (ROOT / COMPOSE["services"][name]["build"]["context"]).resolve() == ROOT
     for op, args in dockerfile(name):

@@ -6,6 +6,7 @@ Public API (see docs/internals.md for the contracts):
   load_checkpoint(path) -> Checkpoint                   .model, .config, .step, .feature_version
   export_onnx(model, config, out_dir, provenance)       flow_encoder.onnx, music_encoder.onnx
   music_windows(features, frames, w), prepare_flow(flow, size)
+  OnnxEncoders(model_dir)                               the exported pair in onnxruntime (dance.reward.runtime)
 
 Names resolve on first use, so ``python -m dance.reward.<tool>`` does not import its own module
 twice and ``import dance.reward.windows`` stays light.
@@ -29,6 +30,8 @@ _HOMES = {
     "RewardModel": "model",
     "build_model": "model",
     "prepare_flow": "preprocess",
+    "ModelError": "runtime",
+    "OnnxEncoders": "runtime",
     "music_windows": "windows",
 }
 
