@@ -26,11 +26,11 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from clients.rl.baselines import MusicClock, song_starts
 from clients.rl.music_library import MusicLibrary
-from clients.rl.reward_client import FlowClient
 from clients.rl.reward_wrapper import DancerVecEnv, dancer_observation
 from dance.data.store import Store
 from dance.music import N_FEATURES
 from dance.reward.preprocess import prepare_flow
+from flowdance_client import FlowClient
 
 
 def l1_flow_distance(agent: np.ndarray, human: np.ndarray) -> np.ndarray:
@@ -161,7 +161,7 @@ def make_l1_flow_wrapper(venv: VecEnv, flow_client: FlowClient, store: str | Pat
 class RawMusicPolicy:
     """Lets a w/o RM policy (trained on ``[m_t ; s_t]``) dance where observations are ``[h^m_t ; s_t]``.
 
-    `clients.rl.dance.perform` builds reward-model observations; this adapter keeps the music clock
+    `clients.rl.rollouts.perform` builds reward-model observations; this adapter keeps the music clock
     (one `predict` per music frame from frame 0, see `clients.rl.baselines`), drops the leading
     ``h^m`` columns and puts the raw feature row ``features[frame]`` ``(35,)`` in their place.
     """
