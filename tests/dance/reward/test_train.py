@@ -43,7 +43,9 @@ def test_training_lowers_the_loss_and_learns_timing_that_holds_on_new_songs(trai
     checkpoint = load_checkpoint(trained_run / "last.pt")
     assert checkpoint.step == 400 and checkpoint.feature_version == FEATURE_VERSION
     held_out = PairSource(open_store(tiny_store, FEATURE_VERSION), "test")
-    results = evaluate(TorchEncoders(checkpoint.model, FEATURE_VERSION), held_out, EvalConfig(anchors=800, seed=1))
+    # 3000 anchors: at 800 the AUC of one model moved 0.549-0.578 with the anchor seed (a fresh
+    # machine's run sat at 0.549 with seed 1), too noisy for a threshold this close to chance.
+    results = evaluate(TorchEncoders(checkpoint.model, FEATURE_VERSION), held_out, EvalConfig(anchors=3000, seed=1))
     assert results["songs"] == 3  # none of them seen in training
     assert results["timing"]["auc"] > 0.55
     assert results["similarity"]["aligned"] > results["similarity"]["shifted"]
