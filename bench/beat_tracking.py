@@ -27,7 +27,7 @@ import mir_eval
 import numpy as np
 import soundfile as sf
 
-from bench.common import BenchError, bench_main, fmt, machine_info, markdown_table, report_header, write_report
+from bench.common import BenchError, BenchUsageError, bench_main, fmt, machine_info, markdown_table, report_header, write_report
 from dance import beats as beat_tracking
 from dance.data.real_music import BEATS_SUFFIXES, read_beats_file
 from dance.data.synth_music import GENRES, synth_track
@@ -198,7 +198,7 @@ def run(config: BeatBenchConfig, out: Path | None, command: str) -> None:
         if config.synthetic:
             songs += synthetic_songs(config.synthetic, config.synthetic_seconds, config.seed, tmp)
         if not songs:
-            raise BenchError("nothing to measure: give --songs DIR and/or --synthetic N")
+            raise BenchUsageError("nothing to measure: give --songs DIR and/or --synthetic N")
         # numba compiles librosa's beat tracker on its first call: not a cost of any one song.
         warm_up = songs[0].audio[: 5 * SR]
         aist_recipe_beats(warm_up)

@@ -42,7 +42,11 @@ WINDOW_ROUND_TRIPS = 3
 
 
 class BenchError(RuntimeError):
-    """A benchmark cannot run (bad option, a service that does not start, every request failing)."""
+    """A benchmark cannot run (a service that does not start, every request failing): exit status 1."""
+
+
+class BenchUsageError(BenchError):
+    """Options that cannot make a benchmark, whatever the machine holds: exit status 2, as argparse's."""
 
 
 # --- report ---------------------------------------------------------------------------------
@@ -120,14 +124,15 @@ def command_line(prog: str, argv: Sequence[str] | None) -> str:
 
 
 def run_cli(prog: str, body: Callable[[], None]) -> int:
-    """Runs ``body``; a BenchError becomes one clear line on stderr and exit status 2. SIGTERM
+    """Runs ``body``; a BenchError becomes one clear line on stderr and exit status 1 (2 for a
+    BenchUsageError). SIGTERM
     unwinds like Ctrl-C, so the services this run started are stopped too."""
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         body()
     except BenchError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
-        return 2
+        return 2 if isinstance(exc, BenchUsageError) else 1
     except KeyboardInterrupt:
         sys.stderr.write(f"{prog}: interrupted\n")
         return 130

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from bench.common import (
     BenchError,
+    BenchUsageError,
     ServiceProcess,
     WindowTiming,
     add_timing_flags,
@@ -74,7 +75,7 @@ def backends(config: FlowBenchConfig) -> list[Backend]:
     if config.raft_small:
         sizes = tuple(s for s in config.sizes if s >= RAFT_MIN_SIDE and s % RAFT_SIDE_MULTIPLE == 0)
         if not sizes:
-            raise BenchError(f"--raft-small needs a size >= {RAFT_MIN_SIDE} divisible by {RAFT_SIDE_MULTIPLE} in --sizes, got {config.sizes}")
+            raise BenchUsageError(f"--raft-small needs a size >= {RAFT_MIN_SIDE} divisible by {RAFT_SIDE_MULTIPLE} in --sizes, got {config.sizes}")
         chosen.append(Backend("raft_small, RANDOM weights (speed only, its flow is noise)", "raft", {"model": "raft_small", "allow_random_weights": True}, sizes))
     return chosen
 

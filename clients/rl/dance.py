@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         metrics = dance(config)
     except (DanceError, ConfigError, MusicError, ServiceError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return 1
     beat = metrics["beat"]
     print(f"wrote {metrics['out']}/dance.mp4, speed.png, metrics.json: beat F1@1/16 {beat['f1_16']:.3f}, BeatAlign {beat['align']:.3f}")
     return 0

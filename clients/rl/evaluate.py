@@ -442,6 +442,10 @@ def main(argv: list[str] | None = None) -> int:
         "--max-seconds must be at least 1" if not config.max_seconds >= 1 else "",
         "--frame-size and --video-size must be at least 16" if min(config.frame_size, config.video_size) < 16 else "",
     ]
+    try:
+        parse_policies(config.policies)
+    except EvaluateError as exc:
+        problems.append(str(exc))
     if any(problems):
         print("error: " + "; ".join(p for p in problems if p), file=sys.stderr)
         return 2
@@ -449,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
         table = evaluate(config)
     except (EvaluateError, DanceError, MediaError, ConfigMismatch, MusicError, MusicLibraryError, ServiceError, StoreError, gym.error.Error) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return 1
     failed = [r["label"] for r in table["rows"] if r["status"] == "failed"]
     print(f"wrote {config.out_dir}/table.md and table.json ({len(table['songs'])} songs)" + (f"; failed: {', '.join(failed)}" if failed else ""))
     return 0

@@ -277,7 +277,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             text = report(probe(model, songs, args.seconds, args.frame_size, args.agent), songs, args.reward_model, args.agent)
     except (MusicLibraryError, ServiceError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return 1
     print(text)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -120,7 +120,7 @@ def make_model(config: TrainConfig, venv: VecEnv, algo: str) -> BaseAlgorithm:
     try:
         return cls(**arguments)
     except TypeError as exc:
-        raise TrainError(f"--hyperparams: {cls.__name__} does not take them as given ({exc})") from exc
+        raise ConfigError(f"--hyperparams: {cls.__name__} does not take them as given ({exc})") from exc
 
 
 def latest_checkpoint(out: Path) -> Path | None:
@@ -374,9 +374,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = config_from_args(args)
         final = train(config, resume=args.resume)
-    except (ConfigError, MusicLibraryError, ServiceError, TrainError) as exc:
+    except ConfigError as exc:  # a bad flag or config key: a usage error, as argparse's own
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except (MusicLibraryError, ServiceError, TrainError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted; continue with --resume (the same --out)", file=sys.stderr)
         return 130

@@ -274,6 +274,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera", default=d.camera, help="AIST camera to select (default: %(default)s)")
     parser.add_argument("--strict", action="store_true", help="fail on malformed names or missing music instead of skipping them")
     args = parser.parse_args(argv)
+    usage = [
+        f"--test-fraction (test_fraction) must be in [0, 1), got {args.test_fraction}" if not 0 <= args.test_fraction < 1 else "",
+        "--backend raft needs weights: give --raft-weights PATH (a state-dict file)" if args.backend == "raft" and not args.raft_weights else "",
+    ]
+    if any(usage):
+        print("error: " + "; ".join(u for u in usage if u), file=sys.stderr)
+        return 2
     config = ExtractConfig(
         corpus=str(args.corpus.resolve()), backend=args.backend, dis_preset=args.preset, dis_finest_scale=args.dis_finest_scale, raft_model=args.raft_model,
         raft_weights=args.raft_weights, raft_updates=args.raft_updates, device=args.device,
@@ -288,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
             manifest = extract(config, args.out)
     except (AistError, StoreError, FlowError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return 1
     n_test = sum(v["split"] == "test" for v in manifest["videos"])
     print(
         f"store {args.out}: {len(manifest['videos'])} videos ({n_test} test), {len(manifest['music'])} songs, "

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import configparser
-import json
 import re
 import sys
 from dataclasses import asdict, dataclass
@@ -261,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         excerpts = build(args.songs, args.out, args.start, args.seconds, args.align, args.max_shift_ms)
     except RealMusicError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return 1
     for e in excerpts:
         print(f"{e.name}: {e.seconds:.0f} s from {e.start:.0f} s, {e.n_beats} beats at {e.bpm:.1f} BPM ({e.reference}), "
               f"phase {e.phase_shift_ms:+.0f} ms{' applied' if e.phase_applied else ''}")

@@ -169,10 +169,15 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed, genres=tuple(g.upper() for g in args.genres),
     )  # fmt: skip
     try:
+        check_config(config)
+    except SynthError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
         plans = build_corpus(args.out, config)
     except (SynthError, ConfigMismatch, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return 1
     print(f"wrote {len(plans)} videos of {config.songs} songs to {args.out}")
     return 0
 

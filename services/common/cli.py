@@ -72,4 +72,4 @@ def serve(app, settings: ServiceSettings) -> None:
 
 def fail(prog: str, message: str) -> typing.NoReturn:
     sys.stderr.write(f"{prog}: error: {message}\n")
-    raise SystemExit(2)
+    raise SystemExit(1)

@@ -7,6 +7,8 @@ from typing import Any
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from dance.flow import BACKENDS as FLOW_BACKENDS
+
 ENV_PREFIX = "FLOWDANCE_"
 
 
@@ -33,4 +35,6 @@ class ServiceSettings(BaseSettings):
     def _queue_holds_a_batch(self) -> "ServiceSettings":
         if self.queue_size < self.max_batch:
             raise ValueError(f"queue_size ({self.queue_size}) must be at least max_batch ({self.max_batch})")
+        if self.flow_backend not in FLOW_BACKENDS:
+            raise ValueError(f"unknown flow backend {self.flow_backend!r}; choose one of {', '.join(FLOW_BACKENDS)}")
         return self

@@ -63,7 +63,7 @@ def test_a_folder_of_songs_with_beats_files(tmp_path):
 def test_errors(tmp_path, capsys):
     assert main(["--speed-seconds", "0"]) == 2
     assert "nothing to measure" in capsys.readouterr().err
-    assert main(["--songs", str(tmp_path), "--speed-seconds", "0"]) == 2
+    assert main(["--songs", str(tmp_path), "--speed-seconds", "0"]) == 1
     assert "no audio file with a .beats or .txt file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--synthetic-seconds", "2"])

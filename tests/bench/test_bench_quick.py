@@ -126,7 +126,7 @@ def test_bad_flags_are_refused_in_words(module, args, message):
 
 def test_missing_model_is_a_clear_error(tmp_path):
     done = _run("bench.reward_load", "--quick", "--model-dir", str(tmp_path), timeout=120)
-    assert done.returncode == 2
+    assert done.returncode == 1
     assert "lacks flow_encoder.onnx, music_encoder.onnx" in done.stderr and "Traceback" not in done.stderr
 
 

@@ -29,5 +29,5 @@ def test_gaps_of_a_copy_and_of_a_shifted_set_are_what_they_were_made_to_be():
 
 
 def test_a_missing_model_folder_is_one_clear_error(tmp_path, capsys):
-    assert main(["--model-dir", str(tmp_path / "none"), "--music", str(tmp_path)]) == 2
+    assert main(["--model-dir", str(tmp_path / "none"), "--music", str(tmp_path)]) == 1
     assert "cannot load the reward model" in capsys.readouterr().err

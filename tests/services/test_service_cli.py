@@ -30,7 +30,7 @@ def test_help_documents_every_setting_as_flag_and_env_var(module, settings_cls):
 
 def test_reward_service_without_a_model_exits_with_a_message_not_a_traceback(tmp_path):
     result = run("services.reward", "--model-dir", str(tmp_path / "none"))
-    assert result.returncode == 2
+    assert result.returncode == 1
     assert "Traceback" not in result.stderr
     assert f"no model at {tmp_path / 'none'}" in result.stderr and "python -m dance.reward.export" in result.stderr
 

@@ -52,11 +52,11 @@ def test_dance_writes_a_playable_mp4_with_sound_a_plot_and_metrics(policy, rewar
 
 def test_bad_inputs_are_reported_without_a_traceback(policy, reward_url, tmp_path, capsys):
     assert dance.main(["--policy", str(tmp_path / "none.zip"), "--audio", "x.wav", "--out", str(tmp_path), "--env", "cartpole",
-                       "--reward-url", reward_url]) == 2
+                       "--reward-url", reward_url]) == 1
     assert "does not exist" in capsys.readouterr().err
     not_audio = tmp_path / "song.wav"
     not_audio.write_text("not a wav")
-    assert dance.main(["--policy", str(policy), "--audio", str(not_audio), "--out", str(tmp_path), "--reward-url", reward_url]) == 2
+    assert dance.main(["--policy", str(policy), "--audio", str(not_audio), "--out", str(tmp_path), "--reward-url", reward_url]) == 1
     err = capsys.readouterr().err
     assert "song.wav" in err and "Traceback" not in err
 
@@ -135,7 +135,7 @@ def test_penalised_steps_are_the_steps_the_env_punished(reward_client, music_dir
 
 def test_photoreal_is_for_the_ur5e_only(policy, reward_url, music_dir, tmp_path, capsys):
     assert dance.main(["--policy", str(policy), "--audio", str(music_dir / "mBR0.wav"), "--out", str(tmp_path),
-                       "--reward-url", reward_url, "--photoreal"]) == 2
+                       "--reward-url", reward_url, "--photoreal"]) == 1
     assert "--photoreal renders the UR5e's meshes" in capsys.readouterr().err
 
 

@@ -228,10 +228,10 @@ def test_cli_help_errors_and_settings_mismatch(evaluated, capsys, unused_port):
         assert flag in text
     assert main(["--policy", "no-equals-sign", "--out", str(config.out_dir.parent / "bad")]) == 2
     assert "METHOD=CKPT" in capsys.readouterr().err
-    assert main(["--reward-url", f"http://127.0.0.1:{unused_port}", "--ready-timeout", "0.3", "--out", str(config.out_dir.parent / "down")]) == 2
+    assert main(["--reward-url", f"http://127.0.0.1:{unused_port}", "--ready-timeout", "0.3", "--out", str(config.out_dir.parent / "down")]) == 1
     err = capsys.readouterr().err
     assert "reward service" in err and "Traceback" not in err
-    assert main(["--max-seconds", "2", "--out", str(config.out_dir), "--reward-url", config.reward_url, "--music", config.music, "--data", config.data]) == 2
+    assert main(["--max-seconds", "2", "--out", str(config.out_dir), "--reward-url", config.reward_url, "--music", config.music, "--data", config.data]) == 1
     assert "max_seconds" in capsys.readouterr().err
 
 

@@ -108,7 +108,7 @@ def test_unclear_booleans_are_refused(capsys):
 def test_a_new_run_refuses_a_folder_that_holds_one(tmp_path, capsys):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.yaml").write_text("env: cartpole\n")
-    assert train.main(["cartpole", "--out", str(tmp_path / "run")]) == 2
+    assert train.main(["cartpole", "--out", str(tmp_path / "run")]) == 1
     err = capsys.readouterr().err
     assert "already holds a run (config.yaml)" in err and "--resume" in err
 
@@ -124,7 +124,7 @@ def test_unreachable_reward_service_gives_a_clear_message(capsys, music_dir, tmp
     url = f"http://127.0.0.1:{unused_port}"
     code = train.main(["cartpole", "--reward-url", url, "--ready-timeout", "0.5", "--music", str(music_dir), "--out", str(tmp_path)])
     err = capsys.readouterr().err
-    assert code == 2
+    assert code == 1
     assert "reward service" in err and url in err and "unreachable" in err and "python -m services.reward" in err
     assert "Traceback" not in err
 
@@ -172,7 +172,7 @@ def test_reward_model_in_process_trains_without_any_service(model_dir, music_dir
     assert TrainConfig.load(out / "config.yaml").reward_model == str(model_dir)
     assert "dance/similarity" in tensorboard_tags(out / "tb")
 
-    assert train.main(["cartpole", "--reward-model", str(tmp_path / "missing"), "--music", str(music_dir), "--out", str(tmp_path / "other")]) == 2
+    assert train.main(["cartpole", "--reward-model", str(tmp_path / "missing"), "--music", str(music_dir), "--out", str(tmp_path / "other")]) == 1
     err = capsys.readouterr().err
     assert "cannot load the reward model" in err and "Traceback" not in err
     with pytest.raises(ConfigError, match="reward_model"):

@@ -169,14 +169,15 @@ def test_cli_help_and_errors(tiny_corpus, tiny_store, tmp_path, capsys):
                  "--device", "--short-side", "--chunk", "--test-fraction", "--seed", "--situation", "--camera",
                  "--strict"):  # fmt: skip
         assert flag in helped.stdout
-    for args, message in [
-        (["--corpus", str(tmp_path / "missing")], "does not exist"),
-        (["--corpus", str(tiny_corpus), "--backend", "raft"], "needs weights"),
-        (["--corpus", str(tiny_corpus), "--out", str(tiny_store), "--short-side", "32"], "other settings"),
-        (["--corpus", str(tiny_corpus), "--test-fraction", "1.5"], "test_fraction"),
+    # 2: the command line is wrong whatever is on disk; 1: the work failed on what it found.
+    for args, message, status in [
+        (["--corpus", str(tmp_path / "missing")], "does not exist", 1),
+        (["--corpus", str(tiny_corpus), "--backend", "raft"], "needs weights", 2),
+        (["--corpus", str(tiny_corpus), "--out", str(tiny_store), "--short-side", "32"], "other settings", 1),
+        (["--corpus", str(tiny_corpus), "--test-fraction", "1.5"], "test_fraction", 2),
     ]:
         code = main(["--out", str(tmp_path / "s"), *args])
-        assert code == 2 and message in capsys.readouterr().err
+        assert code == status and message in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("flow_side", [None, 64])

@@ -61,7 +61,7 @@ def test_rebuild_is_a_no_op_and_other_settings_are_refused(tiny_corpus, tiny_con
     build_corpus(tiny_corpus, tiny_config, progress=False)
     assert {p: p.stat().st_mtime_ns for p in (tiny_corpus / "videos").iterdir()} == before
     code = main(["--out", str(tiny_corpus), "--songs", "2", "--seconds", "6", "--size", "96"])
-    assert code == 2 and "other settings" in capsys.readouterr().err
+    assert code == 1 and "other settings" in capsys.readouterr().err
 
 
 def test_cli_help_and_bad_input(tmp_path, capsys):
