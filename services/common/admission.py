@@ -35,17 +35,25 @@ class Admission:
     def predicted_s(self, rows: int) -> float:
         return (self.in_flight + rows) * self.row_seconds
 
+    def check_door(self) -> None:
+        """QueueFull when even a one-row request would be refused: called before the body is read
+        and decoded, so that under overload a 503 costs the service almost nothing and reaches
+        the client at once, not after the decoding that `admit` needs to count the rows."""
+        if self.in_flight and (self.in_flight + 1 > self.max_rows or self.predicted_s(1) > self.max_delay_s):
+            self._refuse(1)
+
+    def _refuse(self, rows: int) -> None:
+        self._metrics.rejected.labels(self.name).inc()
+        raise QueueFull(
+            f"{self.name} queue is full ({self.in_flight} rows admitted, limit {self.max_rows}; "
+            f"~{self.predicted_s(rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms)"
+        )
+
     @contextmanager
     def admit(self, rows: int) -> Iterator[None]:
         """Holds ``rows`` for the block; QueueFull (answered 503 + Retry-After) when there is no room."""
-        if self.in_flight:
-            predicted = self.predicted_s(rows)
-            if self.in_flight + rows > self.max_rows or predicted > self.max_delay_s:
-                self._metrics.rejected.labels(self.name).inc()
-                raise QueueFull(
-                    f"{self.name} queue is full ({self.in_flight} rows admitted, limit {self.max_rows}; "
-                    f"~{predicted * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms)"
-                )
+        if self.in_flight and (self.in_flight + rows > self.max_rows or self.predicted_s(rows) > self.max_delay_s):
+            self._refuse(rows)
         ahead = self.in_flight + rows
         self.in_flight += rows
         self._metrics.admitted.labels(self.name).set(self.in_flight)

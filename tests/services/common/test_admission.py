@@ -59,3 +59,20 @@ def test_the_row_bound_and_a_failed_request_leave_the_estimate_alone(clock):
                 raise RuntimeError("the model failed")
         assert door.in_flight == 6  # the failed request's rows were given back
     assert door.row_seconds == pytest.approx(0.8 * 0.1 + 0.2 * (50.0 / 6))
+
+
+def test_the_door_check_refuses_before_the_rows_are_known_only_when_one_row_would_be(clock):
+    door = _door(max_delay_s=1.02)
+    door.check_door()  # idle: open
+    with door.admit(4):
+        clock[0] += 0.2  # 0.05 s a row
+    with door.admit(18):
+        # (18 + 1) x 0.05 = 0.95 s: one more row still fits under the 1.02 s bound ...
+        door.check_door()
+        with door.admit(1):
+            # ... and with it in flight, (19 + 1) x 0.05 = 1.0 s still does ...
+            door.check_door()
+            with door.admit(1):
+                # ... but not (20 + 1) x 0.05 = 1.05 s.
+                with pytest.raises(QueueFull, match="~1050 ms of work ahead of 1 more, limit 1020 ms"):
+                    door.check_door()
