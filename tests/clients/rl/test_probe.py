@@ -77,7 +77,7 @@ def test_cli_prints_a_row_per_motion_and_reports_bad_input(model_dir, music_dir,
     for name in probe.dances(BEATS, "cartpole"):
         assert f"| {name} |" in text
     assert "Similarity of the better side on each song" in text
-    assert probe.main(["--reward-model", str(tmp_path), "--music", str(music_dir)]) == 2
+    assert probe.main(["--reward-model", str(tmp_path), "--music", str(music_dir)]) == 1
     err = capsys.readouterr().err
     assert "cannot load the reward model" in err and "Traceback" not in err
 

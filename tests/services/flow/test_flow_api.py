@@ -109,12 +109,13 @@ def test_flow_metrics_and_health(flow_server):
 
 
 def test_reward_service_turns_frames_into_flow_through_the_flow_service(flow_server, model_dir, reference):
-    settings = RewardSettings(model_dir=model_dir, flow_url=flow_server.url, flow_backend="no-such-backend", ort_intra_op_threads=1, log_level="warning")
+    settings = RewardSettings(model_dir=model_dir, flow_url=flow_server.url, flow_backend="raft", ort_intra_op_threads=1, log_level="warning")
     served_before = flow_requests(flow_server.url)
     rng = np.random.default_rng(5)
     a, b = pairs(3, 4)
     windows = rng.standard_normal((4, 2 * reference.window + 1, 35)).astype(np.float32)
-    # A bad local backend name shows that the in-process flow is not built when flow_url is set.
+    # RAFT without weights cannot be built: answering at all shows that the in-process flow is not
+    # built when flow_url is set.
     with ServerThread(create_reward_app(settings)) as running, RewardClient(running.url) as client:
         client.wait_ready(30)
         result = client.reward(frames=np.stack([a, b], axis=1), windows=windows)
