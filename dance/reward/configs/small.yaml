@@ -8,6 +8,11 @@ model:
   flow_gain: 100.0
   cnn_channels: [16, 32, 64, 128]
   window: 60
+  # Each music window's onset, MFCC and chroma standardised over its own frames: recorded songs'
+  # timbre sits a full std away from the synthetic training songs'. With the per-dataset
+  # standardisation alone, scripted CartPole dances on real songs earned more for holding still
+  # than for moving on the beats (the README's "Dancing to real songs").
+  music_norm: window
   music_patch: 11
   d_model: 128
   n_layers: 2
