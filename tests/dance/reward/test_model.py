@@ -49,7 +49,8 @@ def test_flow_is_normalised_to_fractions_of_the_frame_times_the_gain():
 
 
 def test_h_m_is_the_output_at_the_window_centre():
-    config = load_config("small").model
+    # Per-column standardisation only, with its identity statistics: the window goes in as it is.
+    config = dataclasses.replace(load_config("small").model, music_norm="dataset")
     torch.manual_seed(0)
     encoder = build_model(config).music_encoder.eval()
     window = torch.randn(1, 121, 35)
