@@ -16,12 +16,9 @@ import torch
 import torchvision
 from torch import nn
 
-from dance.music import N_CHROMA, N_MFCC
 from dance.reward.config import ModelConfig
+from dance.reward.windows import SIGNAL_COLUMNS
 
-SIGNAL_COLUMNS = slice(0, 1 + N_MFCC + N_CHROMA)
-"""Columns of the music feature that sample a signal (onset strength, MFCC, chroma); the rest mark
-events (onset peaks, beats) as 0/1."""
 WINDOW_SPREAD_FLOOR = 0.25
 """With ``music_norm: window``, a window's spread of a column counts as at least this fraction of
 the column's training-set std, so a near-constant stretch (a held note, silence) is not blown up

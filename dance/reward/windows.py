@@ -37,6 +37,8 @@ def track_windows(features: np.ndarray, w: int, chunk: int) -> Iterator[np.ndarr
 # Columns of the AIST++ feature that mark events (onset peaks, beats) rather than sample a signal:
 # resampled in time they move to the nearest new frame instead of being interpolated away.
 EVENT_COLUMNS = (33, 34)
+SIGNAL_COLUMNS = slice(0, EVENT_COLUMNS[0])
+"""The columns before the events sample a signal: onset strength, MFCC, chroma."""
 
 
 def stretched_music_windows(features: np.ndarray, frames: np.ndarray, w: int, rates: np.ndarray) -> np.ndarray:

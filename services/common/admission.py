@@ -39,10 +39,12 @@ class Admission:
         """QueueFull when even a one-row request would be refused: called before the body is read
         and decoded, so that under overload a 503 costs the service almost nothing and reaches
         the client at once, not after the decoding that `admit` needs to count the rows."""
-        if self.in_flight and (self.in_flight + 1 > self.max_rows or self.predicted_s(1) > self.max_delay_s):
-            self._refuse(1)
+        self._refuse_beyond_room(1)
 
-    def _refuse(self, rows: int) -> None:
+    def _refuse_beyond_room(self, rows: int) -> None:
+        """QueueFull unless ``rows`` more fit: an idle door admits any size."""
+        if not self.in_flight or (self.in_flight + rows <= self.max_rows and self.predicted_s(rows) <= self.max_delay_s):
+            return
         self._metrics.rejected.labels(self.name).inc()
         raise QueueFull(
             f"{self.name} queue is full ({self.in_flight} rows admitted, limit {self.max_rows}; "
@@ -52,8 +54,7 @@ class Admission:
     @contextmanager
     def admit(self, rows: int) -> Iterator[None]:
         """Holds ``rows`` for the block; QueueFull (answered 503 + Retry-After) when there is no room."""
-        if self.in_flight and (self.in_flight + rows > self.max_rows or self.predicted_s(rows) > self.max_delay_s):
-            self._refuse(rows)
+        self._refuse_beyond_room(rows)
         ahead = self.in_flight + rows
         self.in_flight += rows
         self._metrics.admitted.labels(self.name).set(self.in_flight)
