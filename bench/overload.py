@@ -8,22 +8,22 @@ the unloaded p99 at capacity. Then 4x as many for `--overload-s`. Each client se
 request a trainer with `--items` envs sends (frame pairs of `--frame-size` px, track references),
 so the flow backend and both encoders do their real work. A client answered 503 waits
 `--backoff-ms` before its next request (a closed loop that came straight back would measure the
-generator's own CPU on the 2 shared cores, not the service). A probe thread GETs /healthz every
-100 ms throughout. Reports: how fast 503s arrive, the admitted requests' p99 against the unloaded
+generator's own CPU on the 2 shared cores, not the service). A probe on its own connection GETs
+/healthz every 100 ms throughout. The clients are coroutines on one event loop speaking raw
+HTTP/1.1, so the generator costs the shared cores little. Reports: how fast 503s arrive, the admitted requests' p99 against the unloaded
 p99, throughput, and /healthz's latency.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import tempfile
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 from bench.common import (
@@ -53,7 +53,7 @@ class OverloadConfig:
     items: int = 4
     frame_size: int = 64
     backoff_ms: float = 100.0
-    max_delay_ms: float = 1000.0
+    max_delay_ms: float | None = None
     model_dir: str | None = None
 
 
@@ -63,40 +63,71 @@ def _body(track_id: str, frames: int, config: OverloadConfig) -> bytes:
     return codec.encode(request, reward_pb2.RewardRequest, codec.PROTOBUF)
 
 
-def _load(url: str, body: bytes, clients: int, seconds: float, backoff_s: float) -> list[tuple[int, float]]:
-    """(status, seconds) of every request ``clients`` closed-loop clients sent in ``seconds``."""
-    records: list[tuple[int, float]] = []
-    stop = threading.Event()
-
-    def loop() -> None:
-        with httpx.Client(base_url=url, timeout=60, headers={"Content-Type": codec.PROTOBUF}) as http:
-            while not stop.is_set():
-                start = time.perf_counter()
-                try:
-                    status = http.post("/reward", content=body).status_code
-                except httpx.TransportError:
-                    status = -1
-                records.append((status, time.perf_counter() - start))
-                if status == 503:
-                    time.sleep(backoff_s)
-
-    threads = [threading.Thread(target=loop, daemon=True) for _ in range(clients)]
-    for thread in threads:
-        thread.start()
-    time.sleep(seconds)
-    stop.set()
-    for thread in threads:
-        thread.join()
-    return records
+async def _post(stream: tuple[asyncio.StreamReader, asyncio.StreamWriter], head: bytes, body: bytes) -> int:
+    """One keep-alive HTTP/1.1 POST; the status (the answer's body is read and dropped)."""
+    reader, writer = stream
+    writer.write(head + body)
+    status_line = await reader.readline()
+    if not status_line:
+        raise ConnectionError("the service closed the connection")
+    length = 0
+    while (line := await reader.readline()) not in (b"\r\n", b""):
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            length = int(value)
+    await reader.readexactly(length)
+    return int(status_line.split()[1])
 
 
-def _probe_health(url: str, stop: threading.Event, out: list[float]) -> None:
-    with httpx.Client(base_url=url, timeout=30) as http:
-        while not stop.is_set():
+async def _client(port: int, head: bytes, body: bytes, until: float, backoff_s: float, records: list[tuple[int, float]]) -> None:
+    stream = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        while time.perf_counter() < until:
             start = time.perf_counter()
-            http.get("/healthz")
+            try:
+                status = await _post(stream, head, body)
+            except (ConnectionError, asyncio.IncompleteReadError):
+                status = -1
+                stream[1].close()
+                stream = await asyncio.open_connection("127.0.0.1", port)
+            records.append((status, time.perf_counter() - start))
+            if status == 503:
+                await asyncio.sleep(backoff_s)
+    finally:
+        stream[1].close()
+
+
+async def _probe_health(port: int, until: float, out: list[float]) -> None:
+    stream = await asyncio.open_connection("127.0.0.1", port)
+    head = b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
+    try:
+        while time.perf_counter() < until:
+            start = time.perf_counter()
+            await _post(stream, head, b"")
             out.append(time.perf_counter() - start)
-            time.sleep(HEALTH_EVERY_S)
+            await asyncio.sleep(HEALTH_EVERY_S)
+    finally:
+        stream[1].close()
+
+
+def _load(url: str, body: bytes, clients: int, seconds: float, backoff_s: float) -> tuple[list[tuple[int, float]], list[float]]:
+    """(status, seconds) of every request ``clients`` closed-loop clients sent in ``seconds``, and
+    the seconds of each /healthz probe meanwhile.
+
+    One thread and raw keep-alive HTTP/1.1 on an event loop, like wrk: a client thread per
+    connection (httpx) spent the shared cores on the GIL, and a thread answered waited for it, so
+    the figures measured the load generator as much as the service."""
+    port = int(url.rsplit(":", 1)[1])
+    head = f"POST /reward HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {codec.PROTOBUF}\r\nContent-Length: {len(body)}\r\n\r\n".encode()
+    records: list[tuple[int, float]] = []
+    probe: list[float] = []
+
+    async def main() -> None:
+        until = time.perf_counter() + seconds
+        await asyncio.gather(_probe_health(port, until, probe), *(_client(port, head, body, until, backoff_s, records) for _ in range(clients)))
+
+    asyncio.run(main())
+    return records, probe
 
 
 def _ms(values: Sequence[float], q: float) -> str:
@@ -108,7 +139,9 @@ def run(config: OverloadConfig, out: Path | None, command: str) -> None:
     with tempfile.TemporaryDirectory(prefix="flowdance-overload-") as work:
         folder = Path(work)
         model = ensure_model(Path(config.model_dir) if config.model_dir else None, folder)
-        settings = {"model_dir": str(model), "max_delay_ms": config.max_delay_ms, "ort_intra_op_threads": 1}
+        settings = {"model_dir": str(model), "ort_intra_op_threads": 1}
+        if config.max_delay_ms is not None:
+            settings["max_delay_ms"] = config.max_delay_ms
         with ServiceProcess("services.reward", settings, folder / "reward.log", env={"OMP_NUM_THREADS": "1", "FLOWDANCE_CACHE_DIR": str(folder / "cache")}) as url:
             with RewardClient(url) as client:
                 track = client.register_track(write_song(folder))
@@ -118,13 +151,7 @@ def run(config: OverloadConfig, out: Path | None, command: str) -> None:
             health: dict[str, list[float]] = {}
             results = {}
             for label, clients, seconds in (("capacity", config.capacity, config.capacity_s), (f"{config.factor}x overload", config.capacity * config.factor, config.overload_s)):
-                probe: list[float] = []
-                stop = threading.Event()
-                prober = threading.Thread(target=_probe_health, args=(url, stop, probe), daemon=True)
-                prober.start()
-                records = _load(url, body, clients, seconds, config.backoff_ms / 1000)
-                stop.set()
-                prober.join()
+                records, probe = _load(url, body, clients, seconds, config.backoff_ms / 1000)
                 ok = [s for status, s in records if status == 200]
                 shed = [s for status, s in records if status == 503]
                 other = sum(1 for status, _ in records if status not in (200, 503))
@@ -157,7 +184,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[OverloadConfig, Path | None]
     parser.add_argument("--items", type=int, default=defaults.items, help="frame pairs per request (default %(default)s)")
     parser.add_argument("--frame-size", type=int, default=defaults.frame_size, help="frame side in px (default %(default)s)")
     parser.add_argument("--backoff-ms", type=float, default=defaults.backoff_ms, help="a client's pause after a 503 (default %(default)s)")
-    parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission bound (default %(default)s)")
+    parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission bound (default: the service's own default)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
     parser.add_argument("--quick", action="store_true", help="4 clients at capacity for 3 s, 4x for 5 s")
     parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")

@@ -8,7 +8,11 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from starlette.requests import Request
+from starlette.types import ASGIApp, Receive, Scope, Send
+
 from services.common.batcher import QueueFull
+from services.common.errors import error_response
 from services.common.metrics import ServiceMetrics
 
 # Weight of the newest request in the running estimate of the seconds one row takes.
@@ -69,3 +73,27 @@ class Admission:
             if completed:
                 sample = (time.monotonic() - started) / ahead
                 self.row_seconds = sample if self.row_seconds == 0.0 else (1 - EWMA_WEIGHT) * self.row_seconds + EWMA_WEIGHT * sample
+
+
+class Door:
+    """Plain ASGI middleware that refuses a POST to a guarded path with 503 + Retry-After when its
+    admission has no room even for one row, before routing, dependencies or reading the body: under
+    overload a refusal then costs the service about what an HTTP parse does.
+
+    ``doors`` (path -> Admission) is read on every request, so an app can fill it in its lifespan.
+    """
+
+    def __init__(self, app: ASGIApp, doors: dict[str, Admission], retry_after_s: int) -> None:
+        self.app = app
+        self.doors = doors
+        self._headers = {"Retry-After": str(retry_after_s)}
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        admission = self.doors.get(scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
+        if admission is not None:
+            try:
+                admission.check_door()
+            except QueueFull as exc:
+                response = error_response(Request(scope), 503, f"busy, retry later: {exc}", self._headers)
+                return await response(scope, receive, send)
+        await self.app(scope, receive, send)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 
@@ -10,6 +11,7 @@ from fastapi.responses import Response
 from google.protobuf.message import Message
 
 from services.common import openapi
+from services.common.admission import Door
 from services.common.auth import BearerAuth
 from services.common.batcher import QueueFull
 from services.common.errors import ApiError, error_response, install_error_handlers
@@ -18,6 +20,7 @@ from services.common.health import router as health_router
 from services.common.metrics import ServiceMetrics
 from services.common.offload import Offload
 from services.common.settings import ServiceSettings
+from services.common.threads import worker_pool
 
 
 def service_app(
@@ -29,10 +32,13 @@ def service_app(
     messages: list[type[Message]],
 ) -> FastAPI:
     """A FastAPI app with state.settings, state.metrics, state.readiness, state.offload (body
-    decoding and encoding off the event loop) and the health router."""
+    decoding and encoding off the event loop), state.doors (path -> Admission checked before a POST
+    is routed, services.common.admission.Door) and the health router."""
 
     @asynccontextmanager
     async def with_offload(app: FastAPI) -> AsyncIterator[None]:
+        # asyncio.to_thread's work (decoding, resizing, audio) on threads that yield to the loop.
+        asyncio.get_running_loop().set_default_executor(worker_pool("flowdance-worker"))
         app.state.offload.start()
         try:
             async with lifespan(app):
@@ -52,6 +58,9 @@ def service_app(
         headers = {"Retry-After": str(settings.retry_after_s)}
         return error_response(request, 503, f"busy, retry later: {exc}", headers)
 
+    # Innermost of the middlewares, so that auth answers first and the metrics count its refusals.
+    app.state.doors = {}
+    app.add_middleware(Door, doors=app.state.doors, retry_after_s=settings.retry_after_s)
     if settings.api_key:
         app.add_middleware(BearerAuth, api_key=settings.api_key)
     # Added last, so outermost: it also counts the answers of the auth middleware.
@@ -61,7 +70,7 @@ def service_app(
     return app
 
 
-def require_ready(request: Request) -> None:
+async def require_ready(request: Request) -> None:
     """Dependency of the work endpoints: 503 with Retry-After until the service is warmed up."""
     readiness: Readiness = request.app.state.readiness
     if not readiness.serving:

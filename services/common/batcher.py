@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common.metrics import ServiceMetrics
+from services.common.threads import yield_to_event_loop
 
 BatchFn = Callable[[np.ndarray], tuple[np.ndarray, ...]]
 
@@ -126,6 +127,7 @@ class MicroBatcher:
             return batch
 
     def _work(self) -> None:
+        yield_to_event_loop()
         while (batch := self._take_batch()) is not None:
             started = time.monotonic()
             for job in batch:

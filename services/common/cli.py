@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import types
@@ -67,6 +68,11 @@ def serve(app, settings: ServiceSettings) -> None:
     import torch
 
     torch.set_num_threads(settings.torch_threads)
+    # A full collection walks the ~230k objects that torch, onnxruntime and librosa create on import:
+    # ~180 ms during which the event loop answers nothing (the /healthz stalls under load). Frozen,
+    # they are never walked again; only objects made while serving are.
+    gc.collect()
+    gc.freeze()
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level)
 
 

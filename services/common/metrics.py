@@ -7,7 +7,7 @@ import time
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-from starlette.middleware.base import BaseHTTPMiddleware, RequestResponseEndpoint
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.common.errors import error_response, log
 
@@ -44,25 +44,38 @@ class ServiceMetrics:
         app.add_middleware(_RequestMetrics, metrics=self)
 
 
-class _RequestMetrics(BaseHTTPMiddleware):
-    def __init__(self, app, metrics: ServiceMetrics) -> None:
-        super().__init__(app)
+class _RequestMetrics:
+    """Plain ASGI (BaseHTTPMiddleware would cost every request a task and a stream hand-off)."""
+
+    def __init__(self, app: ASGIApp, metrics: ServiceMetrics) -> None:
+        self.app = app
         self.metrics = metrics
 
-    async def dispatch(self, request: Request, call_next: RequestResponseEndpoint) -> Response:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
         start = time.perf_counter()
+        status = 500
+        started = False
+
+        async def send_and_note(message: Message) -> None:
+            nonlocal status, started
+            if message["type"] == "http.response.start":
+                status, started = message["status"], True
+            await send(message)
+
         try:
-            response = await call_next(request)
+            await self.app(scope, receive, send_and_note)
         except Exception:
             # Answered here rather than by Starlette's last-resort handler, which re-raises and so
             # closes the client's keep-alive connection, and which this counter would never see.
-            log.exception("unhandled error on %s %s", request.method, request.url.path)
-            response = error_response(request, 500, "internal error (the service log has the details); please report it")
-        route = request.scope.get("route")
-        endpoint = getattr(route, "path", "unmatched")
-        status = str(response.status_code)
-        self.metrics.requests.labels(endpoint, request.method, status).inc()
-        if response.status_code >= 400:
-            self.metrics.failures.labels(endpoint, status).inc()
+            log.exception("unhandled error on %s %s", scope["method"], scope["path"])
+            status = 500
+            if not started:
+                await error_response(Request(scope), 500, "internal error (the service log has the details); please report it")(scope, receive, send)
+        # The router writes the matched route into this same scope.
+        endpoint = getattr(scope.get("route"), "path", "unmatched")
+        self.metrics.requests.labels(endpoint, scope["method"], str(status)).inc()
+        if status >= 400:
+            self.metrics.failures.labels(endpoint, str(status)).inc()
         self.metrics.request_seconds.labels(endpoint).observe(time.perf_counter() - start)
-        return response

@@ -33,6 +33,7 @@ def create_app(settings: RewardSettings | None = None, encoders: OnnxEncoders | 
     async def lifespan(app: FastAPI):
         service = RewardService(encoders or build_encoders(settings), settings, app.state.metrics, app.state.readiness)
         app.state.service = service
+        app.state.doors["/reward"] = service.admission
         service.start()
 
         async def warm_up() -> None:

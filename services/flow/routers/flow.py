@@ -30,7 +30,6 @@ async def flow(request: Request) -> Response:
     settings = request.app.state.settings
     offload = request.app.state.offload
     estimator = request.app.state.estimator
-    request.app.state.admission.check_door()
     body, media = await read_body(request, settings.max_body_bytes)
     values = await offload.decode(body, flow_pb2.FlowRequest, media)
     dtype = values.get("dtype") or "float32"

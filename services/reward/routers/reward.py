@@ -29,7 +29,6 @@ async def reward(request: Request) -> Response:
     service = request.app.state.service
     offload = request.app.state.offload
     settings = service.settings
-    service.admission.check_door()
     body, media = await read_body(request, settings.max_body_bytes)
     values = await offload.decode(body, reward_pb2.RewardRequest, media)
     query = parse_reward_query(values, window=service.encoders.info.window, max_items=settings.queue_size, check_size=service.flow.check_size)

@@ -337,11 +337,14 @@ def test_requests_beyond_the_admitted_rows_get_503_with_retry_after_at_the_door_
         blocker.start()
         wait_for_metric(running.url, "flowdance_admitted_items", 2, model="reward")
         refused = [httpx.post(f"{running.url}/reward", json=_good(), timeout=30) for _ in range(5)]
+        # A body that decoding would answer 400 gets the 503 too: the door does not read bodies.
+        refused.append(httpx.post(f"{running.url}/reward", content=b"\xff not protobuf", headers={"Content-Type": codec.PROTOBUF}, timeout=30))
         for response in refused:
             assert response.status_code == 503 and response.headers["retry-after"] == "2"
-            assert "reward queue is full (2 rows admitted, limit 2" in response.json()["message"]
+            media = codec.media_type(response.headers["content-type"])
+            assert "reward queue is full (2 rows admitted, limit 2" in codec.decode(response.content, common_pb2.Error, media)["message"]
         # Refused before any work: nothing but the first request's rows reached an encoder.
-        assert metric(running.url, "flowdance_queue_rejections_total", model="reward") == 5
+        assert metric(running.url, "flowdance_queue_rejections_total", model="reward") == 6
         assert metric(running.url, "flowdance_pending_items", model="music_encoder") == 0
         encoders.hold.set()
         blocker.join()
