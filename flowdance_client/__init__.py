@@ -6,5 +6,6 @@ generated protobuf messages. Needs only httpx, numpy and protobuf (``pip install
 
 from flowdance_client.api import RewardResult, RewardScorer, ServiceError, ServiceUnavailable, TrackInfo
 from flowdance_client.clients import FlowClient, RewardClient
+from flowdance_client.streams import FrameStreams
 
-__all__ = ["FlowClient", "RewardClient", "RewardResult", "RewardScorer", "ServiceError", "ServiceUnavailable", "TrackInfo"]
+__all__ = ["FlowClient", "FrameStreams", "RewardClient", "RewardResult", "RewardScorer", "ServiceError", "ServiceUnavailable", "TrackInfo"]

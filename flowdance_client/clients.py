@@ -241,6 +241,36 @@ class RewardClient(_ServiceClient):
         return RewardResult(**{name: reply.get(name) for name in ("similarity", "z_flow", "z_music", "h_flow", "h_music")})
 
 
+    def stream_step(
+        self,
+        stream_ids: list[str],
+        frames: np.ndarray,
+        *,
+        previous: np.ndarray | None = None,
+        previous_rows: list[int] | None = None,
+        windows: np.ndarray | None = None,
+        track_ids: list[str] | None = None,
+        track_frames: np.ndarray | list[int] | None = None,
+    ) -> RewardResult:
+        """One step of N frame streams (POST /streams): ``frames`` uint8 (N, H, W, 3), the new frame
+        of each of ``stream_ids``; ``previous`` (M, H, W, 3) the frames before it for the rows
+        ``previous_rows``, where the service may not hold them. Music as for `reward`. A stream the
+        service does not hold raises ServiceError 409; `flowdance_client.streams.FrameStreams`
+        handles that (and the bookkeeping)."""
+        values: dict[str, Any] = {"stream_ids": list(stream_ids), "frames": np.ascontiguousarray(frames, dtype=np.uint8)}
+        if previous is not None and len(previous):
+            values["previous"] = np.ascontiguousarray(previous, dtype=np.uint8)
+            values["previous_rows"] = np.asarray(previous_rows, dtype=np.int64)
+        if windows is not None:
+            values["windows"] = np.asarray(windows, dtype=np.float32)
+        if track_ids is not None:
+            values["track_ids"] = list(track_ids)
+        if track_frames is not None:
+            values["track_frames"] = np.asarray(track_frames, dtype=np.int64)
+        reply = self._track_call(list(track_ids or []), lambda: self._post("/streams", values, reward_pb2.StreamRequest, reward_pb2.RewardResponse))
+        return RewardResult(similarity=reply["similarity"])
+
+
 class FlowClient(_ServiceClient):
     """Client of ``python -m services.flow``."""
 

@@ -4,8 +4,10 @@ Workers only simulate and render; the reward client and the music library live h
 process (docs/internals.md, pitfalls: no model in forked workers). Each env reports its frame, its ``(track_id,
 music_frame)`` and its ``penalty`` / ``reward_scale`` in ``info``; this wrapper
 
-- sends the frame pairs (previous, current) of all envs with their track references in **one**
-  ``/reward`` request (or, with a flow client, their flows computed by the flow service),
+- sends the current frames of all envs with their track references in **one** ``/streams``
+  request (the service keeps each env's previous frame; `flowdance_client.FrameStreams`), or the
+  frame pairs (previous, current) in one ``/reward`` request (the in-process model, or
+  ``streams=False``), or, with a flow client, their flows computed by the flow service,
 - turns the cosine similarity ``s`` into the reward ``reward_scale * (s + 1) / 2 + penalty``,
 - and builds the observations ``[h^m_t ; s_t]``.
 
@@ -24,7 +26,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from clients.rl.music_library import MusicLibrary
-from flowdance_client import FlowClient, RewardScorer
+from flowdance_client import FlowClient, FrameStreams, RewardClient, RewardScorer
 
 
 def dance_reward(similarity: np.ndarray, reward_scale: np.ndarray, penalty: np.ndarray) -> np.ndarray:
@@ -77,25 +79,30 @@ class DanceRewardVecEnv(DancerVecEnv):
     float32. Each step's info gains ``dance``: ``{"similarity", "penalty", "reward_scale"}``.
     """
 
-    def __init__(self, venv: VecEnv, client: RewardScorer, library: MusicLibrary, flow_client: FlowClient | None = None):
+    def __init__(self, venv: VecEnv, client: RewardScorer, library: MusicLibrary, flow_client: FlowClient | None = None, streams: bool = True):
+        """``streams``: with a `RewardClient` (and no flow client), send each frame once over
+        POST /streams instead of frame pairs over POST /reward (half the bytes per step)."""
         super().__init__(venv, library.embedding_dim)
         self.client = client
         self.flow_client = flow_client
         self.library = library
+        self.streams = FrameStreams(client, venv.num_envs) if streams and isinstance(client, RewardClient) and flow_client is None else None
 
     def reset(self) -> np.ndarray:
         states = self.venv.reset()
         infos = list(self.venv.reset_infos)
         self._remember_frames(infos)
+        if self.streams is not None:
+            self.streams.start(range(self.num_envs), self._previous_frames)
         return self._observe(states, infos)
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         states, dones, infos, previous, frames = self._step_frame_pairs()
-        similarity = self.similarity(
-            np.stack([previous, frames], axis=1),
-            [info["track_id"] for info in infos],
-            [info["music_frame"] for info in infos],
-        )
+        track_ids, music_frames = [info["track_id"] for info in infos], [info["music_frame"] for info in infos]
+        if self.streams is not None:
+            similarity = np.asarray(self.streams.reward(frames, track_ids=track_ids, track_frames=music_frames).similarity, dtype=np.float64)
+        else:
+            similarity = self.similarity(np.stack([previous, frames], axis=1), track_ids, music_frames)
         scale = np.array([info["reward_scale"] for info in infos], dtype=np.float64)
         penalty = np.array([info["penalty"] for info in infos], dtype=np.float64)
         rewards = dance_reward(similarity, scale, penalty)
@@ -110,6 +117,9 @@ class DanceRewardVecEnv(DancerVecEnv):
                     terminal_state = infos[i]["terminal_observation"][None]
                     infos[i]["terminal_observation"] = self._observe(terminal_state, [infos[i]])[0]
         self._remember_frames(next_infos)
+        if self.streams is not None and dones.any():
+            restarted = np.flatnonzero(dones)
+            self.streams.start(restarted, self._previous_frames[restarted])
         return self._observe(states, next_infos), rewards, dones, infos
 
     def similarity(self, frame_pairs: np.ndarray, track_ids: list[str], music_frames: list[int]) -> np.ndarray:

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from flowdance_client.proto import common_pb2 as flowdance__client_dot_proto_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n#flowdance_client/proto/reward.proto\x12\tflowdance\x1a#flowdance_client/proto/common.proto\"\xe3\x01\n\rRewardRequest\x12#\n\x08\x66rames_a\x18\x01 \x01(\x0b\x32\x11.flowdance.Tensor\x12#\n\x08\x66rames_b\x18\x02 \x01(\x0b\x32\x11.flowdance.Tensor\x12 \n\x05\x66lows\x18\x03 \x01(\x0b\x32\x11.flowdance.Tensor\x12\"\n\x07windows\x18\x04 \x01(\x0b\x32\x11.flowdance.Tensor\x12\x11\n\ttrack_ids\x18\x05 \x03(\t\x12\x14\n\x0ctrack_frames\x18\x06 \x03(\x03\x12\x19\n\x11return_embeddings\x18\x07 \x01(\x08\"\xc5\x01\n\x0eRewardResponse\x12%\n\nsimilarity\x18\x01 \x01(\x0b\x32\x11.flowdance.Tensor\x12!\n\x06z_flow\x18\x02 \x01(\x0b\x32\x11.flowdance.Tensor\x12\"\n\x07z_music\x18\x03 \x01(\x0b\x32\x11.flowdance.Tensor\x12!\n\x06h_flow\x18\x04 \x01(\x0b\x32\x11.flowdance.Tensor\x12\"\n\x07h_music\x18\x05 \x01(\x0b\x32\x11.flowdance.Tensor\".\n\x0bTrackUpload\x12\r\n\x05\x61udio\x18\x01 \x01(\x0c\x12\x10\n\x08\x66ilename\x18\x02 \x01(\t\"\xb7\x01\n\tTrackInfo\x12\x10\n\x08track_id\x18\x01 \x01(\t\x12\x0e\n\x06\x66rames\x18\x02 \x01(\x03\x12\x0b\n\x03\x62pm\x18\x03 \x01(\x01\x12\r\n\x05\x62\x65\x61ts\x18\x04 \x03(\x03\x12\x0b\n\x03\x66ps\x18\x05 \x01(\x01\x12\r\n\x05peaks\x18\x06 \x03(\x03\x12\x10\n\x08\x66ilename\x18\x07 \x01(\t\x12\x17\n\x0f\x66\x65\x61ture_version\x18\x08 \x01(\t\x12%\n\nembeddings\x18\t \x01(\x0b\x32\x11.flowdance.Tensorb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n#flowdance_client/proto/reward.proto\x12\tflowdance\x1a#flowdance_client/proto/common.proto\"\xe3\x01\n\rRewardRequest\x12#\n\x08\x66rames_a\x18\x01 \x01(\x0b\x32\x11.flowdance.Tensor\x12#\n\x08\x66rames_b\x18\x02 \x01(\x0b\x32\x11.flowdance.Tensor\x12 \n\x05\x66lows\x18\x03 \x01(\x0b\x32\x11.flowdance.Tensor\x12\"\n\x07windows\x18\x04 \x01(\x0b\x32\x11.flowdance.Tensor\x12\x11\n\ttrack_ids\x18\x05 \x03(\t\x12\x14\n\x0ctrack_frames\x18\x06 \x03(\x03\x12\x19\n\x11return_embeddings\x18\x07 \x01(\x08\"\xc5\x01\n\x0eRewardResponse\x12%\n\nsimilarity\x18\x01 \x01(\x0b\x32\x11.flowdance.Tensor\x12!\n\x06z_flow\x18\x02 \x01(\x0b\x32\x11.flowdance.Tensor\x12\"\n\x07z_music\x18\x03 \x01(\x0b\x32\x11.flowdance.Tensor\x12!\n\x06h_flow\x18\x04 \x01(\x0b\x32\x11.flowdance.Tensor\x12\"\n\x07h_music\x18\x05 \x01(\x0b\x32\x11.flowdance.Tensor\"\xcf\x01\n\rStreamRequest\x12\x12\n\nstream_ids\x18\x01 \x03(\t\x12!\n\x06\x66rames\x18\x02 \x01(\x0b\x32\x11.flowdance.Tensor\x12#\n\x08previous\x18\x03 \x01(\x0b\x32\x11.flowdance.Tensor\x12\x15\n\rprevious_rows\x18\x04 \x03(\x03\x12\"\n\x07windows\x18\x05 \x01(\x0b\x32\x11.flowdance.Tensor\x12\x11\n\ttrack_ids\x18\x06 \x03(\t\x12\x14\n\x0ctrack_frames\x18\x07 \x03(\x03\".\n\x0bTrackUpload\x12\r\n\x05\x61udio\x18\x01 \x01(\x0c\x12\x10\n\x08\x66ilename\x18\x02 \x01(\t\"\xb7\x01\n\tTrackInfo\x12\x10\n\x08track_id\x18\x01 \x01(\t\x12\x0e\n\x06\x66rames\x18\x02 \x01(\x03\x12\x0b\n\x03\x62pm\x18\x03 \x01(\x01\x12\r\n\x05\x62\x65\x61ts\x18\x04 \x03(\x03\x12\x0b\n\x03\x66ps\x18\x05 \x01(\x01\x12\r\n\x05peaks\x18\x06 \x03(\x03\x12\x10\n\x08\x66ilename\x18\x07 \x01(\t\x12\x17\n\x0f\x66\x65\x61ture_version\x18\x08 \x01(\t\x12%\n\nembeddings\x18\t \x01(\x0b\x32\x11.flowdance.Tensorb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -36,8 +36,10 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_REWARDREQUEST']._serialized_end=315
   _globals['_REWARDRESPONSE']._serialized_start=318
   _globals['_REWARDRESPONSE']._serialized_end=515
-  _globals['_TRACKUPLOAD']._serialized_start=517
-  _globals['_TRACKUPLOAD']._serialized_end=563
-  _globals['_TRACKINFO']._serialized_start=566
-  _globals['_TRACKINFO']._serialized_end=749
+  _globals['_STREAMREQUEST']._serialized_start=518
+  _globals['_STREAMREQUEST']._serialized_end=725
+  _globals['_TRACKUPLOAD']._serialized_start=727
+  _globals['_TRACKUPLOAD']._serialized_end=773
+  _globals['_TRACKINFO']._serialized_start=776
+  _globals['_TRACKINFO']._serialized_end=959
 # @@protoc_insertion_point(module_scope)

@@ -39,6 +39,24 @@ class RewardResponse(_message.Message):
     h_music: _common_pb2.Tensor
     def __init__(self, similarity: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., z_flow: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., z_music: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., h_flow: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., h_music: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ...) -> None: ...
 
+class StreamRequest(_message.Message):
+    __slots__ = ("stream_ids", "frames", "previous", "previous_rows", "windows", "track_ids", "track_frames")
+    STREAM_IDS_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    PREVIOUS_FIELD_NUMBER: _ClassVar[int]
+    PREVIOUS_ROWS_FIELD_NUMBER: _ClassVar[int]
+    WINDOWS_FIELD_NUMBER: _ClassVar[int]
+    TRACK_IDS_FIELD_NUMBER: _ClassVar[int]
+    TRACK_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    stream_ids: _containers.RepeatedScalarFieldContainer[str]
+    frames: _common_pb2.Tensor
+    previous: _common_pb2.Tensor
+    previous_rows: _containers.RepeatedScalarFieldContainer[int]
+    windows: _common_pb2.Tensor
+    track_ids: _containers.RepeatedScalarFieldContainer[str]
+    track_frames: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, stream_ids: _Optional[_Iterable[str]] = ..., frames: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., previous: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., previous_rows: _Optional[_Iterable[int]] = ..., windows: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., track_ids: _Optional[_Iterable[str]] = ..., track_frames: _Optional[_Iterable[int]] = ...) -> None: ...
+
 class TrackUpload(_message.Message):
     __slots__ = ("audio", "filename")
     AUDIO_FIELD_NUMBER: _ClassVar[int]

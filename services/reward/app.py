@@ -12,6 +12,7 @@ from dance.reward.runtime import OnnxEncoders
 from flowdance_client.proto import reward_pb2
 from services.common.app import service_app
 from services.reward.routers import reward as reward_router
+from services.reward.routers import streams as streams_router
 from services.reward.routers import tracks as tracks_router
 from services.reward.service import RemoteFlow, RewardService
 from services.reward.settings import RewardSettings
@@ -33,7 +34,7 @@ def create_app(settings: RewardSettings | None = None, encoders: OnnxEncoders | 
     async def lifespan(app: FastAPI):
         service = RewardService(encoders or build_encoders(settings), settings, app.state.metrics, app.state.readiness)
         app.state.service = service
-        app.state.doors["/reward"] = service.admission
+        app.state.doors["/reward"] = app.state.doors["/streams"] = service.admission
         service.start()
 
         async def warm_up() -> None:
@@ -60,8 +61,9 @@ def create_app(settings: RewardSettings | None = None, encoders: OnnxEncoders | 
         "a cache of registered music tracks with their per-frame embeddings.",
         settings=settings,
         lifespan=lifespan,
-        messages=[reward_pb2.RewardRequest, reward_pb2.RewardResponse, reward_pb2.TrackUpload, reward_pb2.TrackInfo],
+        messages=[reward_pb2.RewardRequest, reward_pb2.RewardResponse, reward_pb2.StreamRequest, reward_pb2.TrackUpload, reward_pb2.TrackInfo],
     )
     app.include_router(reward_router.router)
     app.include_router(tracks_router.router)
+    app.include_router(streams_router.router)
     return app

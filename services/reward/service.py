@@ -26,6 +26,7 @@ from services.common.metrics import ServiceMetrics
 from services.common.validation import SizeCheck
 from services.reward.query import RewardQuery
 from services.reward.settings import RewardSettings
+from services.reward.streams import StreamStore
 from services.reward.tracks import TrackCache, TrackStore
 from services.reward.upload import decode_audio, safe_filename
 
@@ -107,6 +108,7 @@ class RewardService:
         self.music_encoder = MicroBatcher("music_encoder", encoders.encode_music, **batching)
         self.admission = Admission("reward", max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics)
         self.tracks = TrackCache(settings.track_cache_size, int(settings.track_cache_mb * MIB))
+        self.streams = StreamStore(settings.stream_slots, int(settings.stream_cache_mb * MIB), settings.stream_ttl_s)
         self.store = TrackStore(settings.track_store / encoders.fingerprint, int(settings.track_store_mb * MIB)) if settings.track_store else None
         self._registering = 0
         self._metrics = metrics
@@ -143,6 +145,10 @@ class RewardService:
     def _count_cache(self) -> None:
         self._metrics.cache_entries.labels("tracks_memory").set(len(self.tracks))
         self._metrics.cache_bytes.labels("tracks_memory").set(self.tracks.nbytes)
+
+    def count_streams(self) -> None:
+        self._metrics.cache_entries.labels("streams").set(len(self.streams))
+        self._metrics.cache_bytes.labels("streams").set(self.streams.nbytes)
 
     def _count_store(self) -> None:
         entries, size = self.store.usage()

@@ -207,7 +207,8 @@ def test_env_steps_quick(model_dir, tmp_path):
     assert [(r["agent"], r["mode"]) for r in rows] == [
         ("cartpole", "simulator alone"),
         ("cartpole", "in-process reward"),
-        ("cartpole", "services: reward (flow inside)"),
+        ("cartpole", "services: reward, frame streams"),
+        ("cartpole", "services: reward, frame pairs"),
         ("cartpole", "services: flow + reward"),
     ]
     alone = _positive(rows[0]["env steps/s"])

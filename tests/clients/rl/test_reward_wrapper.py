@@ -51,12 +51,14 @@ def test_library_refuses_a_folder_without_audio(tmp_path):
         audio_files(tmp_path / "missing")
 
 
-def test_one_request_per_step_and_rewards_are_the_service_answer_plus_penalties(library, reward_url, reward_client):
-    venv = DanceRewardVecEnv(make_venv(library), reward_client, library)
+@pytest.mark.parametrize("streams", [True, False], ids=["frame streams", "frame pairs"])
+def test_one_request_per_step_and_rewards_are_the_service_answer_plus_penalties(library, reward_url, reward_client, streams):
+    venv = DanceRewardVecEnv(make_venv(library), reward_client, library, streams=streams)
+    route = "/streams" if streams else "/reward"
     obs = venv.reset()
     assert obs.shape == (N_ENVS, 512 + 5) and obs.dtype == np.float32
     previous = np.stack([info["frame"] for info in venv.venv.reset_infos])
-    before = requests_served(reward_url, "/reward")
+    before = requests_served(reward_url, route)
     steps = 6
     for step in range(steps):
         actions = np.array([step % 2, 1, 0])
@@ -74,8 +76,8 @@ def test_one_request_per_step_and_rewards_are_the_service_answer_plus_penalties(
             np.testing.assert_array_equal(obs[i, :512], library.tracks[track_ids[i]].embeddings[music_frames[i]])
             np.testing.assert_array_equal(obs[i, 512:], venv.venv.envs[i].unwrapped._observation())
         previous = frames
-    # The wrapper's requests, minus the test's own second opinions.
-    assert requests_served(reward_url, "/reward") - before == 2 * steps
+    # The wrapper's requests (with frame pairs, plus the test's own second opinions).
+    assert requests_served(reward_url, route) - before == (steps if streams else 2 * steps)
 
 
 def test_leaving_the_view_costs_one_and_the_next_episode_starts_with_its_own_music(library, reward_client):
@@ -91,16 +93,23 @@ def test_leaving_the_view_costs_one_and_the_next_episode_starts_with_its_own_mus
     restart = venv.venv.reset_infos[0]
     np.testing.assert_array_equal(obs[0, :512], library.tracks[restart["track_id"]].embeddings[restart["music_frame"]])
     assert abs(obs[0, 512]) < 0.1  # the new episode's cart is back at the centre
+    # The next step's reward is that of (the new episode's first frame, its next frame), not of
+    # the terminal frame: the frame stream restarted with the episode.
+    first = np.stack([venv.venv.reset_infos[0]["frame"], infos[1]["frame"]])
+    obs, rewards, dones, infos = venv.step(np.array([1, 0]))
+    frames = np.stack([info["frame"] for info in infos])
+    answer = reward_client.reward(frames=np.stack([first, frames], 1), track_ids=[i["track_id"] for i in infos], track_frames=[i["music_frame"] for i in infos]).similarity
+    np.testing.assert_allclose([info["dance"]["similarity"] for info in infos], answer, atol=1e-6)
 
 
 def test_subprocess_envs_with_one_client_in_the_main_process(library, reward_url, reward_client):
     venv = DanceRewardVecEnv(make_venv(library, n_envs=2, vec_cls=SubprocVecEnv), reward_client, library)
     try:
         venv.reset()
-        before = requests_served(reward_url, "/reward")
+        before = requests_served(reward_url, "/streams")
         for _ in range(4):
             obs, rewards, dones, infos = venv.step(np.array([0, 1]))
-        assert requests_served(reward_url, "/reward") - before == 4
+        assert requests_served(reward_url, "/streams") - before == 4
         assert obs.shape == (2, 517) and np.isfinite(rewards).all()
     finally:
         venv.close()

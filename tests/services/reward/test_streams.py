@@ -1,0 +1,168 @@
+"""Frame streams over real HTTP: POST /streams scores (stream's last frame, new frame) exactly as
+POST /reward scores the pair, recovers from a lost stream, and stays bounded."""
+
+from __future__ import annotations
+
+import re
+
+import httpx
+import numpy as np
+import pytest
+
+from flowdance_client import FrameStreams, RewardClient, ServiceError, codec
+from flowdance_client.proto import common_pb2, reward_pb2
+from services.common.server import ServerThread
+from services.reward.app import create_app
+from services.reward.streams import StreamStore, UnknownStreams
+from tests.services.reward.test_reward_api import settings_for
+
+SIZE = 32
+
+
+def _frames(n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (n, SIZE, SIZE, 3), dtype=np.uint8)
+
+
+def _moving(steps: int, n: int) -> list[np.ndarray]:
+    """A textured square per env sliding right 2 px a step: frames with real motion between them."""
+    base = _frames(n, 0)
+    return [np.roll(base, 2 * t, axis=2) for t in range(steps)]
+
+
+@pytest.fixture(scope="module")
+def server(model_dir):
+    with ServerThread(create_app(settings_for(model_dir, stream_slots=3, stream_ttl_s=600.0))) as running:
+        with RewardClient(running.url) as client:
+            client.wait_ready(60)
+        yield running
+
+
+@pytest.fixture(scope="module")
+def track(server, wav):
+    with RewardClient(server.url) as client:
+        return client.register_track(wav)
+
+
+def _music(track, n: int, t: int) -> dict:
+    return {"track_ids": [track.track_id] * n, "track_frames": np.arange(n) + 10 * t}
+
+
+def test_a_stream_step_scores_what_the_frame_pair_scores(server, track):
+    frames = _moving(4, 2)
+    with RewardClient(server.url) as client:
+        streams = FrameStreams(client, 2)
+        streams.start(range(2), frames[0])
+        for t in range(1, 4):
+            got = streams.reward(frames[t], **_music(track, 2, t)).similarity
+            # The same pair through POST /reward, the route that gets both frames.
+            expected = client.reward(frames=np.stack([frames[t - 1], frames[t]], 1), **_music(track, 2, t)).similarity
+            np.testing.assert_allclose(got, expected, atol=1e-6)
+        assert streams.resent_steps == 0
+
+
+def test_an_unknown_stream_is_a_409_that_changes_nothing_and_the_previous_frame_fixes_it(server, track):
+    frames = _moving(2, 1)
+    with RewardClient(server.url) as client:
+        with pytest.raises(ServiceError, match="unknown stream.*never-seen") as refused:
+            client.stream_step(["never-seen"], frames[1], **_music(track, 1, 0))
+        assert refused.value.status == 409
+        given = client.stream_step(["never-seen"], frames[1], previous=frames[0], previous_rows=[0], **_music(track, 1, 0)).similarity
+        expected = client.reward(frames=np.stack([frames[0], frames[1]], 1), **_music(track, 1, 0)).similarity
+        np.testing.assert_allclose(given, expected, atol=1e-6)
+        # Now the service holds frames[1] as the stream's last frame: a still frame scores like a still pair.
+        still = client.stream_step(["never-seen"], frames[1], **_music(track, 1, 1)).similarity
+        np.testing.assert_allclose(still, client.reward(frames=np.stack([frames[1], frames[1]], 1), **_music(track, 1, 1)).similarity, atol=1e-6)
+
+
+def test_streams_survive_a_restarted_service(model_dir, wav):
+    frames = _moving(3, 2)
+    settings = settings_for(model_dir)
+    with ServerThread(create_app(settings)) as first:
+        client = RewardClient(first.url)
+        client.wait_ready(60)
+        track = client.register_track(wav)
+        streams = FrameStreams(client, 2)
+        streams.start(range(2), frames[0])
+        streams.reward(frames[1], **_music(track, 2, 1))
+        port = first.port
+        client.close()
+    # The same port, a new process state: no streams, no tracks.
+    with ServerThread(create_app(settings), port=port) as second:
+        with RewardClient(second.url) as client:
+            client.wait_ready(60)
+            client.register_track(wav)
+            streams.client = client
+            got = streams.reward(frames[2], **_music(track, 2, 2)).similarity
+            expected = client.reward(frames=np.stack([frames[1], frames[2]], 1), **_music(track, 2, 2)).similarity
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+    assert streams.resent_steps == 1
+
+
+def test_the_fourth_stream_evicts_the_least_recently_used_of_three(server, track):
+    frames = _frames(1, 1)
+    with RewardClient(server.url) as client:
+        for sid in ("e-a", "e-b", "e-c", "e-d"):
+            client.stream_step([sid], frames, previous=frames, previous_rows=[0], **_music(track, 1, 0))
+        client.stream_step(["e-d"], frames, **_music(track, 1, 0))  # still held
+        with pytest.raises(ServiceError, match="unknown stream.*e-a"):
+            client.stream_step(["e-a"], frames, **_music(track, 1, 0))
+        text = httpx.get(f"{server.url}/metrics").text
+        assert re.search(r'^flowdance_cache_entries\{cache="streams"\} 3\.0$', text, re.M)
+        assert re.search(rf'^flowdance_cache_bytes\{{cache="streams"\}} {3 * SIZE * SIZE * 3}\.0$', text, re.M)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda v: v.update(stream_ids=["x", "x"]), "appears more than once"),
+        (lambda v: v.update(stream_ids=["x"]), "stream_ids has 1 ids but frames has 2"),
+        (lambda v: v.update(stream_ids=["x" * 65, "y"]), "stream ids need 1 to 64"),
+        (lambda v: v.update(previous_rows=np.array([0, 0])), "distinct rows"),
+        (lambda v: v.update(previous_rows=np.array([0, 5])), r"distinct rows in \[0, 2\)"),
+        (lambda v: v.update(previous=np.zeros((2, SIZE, SIZE, 3), np.float32)), "previous must be uint8"),
+        (lambda v: v.update(frames=np.zeros((2, SIZE, SIZE), np.uint8)), "frames must be uint8 RGB"),
+        (lambda v: v.pop("previous"), "no previous frames were given"),
+    ],
+)
+def test_malformed_stream_steps_are_422_naming_the_field(server, track, change, message):
+    values = {"stream_ids": ["x", "y"], "frames": _frames(2, 3), "previous": _frames(2, 4), "previous_rows": np.array([0, 1]), **_music(track, 2, 0)}
+    change(values)
+    body = codec.encode(values, reward_pb2.StreamRequest, codec.PROTOBUF)
+    response = httpx.post(f"{server.url}/streams", content=body, headers={"Content-Type": codec.PROTOBUF})
+    assert response.status_code == 422
+    assert re.search(message, codec.decode(response.content, common_pb2.Error, codec.PROTOBUF)["message"])
+
+
+def test_a_stream_step_sends_half_the_bytes_of_frame_pairs(track):
+    frames = _frames(8, 5)
+    music = _music(track, 8, 0)
+    step = codec.encode({"stream_ids": [f"s-{i}" for i in range(8)], "frames": frames, **music}, reward_pb2.StreamRequest, codec.PROTOBUF)
+    pairs = codec.encode({"frames_a": frames, "frames_b": frames, **music}, reward_pb2.RewardRequest, codec.PROTOBUF)
+    assert len(step) < 0.55 * len(pairs)
+
+
+def test_the_store_expires_streams_unused_for_the_ttl(monkeypatch):
+    now = [0.0]
+    monkeypatch.setattr("services.reward.streams.time.monotonic", lambda: now[0])
+    store = StreamStore(capacity=10, max_bytes=10**6, ttl_s=5.0)
+    frame = np.zeros((1, 4, 4, 3), np.uint8)
+    store.advance(["old"], frame)
+    now[0] = 3.0
+    store.advance(["new"], frame + 1)
+    now[0] = 6.0  # "old" unused for 6 s > 5, "new" for 3 s
+    with pytest.raises(UnknownStreams) as missing:
+        store.previous(["old", "new"], frame, {})
+    assert missing.value.stream_ids == ["old"]
+    assert len(store) == 1 and store.nbytes == 48
+    np.testing.assert_array_equal(store.previous(["new"], frame, {}), frame + 1)
+
+
+def test_the_store_drops_the_least_recently_used_beyond_its_bytes():
+    store = StreamStore(capacity=10, max_bytes=100, ttl_s=60.0)
+    frames = np.zeros((3, 4, 4, 3), np.uint8)  # 48 bytes each: two fit in 100
+    store.advance(["a", "b"], frames[:2])
+    store.advance(["a"], frames[:1])  # a used last, so b goes first
+    store.advance(["c"], frames[:1])
+    assert store.nbytes == 96 and len(store) == 2
+    with pytest.raises(UnknownStreams, match="b"):
+        store.previous(["b"], frames[:1], {})
