@@ -39,8 +39,15 @@ class MicroBatcher:
     rows wait at a time; beyond that ``run`` raises QueueFull instead of building a backlog.
     """
 
-    def __init__(self, name: str, fn: BatchFn, *, max_batch: int, max_wait_ms: float, queue_size: int, metrics: ServiceMetrics) -> None:
+    def __init__(
+        self, name: str, fn: BatchFn, *, max_batch: int, max_wait_ms: float, queue_size: int, metrics: ServiceMetrics, upstream: Callable[[], int] | None = None
+    ) -> None:
+        """``upstream``: how many rows are on their way (e.g. admitted at the service's door and not
+        yet answered). A batch waits for more rows only while fewer than that are queued: a lone
+        client's rows run at once instead of waiting ``max_wait_ms`` for company that is not coming.
+        None: always wait."""
         self.name = name
+        self._upstream = upstream
         self._fn = fn
         self.max_batch = max_batch
         self._max_wait = max_wait_ms / 1000.0
@@ -106,7 +113,7 @@ class MicroBatcher:
             if not self._queue:
                 return None
             deadline = self._queue[0].enqueued + self._max_wait
-            while self._pending < self.max_batch and not self._stopping:
+            while self._pending < self.max_batch and not self._stopping and (self._upstream is None or self._pending < self._upstream()):
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     break

@@ -3,6 +3,7 @@ in-process flow."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -18,13 +19,16 @@ class FlowEstimator:
     """Frame pairs -> flow on one worker thread (backends such as DIS keep per-instance state that
     must not be used from two threads at once)."""
 
-    def __init__(self, backend: str, options: dict[str, Any], *, max_batch: int, max_wait_ms: float, queue_size: int) -> None:
-        """Builds a first backend now (FlowError for a bad name or options); work starts with start()."""
+    def __init__(
+        self, backend: str, options: dict[str, Any], *, max_batch: int, max_wait_ms: float, queue_size: int, upstream: Callable[[], int] | None = None
+    ) -> None:
+        """Builds a first backend now (FlowError for a bad name or options); work starts with
+        start(). ``upstream``: as for MicroBatcher."""
         self._backend = get_backend(backend, **options)
         # The backend's own size rule (DIS crashes on some sizes), checked before anything is queued.
         self.check_size = getattr(self._backend, "check_size", None)
         self.description = f"flow backend {backend} {options or ''}".strip()
-        self._batching = {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "queue_size": queue_size}
+        self._batching = {"max_batch": max_batch, "max_wait_ms": max_wait_ms, "queue_size": queue_size, "upstream": upstream}
         self._batcher: MicroBatcher | None = None
 
     def _estimate(self, pairs: np.ndarray) -> tuple[np.ndarray]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -22,7 +23,7 @@ def create_app(settings: FlowSettings | None = None, estimator: FlowEstimator | 
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        runtime = estimator or build_estimator(settings)
+        runtime = estimator or build_estimator(settings, upstream=lambda: app.state.admission.in_flight)
         app.state.estimator = runtime
         runtime.start(app.state.metrics)
         try:
@@ -45,12 +46,14 @@ def create_app(settings: FlowSettings | None = None, estimator: FlowEstimator | 
     return app
 
 
-def build_estimator(settings: FlowSettings) -> FlowEstimator:
-    """The estimator the settings describe; raises dance.flow.FlowError for a bad backend."""
+def build_estimator(settings: FlowSettings, upstream: Callable[[], int] | None = None) -> FlowEstimator:
+    """The estimator the settings describe; raises dance.flow.FlowError for a bad backend.
+    ``upstream``: rows admitted and not yet answered (batches wait only while more may come)."""
     return FlowEstimator(
         settings.flow_backend,
         settings.flow_options,
         max_batch=settings.max_batch,
         max_wait_ms=settings.max_wait_ms,
         queue_size=settings.queue_size,
+        upstream=upstream,
     )

@@ -103,10 +103,11 @@ class RewardService:
     def __init__(self, encoders: OnnxEncoders, settings: RewardSettings, metrics: ServiceMetrics, readiness: Readiness) -> None:
         self.encoders = encoders
         self.settings = settings
-        batching = {"max_batch": settings.max_batch, "max_wait_ms": settings.max_wait_ms, "queue_size": settings.queue_size, "metrics": metrics}
-        self.flow_encoder = MicroBatcher("flow_encoder", encoders.encode_flow, **batching)
-        self.music_encoder = MicroBatcher("music_encoder", encoders.encode_music, **batching)
         self.admission = Admission("reward", max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics)
+        # A batch waits for more rows only while other admitted requests could bring them.
+        batching = {"max_batch": settings.max_batch, "max_wait_ms": settings.max_wait_ms, "queue_size": settings.queue_size, "upstream": self._admitted_rows}
+        self.flow_encoder = MicroBatcher("flow_encoder", encoders.encode_flow, metrics=metrics, **batching)
+        self.music_encoder = MicroBatcher("music_encoder", encoders.encode_music, metrics=metrics, **batching)
         self.tracks = TrackCache(settings.track_cache_size, int(settings.track_cache_mb * MIB))
         self.streams = StreamStore(settings.stream_slots, int(settings.stream_cache_mb * MIB), settings.stream_ttl_s)
         self.store = TrackStore(settings.track_store / encoders.fingerprint, int(settings.track_store_mb * MIB)) if settings.track_store else None
@@ -116,7 +117,10 @@ class RewardService:
         if settings.flow_url:
             self.flow: FlowEstimator | RemoteFlow = RemoteFlow(settings.flow_url, settings.api_key, settings.flow_wait_s, settings.flow_check_s, readiness, settings.retry_after_s)
         else:
-            self.flow = FlowEstimator(settings.flow_backend, settings.flow_options, max_batch=settings.max_batch, max_wait_ms=settings.max_wait_ms, queue_size=settings.queue_size)
+            self.flow = FlowEstimator(settings.flow_backend, settings.flow_options, **batching)
+
+    def _admitted_rows(self) -> int:
+        return self.admission.in_flight
 
     def describe(self) -> str:
         store = f"; tracks stored in {self.store.folder}" if self.store else ""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -97,3 +98,29 @@ def test_a_failing_batch_fails_its_callers_and_the_worker_lives_on():
         batcher.run_sync(np.full((1, 1), np.nan))
     np.testing.assert_array_equal(batcher.run_sync(np.ones((1, 1)))[0], [[2.0]])
     batcher.stop()
+
+
+def test_a_lone_job_runs_at_once_when_nothing_else_is_on_its_way():
+    # Max wait 2 s: a batch that waited for company would take at least that long.
+    batcher = make(Recorder(), max_wait_ms=2000.0, upstream=lambda: 3)
+    start = time.monotonic()
+    doubled, _ = batcher.run_sync(np.ones((3, 2)))
+    lone = time.monotonic() - start
+    batcher.stop()
+    np.testing.assert_array_equal(doubled, np.full((3, 2), 2.0))
+    assert lone < 1.0
+
+
+def test_a_job_waits_for_rows_still_on_their_way_and_batches_with_them():
+    fn = Recorder()
+    on_the_way = [5]  # this job's 3 rows and another caller's 2, admitted but not yet queued
+    batcher = make(fn, max_wait_ms=5000.0, upstream=lambda: on_the_way[0])
+    first = []
+    waiter = threading.Thread(target=lambda: first.append(batcher.run_sync(np.ones((3, 2)))))
+    waiter.start()
+    time.sleep(0.3)
+    assert not first and fn.shapes == []  # still waiting for the other 2 rows
+    batcher.run_sync(np.zeros((2, 2)))
+    waiter.join()
+    batcher.stop()
+    assert fn.shapes == [(5, 2)]  # one execution for both callers
