@@ -46,6 +46,29 @@ class RewardResult:
     h_music: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class RewardModelInfo:
+    """Which reward model export scores: ``fingerprint`` (a hash of its two ONNX files) names it;
+    ``providers`` are the onnxruntime execution providers its sessions actually run on."""
+
+    fingerprint: str
+    config_name: str
+    feature_version: str
+    window: int
+    input_size: int
+    embed_dim: int
+    providers: tuple[str, ...] = ()
+    trained: str = "unknown"
+
+    @classmethod
+    def from_values(cls, values: dict) -> RewardModelInfo:
+        return cls(
+            fingerprint=values.get("fingerprint", ""), config_name=values.get("config_name", ""), feature_version=values.get("feature_version", ""),
+            window=int(values.get("window", 0)), input_size=int(values.get("input_size", 0)), embed_dim=int(values.get("embed_dim", 0)),
+            providers=tuple(values.get("providers", ())), trained=values.get("trained", "unknown"),
+        )
+
+
 class RewardScorer(Protocol):
     """Something that scores dance rewards: the reward service's client, or a model in this process.
     Failures are `ServiceError` either way."""
@@ -58,6 +81,10 @@ class RewardScorer(Protocol):
     def __enter__(self) -> RewardScorer: ...
 
     def __exit__(self, *exc_info: object) -> None: ...
+
+    def model_info(self) -> RewardModelInfo:
+        """Which export scores (its fingerprint names it)."""
+        ...
 
     def register_track(self, path: str | Path) -> TrackInfo:
         """Registers an audio file once; its music embeddings are computed then."""

@@ -20,7 +20,7 @@ import numpy as np
 from google.protobuf.message import Message
 
 from flowdance_client import codec
-from flowdance_client.api import RewardResult, ServiceError, ServiceUnavailable, TrackInfo
+from flowdance_client.api import RewardModelInfo, RewardResult, ServiceError, ServiceUnavailable, TrackInfo
 from flowdance_client.proto import common_pb2, flow_pb2, reward_pb2
 
 PROTOCOLS = {"protobuf": codec.PROTOBUF, "json": codec.JSON}
@@ -173,6 +173,10 @@ class RewardClient(_ServiceClient):
         # What this client registered, so that a service that lost its tracks (restarted without
         # a track store) gets them again instead of failing the caller with 404.
         self._uploads: dict[str, dict[str, Any]] = {}
+
+    def model_info(self) -> RewardModelInfo:
+        """Which export the service runs (GET /model)."""
+        return RewardModelInfo.from_values(self._decode(self._call("GET", "/model"), reward_pb2.ModelInfo))
 
     def register_track(self, path: str | Path) -> TrackInfo:
         """Uploads an audio file; the server computes its features and music embeddings once."""

@@ -26,6 +26,7 @@ from clients.rl.envs import UR5E_ID, resolve_env_id
 from clients.rl.l1_flow_reward import RawMusicPolicy
 from clients.rl.local_reward import reward_scorer
 from clients.rl.media import plot_speed, write_video
+from clients.rl.model_identity import model_mismatch
 from clients.rl.rollouts import DanceError, find_run_config, load_policy, perform, run_folder
 from dance.music import MusicError, music_features
 from flowdance_client import ServiceError
@@ -80,6 +81,10 @@ def dance(config: DanceConfig) -> dict[str, Any]:
     api_key = service_api_key(config.api_key)
     with reward_scorer(config.reward_model, config.reward_url, api_key) as client:
         client.wait_ready(timeout=config.ready_timeout)
+        if run is None or run.reward != "l1-flow":
+            problem = model_mismatch(run_folder(policy_path), client.model_info(), f"policy {policy_path}")
+            if problem:
+                raise DanceError(problem)
         performance = perform(
             policy, env_id, config.audio, client=client, frame_size=frame_size, video_size=config.video_size,
             seed=config.seed, deterministic=config.deterministic,

@@ -41,14 +41,15 @@ from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance
 from clients.rl.local_reward import reward_scorer
 from clients.rl.media import MediaError, cut_song, hstack_videos, labelled, write_video
+from clients.rl.model_identity import model_mismatch
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
-from clients.rl.rollouts import DanceError, Performance, find_run_config, load_policy, perform
+from clients.rl.rollouts import DanceError, Performance, find_run_config, load_policy, perform, run_folder
 from clients.rl.table import METHOD_LABELS, TableRow, dataset_rows, markdown_table, paper_rows, row, score_record
 from dance.data.real_music import RealMusicError, beats_file_for, read_beats_file
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
 from dance.music import AUDIO_SUFFIXES, N_FEATURES, MusicError, MusicFeatures, music_features
 from dance.reward.preprocess import prepare_flow
-from flowdance_client import FlowClient, RewardScorer, ServiceError
+from flowdance_client import FlowClient, RewardModelInfo, RewardScorer, ServiceError
 
 CONFIG_FILE = "evaluate_config.json"
 BUILTIN_METHODS = ("bpm", "random")
@@ -356,6 +357,21 @@ def method_rows(method: Method, records: Sequence[dict[str, Any]], songs: Sequen
     return rows
 
 
+def check_policy_models(methods: Sequence[Method], info: RewardModelInfo) -> None:
+    """DanceError before any dance when a policy's run recorded another reward model than ``info``
+    (w/o RM policies hear raw music features, so any model scores them)."""
+    for method in methods:
+        if method.checkpoint is None:
+            continue
+        run = run_folder(method.checkpoint)
+        config = find_run_config(method.checkpoint)
+        if config is not None and config.reward == "l1-flow":
+            continue
+        problem = model_mismatch(run, info, f"policy {method.name}={method.checkpoint}")
+        if problem:
+            raise DanceError(problem)
+
+
 def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     """Perform, score and write ``table.md`` / ``table.json`` (and videos); returns the JSON table."""
     methods = ordered_methods(parse_policies(config.policies))
@@ -370,6 +386,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
             client.wait_ready(timeout=config.ready_timeout)
             if flow_client is not None:
                 flow_client.wait_ready(timeout=config.ready_timeout)
+            check_policy_models(methods, client.model_info())
             evaluation = Evaluation(config, client, flow_client, progress=progress)
             songs = evaluation.songs()
             results = evaluation.run(methods, songs)

@@ -21,7 +21,7 @@ from dance.music import MusicError, MusicFeatures, music_features
 from dance.reward.preprocess import prepare_flow
 from dance.reward.runtime import ModelError, OnnxEncoders, ScoreError, Track, UnknownTrack, similarity, track_id, track_rows
 from dance.reward.windows import track_windows
-from flowdance_client import RewardClient, RewardResult, RewardScorer, ServiceError, TrackInfo
+from flowdance_client import RewardClient, RewardModelInfo, RewardResult, RewardScorer, ServiceError, TrackInfo
 
 MUSIC_CHUNK = 64
 """Music windows encoded per ONNX run when a track is registered."""
@@ -55,6 +55,9 @@ class LocalRewardModel:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
+
+    def model_info(self) -> RewardModelInfo:
+        return RewardModelInfo.from_values(self.encoders.identity())
 
     def register_track(self, path: str | Path) -> TrackInfo:
         """Features of the audio file and the music encoder's h^m, z^m for every frame (once per content)."""

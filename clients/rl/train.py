@@ -38,6 +38,7 @@ from clients.rl.config import CONFIG_FILE, PRESETS, UR5E_RECOVERY_STARTS, Config
 from clients.rl.envs import SHORT_NAMES, UR5E_ID, make_dance_env, resolve_env_id
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
 from clients.rl.local_reward import reward_scorer
+from clients.rl.model_identity import model_mismatch, record_model
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_wrapper import DanceRewardVecEnv
 from clients.rl.validation import ValidationCallback, validation_tracks
@@ -217,6 +218,13 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         raise TrainError(f"nothing to resume: no checkpoints in {out / 'checkpoints'}")
     torch.set_num_threads(config.torch_threads)
     client, flow = connect(config)
+    model_info = client.model_info()
+    if resume:
+        problem = model_mismatch(out, model_info, f"the run in {out}")
+        if problem:
+            client.close()
+            raise TrainError(problem)
+    record_model(out, model_info, config.reward_model or config.reward_url)
     library = load_library(config, client)
     venv = make_vec_env(config, library, client, flow)
     try:

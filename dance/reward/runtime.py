@@ -12,6 +12,7 @@ import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -150,8 +151,22 @@ class OnnxEncoders:
         digest = hashlib.sha256()
         for path in paths.values():
             digest.update(path.read_bytes())
-        # Names this export's embeddings: stored tracks of another model must not be served.
+        # Names this export's embeddings: stored tracks of another model must not be served, and a
+        # policy trained on one model's h^m must not be fed another's.
         self.fingerprint = digest.hexdigest()[:16]
+        # What onnxruntime runs on, which may be less than what was asked for (a CUDA provider
+        # whose libraries are missing falls back to the CPU).
+        self.active_providers = list(self._flow.get_providers())
+
+    def identity(self) -> dict[str, Any]:
+        """The export's identity, as GET /model and `LocalRewardModel.model_info` give it
+        (the fields of flowdance.ModelInfo)."""
+        info = self.info
+        return {
+            "fingerprint": self.fingerprint, "config_name": info.config_name, "feature_version": info.feature_version,
+            "window": info.window, "input_size": info.input_size, "embed_dim": info.embed_dim,
+            "providers": self.active_providers, "trained": info.trained,
+        }
 
     def encode_flow(self, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """float32 (N, 2, S, S) prepared flow -> h (N, D), z (N, D)."""

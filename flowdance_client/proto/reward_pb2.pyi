@@ -86,3 +86,23 @@ class TrackInfo(_message.Message):
     feature_version: str
     embeddings: _common_pb2.Tensor
     def __init__(self, track_id: _Optional[str] = ..., frames: _Optional[int] = ..., bpm: _Optional[float] = ..., beats: _Optional[_Iterable[int]] = ..., fps: _Optional[float] = ..., peaks: _Optional[_Iterable[int]] = ..., filename: _Optional[str] = ..., feature_version: _Optional[str] = ..., embeddings: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ...) -> None: ...
+
+class ModelInfo(_message.Message):
+    __slots__ = ("fingerprint", "config_name", "feature_version", "window", "input_size", "embed_dim", "providers", "trained")
+    FINGERPRINT_FIELD_NUMBER: _ClassVar[int]
+    CONFIG_NAME_FIELD_NUMBER: _ClassVar[int]
+    FEATURE_VERSION_FIELD_NUMBER: _ClassVar[int]
+    WINDOW_FIELD_NUMBER: _ClassVar[int]
+    INPUT_SIZE_FIELD_NUMBER: _ClassVar[int]
+    EMBED_DIM_FIELD_NUMBER: _ClassVar[int]
+    PROVIDERS_FIELD_NUMBER: _ClassVar[int]
+    TRAINED_FIELD_NUMBER: _ClassVar[int]
+    fingerprint: str
+    config_name: str
+    feature_version: str
+    window: int
+    input_size: int
+    embed_dim: int
+    providers: _containers.RepeatedScalarFieldContainer[str]
+    trained: str
+    def __init__(self, fingerprint: _Optional[str] = ..., config_name: _Optional[str] = ..., feature_version: _Optional[str] = ..., window: _Optional[int] = ..., input_size: _Optional[int] = ..., embed_dim: _Optional[int] = ..., providers: _Optional[_Iterable[str]] = ..., trained: _Optional[str] = ...) -> None: ...

@@ -11,6 +11,7 @@ from fastapi import FastAPI
 from dance.reward.runtime import OnnxEncoders
 from flowdance_client.proto import reward_pb2
 from services.common.app import service_app
+from services.reward.routers import model as model_router
 from services.reward.routers import reward as reward_router
 from services.reward.routers import streams as streams_router
 from services.reward.routers import tracks as tracks_router
@@ -61,9 +62,10 @@ def create_app(settings: RewardSettings | None = None, encoders: OnnxEncoders | 
         "a cache of registered music tracks with their per-frame embeddings.",
         settings=settings,
         lifespan=lifespan,
-        messages=[reward_pb2.RewardRequest, reward_pb2.RewardResponse, reward_pb2.StreamRequest, reward_pb2.TrackUpload, reward_pb2.TrackInfo],
+        messages=[reward_pb2.RewardRequest, reward_pb2.RewardResponse, reward_pb2.StreamRequest, reward_pb2.TrackUpload, reward_pb2.TrackInfo, reward_pb2.ModelInfo],
     )
     app.include_router(reward_router.router)
     app.include_router(tracks_router.router)
     app.include_router(streams_router.router)
+    app.include_router(model_router.router)
     return app

@@ -124,7 +124,8 @@ class RewardService:
 
     def describe(self) -> str:
         store = f"; tracks stored in {self.store.folder}" if self.store else ""
-        return f"{self.encoders.info.describe()} on {self.encoders.providers[0]}; {self.flow.description}{store}"
+        providers = ", ".join(self.encoders.active_providers)
+        return f"{self.encoders.info.describe()} (fingerprint {self.encoders.fingerprint}) on {providers}; {self.flow.description}{store}"
 
     def start(self) -> None:
         self.flow_encoder.start()
