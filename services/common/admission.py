@@ -4,6 +4,8 @@ waiting longer than a bound."""
 
 from __future__ import annotations
 
+import functools
+import re
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -81,6 +83,8 @@ class Door:
     overload a refusal then costs the service about what an HTTP parse does.
 
     ``doors`` (path -> Admission) is read on every request, so an app can fill it in its lifespan.
+    A path may be a template whose ``{name}`` parts match one path segment each, as in a route
+    (``/v2/models/{model}/infer``); exact paths are looked up first.
     """
 
     def __init__(self, app: ASGIApp, doors: dict[str, Admission], retry_after_s: int) -> None:
@@ -89,7 +93,7 @@ class Door:
         self._headers = {"Retry-After": str(retry_after_s)}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        admission = self.doors.get(scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
+        admission = door_for(self.doors, scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
         if admission is not None:
             try:
                 admission.check_door()
@@ -97,3 +101,20 @@ class Door:
                 response = error_response(Request(scope), 503, f"busy, retry later: {exc}", self._headers)
                 return await response(scope, receive, send)
         await self.app(scope, receive, send)
+
+
+@functools.lru_cache(maxsize=64)
+def _template(path: str) -> re.Pattern[str]:
+    """The regex of a path template: each ``{name}`` matches one non-empty segment."""
+    return re.compile("".join("[^/]+" if part.startswith("{") else re.escape(part) for part in re.split(r"(\{[^}/]*\})", path)))
+
+
+def door_for(doors: dict[str, Admission], path: str) -> Admission | None:
+    """The admission guarding ``path``: its exact entry, else the first template that matches it."""
+    admission = doors.get(path)
+    if admission is not None:
+        return admission
+    for template, candidate in doors.items():
+        if "{" in template and _template(template).fullmatch(path):
+            return candidate
+    return None

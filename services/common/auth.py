@@ -1,4 +1,4 @@
-"""Optional bearer-token auth: off unless an API key is configured; /healthz stays open."""
+"""Optional bearer-token auth: off unless an API key is configured; the liveness paths stay open."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from services.common.errors import error_response
 
-OPEN_PATHS = frozenset({"/healthz"})
+# Liveness probes carry no credentials; /v2/health/live is the Open Inference Protocol's /healthz.
+OPEN_PATHS = frozenset({"/healthz", "/v2/health/live"})
 
 
 class BearerAuth:

@@ -6,7 +6,7 @@ import logging
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import Response
+from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from flowdance_client import codec
@@ -36,7 +36,20 @@ def reply_media(request: Request) -> str:
     return codec.JSON
 
 
+# Routes of the Open Inference Protocol (KServe v2, services.reward.routers.v2) answer errors as
+# its spec says, {"error": message} in JSON, which is what tritonclient and KServe clients read.
+INFERENCE_PROTOCOL_PREFIX = "/v2"
+
+
+def speaks_inference_protocol(path: str) -> bool:
+    return path == INFERENCE_PROTOCOL_PREFIX or path.startswith(INFERENCE_PROTOCOL_PREFIX + "/")
+
+
 def error_response(request: Request, status: int, message: str, headers: dict[str, str] | None = None) -> Response:
+    """The error in the form the path's protocol has: flowdance.Error, or {"error"} under /v2. Also
+    used by the ASGI middlewares (auth, the door, metrics), so every refusal of a path has one form."""
+    if speaks_inference_protocol(request.scope["path"]):
+        return JSONResponse({"error": message}, status_code=status, headers=headers)
     media = reply_media(request)
     body = codec.encode({"status": status, "message": message}, common_pb2.Error, media)
     return Response(body, status_code=status, media_type=media, headers=headers)
@@ -63,10 +76,11 @@ def install_error_handlers(app: FastAPI) -> None:
 
 
 
-async def read_body(request: Request, limit: int, accepted: tuple[str, ...] = codec.MEDIA_TYPES) -> tuple[bytes, str]:
-    """The request body and its media type: 415 for a type not in ``accepted``, 413 over ``limit`` bytes."""
+async def read_body(request: Request, limit: int, accepted: tuple[str, ...] | None = codec.MEDIA_TYPES) -> tuple[bytes, str]:
+    """The request body and its media type: 415 for a type not in ``accepted`` (None: any type),
+    413 over ``limit`` bytes."""
     media = codec.media_type(request.headers.get("content-type"))
-    if media not in accepted:
+    if accepted is not None and media not in accepted:
         raise ApiError(
             415, f"unsupported Content-Type {media or '(none)'!r}; send one of {', '.join(accepted)}"
         )

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import importlib
 import multiprocessing
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
@@ -64,7 +65,9 @@ class Offload:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
 
-    async def _in_worker(self, fn, *args: Any) -> Any:
+    async def in_worker(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` in the worker process (on a thread before ``start``), for work that holds
+        the GIL; ``fn``, its arguments, result and exceptions must pickle."""
         if self._pool is None:
             return await asyncio.to_thread(fn, *args)
         try:
@@ -82,7 +85,7 @@ class Offload:
                 return codec.decode(body, message_cls, media)
             if media == codec.PROTOBUF:
                 return await asyncio.to_thread(codec.decode, body, message_cls, media)
-            return await self._in_worker(_decode_in_worker, body, _ref(message_cls), media)
+            return await self.in_worker(_decode_in_worker, body, _ref(message_cls), media)
         except codec.MalformedBodyError as exc:
             raise ApiError(400, str(exc)) from None
         except codec.WireFormatError as exc:
@@ -94,4 +97,4 @@ class Offload:
             return codec.encode(values, message_cls, media)
         if media == codec.PROTOBUF:
             return await asyncio.to_thread(codec.encode, values, message_cls, media)
-        return await self._in_worker(_encode_in_worker, values, _ref(message_cls), media)
+        return await self.in_worker(_encode_in_worker, values, _ref(message_cls), media)

@@ -76,3 +76,12 @@ def test_the_door_check_refuses_before_the_rows_are_known_only_when_one_row_woul
                 # ... but not (20 + 1) x 0.05 = 1.05 s.
                 with pytest.raises(QueueFull, match="~1050 ms of work ahead of 1 more, limit 1020 ms"):
                     door.check_door()
+
+
+def test_door_paths_match_exactly_or_by_template_one_segment_per_part():
+    exact, templated = _door(), _door()
+    doors = {"/reward": exact, "/v2/models/{model_name}/infer": templated}
+    assert admission_module.door_for(doors, "/reward") is exact
+    assert admission_module.door_for(doors, "/v2/models/flow_encoder/infer") is templated
+    for path in ("/reward/x", "/v2/models/infer", "/v2/models/a/b/infer", "/v2/models/a/infer/", "/v2/models/a/inferx", "/x/v2/models/a/infer"):
+        assert admission_module.door_for(doors, path) is None, path
