@@ -13,6 +13,7 @@ from flowdance_client.proto import reward_pb2
 from services.common.app import service_app
 from services.reward.routers import reward as reward_router
 from services.reward.routers import tracks as tracks_router
+from services.reward.routers import v2 as v2_router
 from services.reward.service import RemoteFlow, RewardService
 from services.reward.settings import RewardSettings
 
@@ -34,6 +35,9 @@ def create_app(settings: RewardSettings | None = None, encoders: OnnxEncoders | 
         service = RewardService(encoders or build_encoders(settings), settings, app.state.metrics, app.state.readiness)
         app.state.service = service
         app.state.doors["/reward"] = service.admission
+        # The Open Inference Protocol's models take rows from the same encoders, so the same door.
+        for path in v2_router.INFER_PATHS:
+            app.state.doors[path] = service.admission
         service.start()
 
         async def warm_up() -> None:
@@ -64,4 +68,5 @@ def create_app(settings: RewardSettings | None = None, encoders: OnnxEncoders | 
     )
     app.include_router(reward_router.router)
     app.include_router(tracks_router.router)
+    app.include_router(v2_router.router)
     return app
