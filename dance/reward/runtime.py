@@ -22,6 +22,13 @@ REQUIRED_METADATA = ("flowdance.config", "flowdance.config_name", "flowdance.fea
 # What dance.reward.export writes into a model folder.
 FLOW_FILE = "flow_encoder.onnx"
 MUSIC_FILE = "music_encoder.onnx"
+# The encoders' tensors as the Open Inference Protocol names them, model -> ONNX name -> protocol
+# name: the reward service's /v2 models and the Triton repository of dance.reward.triton_repo both
+# use these, so one client call works against either (and music is "windows", as on /reward).
+PROTOCOL_TENSORS = {
+    "flow_encoder": {"flow": "flow", "h": "h_flow", "z": "z_flow"},
+    "music_encoder": {"music": "windows", "h": "h_music", "z": "z_music"},
+}
 TRACK_ID_CHARS = 32
 # Keeps the zero vector's cosine at 0 instead of NaN.
 COSINE_EPS = 1e-12

@@ -27,6 +27,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, Response
 
 from dance.music import N_FEATURES
+from dance.reward.runtime import PROTOCOL_TENSORS
 from services.common import inference_protocol as oip
 from services.common.app import require_ready
 from services.common.errors import ApiError, read_body
@@ -66,22 +67,20 @@ class Model:
         }
 
 
-async def _encode(service: RewardService, batcher_name: str, array: np.ndarray, name: str) -> tuple[np.ndarray, ...]:
-    """One encoder's (h, z) of (N, ...) float rows, admitted first like a /reward request's rows."""
-    rows = finite_floats(array, name)
-    n = batch_count(len(rows), name, service.settings.queue_size)
-    with service.admission.admit(n):
-        return await getattr(service, batcher_name).run(rows)
+def _encoder(model: str) -> Run:
+    """How an encoder model runs: its float rows (N, ...) through the service's micro-batcher of the
+    same name (service.flow_encoder, service.music_encoder) -> h, z (N, D), admitted first like the
+    rows of a /reward request, since they take the same encoders' time."""
+    names = PROTOCOL_TENSORS[model]
+    source = names[next(n for n in names if n not in ("h", "z"))]
 
+    async def run(service: RewardService, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        rows = finite_floats(inputs[source], source)
+        with service.admission.admit(batch_count(len(rows), source, service.settings.queue_size)):
+            h, z = await getattr(service, model).run(rows)
+        return {names["h"]: h, names["z"]: z}
 
-async def _flow_encoder(service: RewardService, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    h, z = await _encode(service, "flow_encoder", inputs["flow"], "flow")
-    return {"h_flow": h, "z_flow": z}
-
-
-async def _music_encoder(service: RewardService, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    h, z = await _encode(service, "music_encoder", inputs["windows"], "windows")
-    return {"h_music": h, "z_music": z}
+    return run
 
 
 async def _reward(service: RewardService, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -94,11 +93,12 @@ async def _reward(service: RewardService, inputs: dict[str, np.ndarray]) -> dict
 def _models(window: int, size: int, dim: int) -> dict[str, Model]:
     """The three models of an export with window w, input size S and embedding dim D."""
     fp32 = functools.partial(oip.TensorSpec, datatype="FP32", accepts=FLOATS)
-    windows = fp32(name="windows", shape=(-1, 2 * window + 1, N_FEATURES))
-    embeddings = lambda *names: tuple(oip.TensorSpec(n, "FP32", (-1, dim)) for n in names)  # noqa: E731
+    flow, music = PROTOCOL_TENSORS["flow_encoder"], PROTOCOL_TENSORS["music_encoder"]
+    windows = fp32(name=music["music"], shape=(-1, 2 * window + 1, N_FEATURES))
+    embeddings = lambda names: tuple(oip.TensorSpec(names[n], "FP32", (-1, dim)) for n in ("h", "z"))  # noqa: E731
     return {
-        "flow_encoder": Model("flow_encoder", "onnxruntime_onnx", (fp32(name="flow", shape=(-1, 2, size, size)),), embeddings("h_flow", "z_flow"), _flow_encoder),
-        "music_encoder": Model("music_encoder", "onnxruntime_onnx", (windows,), embeddings("h_music", "z_music"), _music_encoder),
+        "flow_encoder": Model("flow_encoder", "onnxruntime_onnx", (fp32(name=flow["flow"], shape=(-1, 2, size, size)),), embeddings(flow), _encoder("flow_encoder")),
+        "music_encoder": Model("music_encoder", "onnxruntime_onnx", (windows,), embeddings(music), _encoder("music_encoder")),
         # An ensemble in Triton's words: flow (from frames), resizing, both encoders and the cosine.
         "reward": Model(
             "reward",
