@@ -352,7 +352,9 @@ def fuzz(url: str, examples: int, alive: Callable[[], bool], seed_note: str = ""
     service process still runs (a request that kills it counts as a crash)."""
     spec = httpx.get(f"{url}/openapi.json", timeout=10).json()
     components = spec["components"]["schemas"]
-    operations = [op for op in operations_of(spec) if op[1] != "/openapi.json"]
+    # The /v2 routes speak the Open Inference Protocol (errors {"error"}, bad input 400), not the
+    # flowdance messages these strategies draw; tests/services/reward/test_v2.py has their hostile cases.
+    operations = [op for op in operations_of(spec) if op[1] != "/openapi.json" and not op[1].startswith("/v2")]
     tally = Tally()
     started = time.monotonic()
     with httpx.Client(base_url=url) as http:

@@ -104,3 +104,13 @@ def test_curl_example_runs(reward_service, demo_cwd):
     assert ran.returncode == 0, ran.stderr[-3000:]
     similarity = json.loads(ran.stdout)["similarity"]
     assert similarity["shape"] == [1] and -1.0 <= similarity["data"][0] <= 1.0
+
+
+def test_tritonclient_example_runs(reward_service, tmp_path):
+    (example,) = [b for b in _blocks("python") if "tritonclient" in b]
+    example = example.replace("127.0.0.1:8000", reward_service.removeprefix("http://"))
+    ran = subprocess.run([sys.executable, "-c", example], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=300, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+    assert ran.returncode == 0, ran.stderr[-3000:]
+    similarity = json.loads(ran.stdout.strip().replace(" ", ",").replace("[,", "["))
+    assert len(similarity) == 1 and -1.0 <= similarity[0] <= 1.0
