@@ -142,10 +142,10 @@ def _header_length(request: Request) -> int | None:
 
 
 async def _decode(request: Request, body: bytes, header_length: int | None) -> oip.InferRequest:
-    """The request, decoded inline when small or binary (the JSON header is then small), else in
-    the JSON worker process: json holds the GIL for a whole body, which would stall the loop."""
+    """The request, decoded inline when its JSON is small (binary tensors cost a copy, not a parse),
+    else in the JSON worker process: json holds the GIL for a whole body, which would stall the loop."""
     try:
-        if header_length is not None or len(body) <= INLINE_BYTES:
+        if (len(body) if header_length is None else header_length) <= INLINE_BYTES:
             return oip.decode_request(body, header_length)
         return await request.app.state.offload.in_worker(oip.decode_request, body, header_length)
     except oip.ProtocolError as exc:

@@ -17,6 +17,7 @@ from tritonclient.utils import InferenceServerException
 from dance.reward.preprocess import prepare_flow
 from dance.reward.runtime import OnnxEncoders
 from flowdance_client import RewardClient
+from services.common import inference_protocol as oip
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.settings import RewardSettings
@@ -67,12 +68,6 @@ def _outputs(binary: bool, *names: str) -> list[triton.InferRequestedOutput]:
     return [triton.InferRequestedOutput(name, binary_data=binary) for name in names]
 
 
-def _cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    a = a / np.linalg.norm(a, axis=1, keepdims=True)
-    b = b / np.linalg.norm(b, axis=1, keepdims=True)
-    return np.einsum("nd,nd->n", a.astype(np.float64), b.astype(np.float64))
-
-
 def _metric(url: str, name: str, **labels: str) -> float:
     text = httpx.get(f"{url}/metrics").text
     selector = ",".join(f'{k}="{v}"' for k, v in labels.items())
@@ -81,6 +76,26 @@ def _metric(url: str, name: str, **labels: str) -> float:
         if all(part in match.group(1) for part in selector.split(",")):
             total += float(match.group(2))
     return total
+
+
+# --- the codec alone ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("datatype", ["FP32", "FP16", "FP64", "UINT8", "INT64", "INT32", "BOOL"])
+def test_codec_round_trips_a_datatype_as_json_and_as_binary(datatype):
+    dtype = oip.DATATYPES[datatype]
+    array = (np.arange(24).reshape(2, 3, 4) % 7).astype(dtype.newbyteorder("="))
+    body, length = oip.encode_response("m", "1", [("a", array, True), ("b", array, False), ("c", array[:1], True)])
+    header = json.loads(body[:length])
+    sizes = [o["parameters"]["binary_data_size"] for o in header["outputs"] if "parameters" in o]
+    assert sizes == [array.nbytes, array[:1].nbytes] and len(body) == length + sum(sizes)
+    # The answer's layout is a request's too: decoding it gives the arrays back, binary and JSON alike.
+    request = body.replace(b'"outputs"', b'"inputs"', 1)
+    decoded = oip.decode_request(request, length + len(request) - len(body))
+    assert [(t.name, t.datatype) for t in decoded.inputs] == [("a", datatype), ("b", datatype), ("c", datatype)]
+    for tensor, expected in zip(decoded.inputs, (array, array, array[:1])):
+        np.testing.assert_array_equal(tensor.array, expected)
+        assert tensor.array.dtype == expected.dtype
 
 
 # --- health and metadata --------------------------------------------------------------------
@@ -137,7 +152,7 @@ def test_music_encoder_matches_onnxruntime_with_every_output_by_default(client, 
     np.testing.assert_allclose(result.as_numpy("z_music"), z, atol=TOLERANCE)
 
 
-def test_reward_on_flows_equals_post_reward_and_the_cosine_by_hand(client, server, encoders):
+def test_reward_on_flows_equals_post_reward_and_the_cosine_by_hand(client, server, encoders, reference):
     rng = np.random.default_rng(3)
     flows = (rng.standard_normal((3, 2, 30, 40)) * 3).astype(np.float32)
     windows = rng.standard_normal((3, W, 35)).astype(np.float32)
@@ -148,7 +163,7 @@ def test_reward_on_flows_equals_post_reward_and_the_cosine_by_hand(client, serve
         np.testing.assert_array_equal(similarity, ours.reward(flows=flows, windows=windows).similarity)
     _, z_flow = encoders.encode_flow(prepare_flow(flows, encoders.input_size))
     _, z_music = encoders.encode_music(windows)
-    np.testing.assert_allclose(similarity, _cosine(z_flow, z_music), atol=TOLERANCE)
+    np.testing.assert_allclose(similarity, reference.cosine(z_flow, z_music), atol=TOLERANCE)  # normalise-then-dot
 
 
 def test_reward_on_frame_pairs_equals_post_reward(client, server):
@@ -220,6 +235,7 @@ def test_malformed_requests_are_4xx_with_a_message_never_500(server, encoders):
         "unserved datatype": (_post(server, infer, {"inputs": [{"name": "flow", "datatype": "BYTES", "shape": [1], "data": ["a"]}]}), 400, "'BYTES' is not served"),
         "data of strings": (_post(server, infer, {"inputs": [_flow_input([1], data=["a"])]}), 400, "not an array of FP32"),
         "UINT8 out of range": (_post(server, "/v2/models/reward/infer", {"inputs": [{"name": "frames_a", "datatype": "UINT8", "shape": [1], "data": [300]}]}), 400, "outside UINT8's range"),
+        "large JSON refused in the worker process": (_post(server, infer, {"inputs": [_flow_input([1], data=[0.5] * 20_000)]}), 400, "data holds 20000 values"),
         "not JSON": (httpx.post(f"{server.url}{infer}", content=b"{nope"), 400, "not valid JSON"),
         "nested too deep": (httpx.post(f"{server.url}{infer}", content=b"[" * 100_000 + b"]" * 100_000), 400, "not valid JSON"),
         "header longer than the body": (httpx.post(f"{server.url}{infer}", content=b"{}", headers={"Inference-Header-Content-Length": "99"}), 400, "body has 2 bytes"),
