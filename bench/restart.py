@@ -125,7 +125,8 @@ def run(config: RestartConfig, out: Path | None, command: str) -> None:
             flow.kill()
         steps = saved_steps(run_dir)
         lines = (folder / "train.log").read_text(errors="replace").replace("\r", "\n").splitlines()
-        log_tail = "\n".join([line for line in lines if line.strip()][-3:])
+        # The temp folder's name is this machine's, not the report's.
+        log_tail = "\n".join([line for line in lines if line.strip()][-3:]).replace(str(folder), "<temp folder>")
     rows = [(module, at, down) for module, at, down in events]
     summary = markdown_table(["trainer exit status", "steps asked", "steps in model.zip", "wall s"], [(code, config.steps, steps, f"{wall:.0f}")])
     text = "\n".join([
