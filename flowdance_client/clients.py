@@ -40,6 +40,8 @@ READY_POLL_S = 0.25
 class _ServiceClient:
     service = "service"
     start_hint = ""
+    # A cheap GET that needs the API key, to check it in wait_ready.
+    key_check_path = "/metrics"
 
     def __init__(
         self, url: str, api_key: str | None = None, timeout: float = 30.0, retries: int | None = None,
@@ -78,6 +80,7 @@ class _ServiceClient:
                 last = f"unreachable ({type(exc).__name__}: {exc})"
             else:
                 if response.status_code == 200:
+                    self._check_key()
                     return
                 if response.status_code == 401:
                     raise ServiceError(f"{self.service} at {self.url}: {self._error_message(response)}", 401)
@@ -86,6 +89,13 @@ class _ServiceClient:
             if time.monotonic() >= deadline:
                 raise ServiceUnavailable(f"{self.service} at {self.url} is {last} after {timeout:g} s; {self.start_hint}")
             time.sleep(READY_POLL_S)
+
+    def _check_key(self) -> None:
+        """ServiceError 401 now, not at the first call, when the API key is missing or wrong: the
+        readiness probe answers without one (the services' open_probes)."""
+        response = self._http.get(self.key_check_path)
+        if response.status_code == 401:
+            raise ServiceError(f"{self.service} at {self.url}: {self._error_message(response)}", 401)
 
     @staticmethod
     def _body(response: httpx.Response, message_cls: type[Message]) -> dict[str, Any]:
@@ -164,6 +174,7 @@ class RewardClient(_ServiceClient):
 
     service = "reward service"
     start_hint = "start it with: python -m services.reward --model-dir <folder with the .onnx files>"
+    key_check_path = "/model"
 
     def __init__(
         self, url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 30.0, retries: int | None = None,

@@ -12,7 +12,7 @@ from google.protobuf.message import Message
 
 from services.common import openapi
 from services.common.admission import Door
-from services.common.auth import BearerAuth
+from services.common.auth import BearerAuth, open_paths
 from services.common.batcher import QueueFull
 from services.common.errors import ApiError, error_response, install_error_handlers
 from services.common.health import Readiness
@@ -62,11 +62,11 @@ def service_app(
     app.state.doors = {}
     app.add_middleware(Door, doors=app.state.doors, retry_after_s=settings.retry_after_s)
     if settings.api_key:
-        app.add_middleware(BearerAuth, api_key=settings.api_key)
+        app.add_middleware(BearerAuth, api_key=settings.api_key, open_paths=open_paths(settings.open_probes))
     # Added last, so outermost: it also counts the answers of the auth middleware.
     app.state.metrics.install(app)
     app.include_router(health_router)
-    openapi.install(app, messages)
+    openapi.install(app, messages, open_paths(settings.open_probes) if settings.api_key else None)
     return app
 
 

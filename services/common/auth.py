@@ -9,20 +9,27 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from services.common.errors import error_response
 
-# Liveness probes carry no credentials; /v2/health/live is the Open Inference Protocol's /healthz.
-OPEN_PATHS = frozenset({"/healthz", "/v2/health/live"})
+# Probes carry no credentials; /v2/health/* are the Open Inference Protocol's /healthz and /readyz.
+LIVENESS_PATHS = frozenset({"/healthz", "/v2/health/live"})
+READINESS_PATHS = frozenset({"/readyz", "/v2/health/ready"})
+
+
+def open_paths(open_probes: bool) -> frozenset[str]:
+    """The paths that need no API key: liveness always, readiness too with ``open_probes``."""
+    return LIVENESS_PATHS | READINESS_PATHS if open_probes else LIVENESS_PATHS
 
 
 class BearerAuth:
-    """401 unless ``Authorization: Bearer <api_key>``, for every path outside OPEN_PATHS. Plain ASGI
-    (not BaseHTTPMiddleware, which costs every request a task and a stream hand-off)."""
+    """401 unless ``Authorization: Bearer <api_key>``, for every path outside ``open_paths``. Plain
+    ASGI (not BaseHTTPMiddleware, which costs every request a task and a stream hand-off)."""
 
-    def __init__(self, app: ASGIApp, api_key: str) -> None:
+    def __init__(self, app: ASGIApp, api_key: str, open_paths: frozenset[str] = LIVENESS_PATHS) -> None:
         self.app = app
+        self._open = open_paths
         self._expected = f"Bearer {api_key}".encode()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
+        if scope["type"] != "http" or scope["path"] in self._open:
             return await self.app(scope, receive, send)
         request = Request(scope)
         given = request.headers.get("authorization", "").encode()

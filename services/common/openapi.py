@@ -74,8 +74,10 @@ def answers(message_cls: type[Message], *statuses: int) -> dict[int | str, Any]:
     return {200: message_answer(message_cls), **errors(*statuses)}
 
 
-def install(app: FastAPI, messages: list[type[Message]]) -> None:
-    """Adds the JSON schemas of ``messages`` (and Tensor, Error) to the app's OpenAPI components."""
+def install(app: FastAPI, messages: list[type[Message]], open_paths: frozenset[str] | None = None) -> None:
+    """Adds the JSON schemas of ``messages`` (and Tensor, Error) to the app's OpenAPI components.
+    ``open_paths``: with an API key, every other path is documented as needing the bearer token
+    (so /docs has an Authorize button); None: no API key."""
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
@@ -84,6 +86,13 @@ def install(app: FastAPI, messages: list[type[Message]]) -> None:
             components["Tensor"] = TENSOR_SCHEMA
             for message_cls in [common_pb2.Error, common_pb2.Health, *messages]:
                 components[message_cls.DESCRIPTOR.name] = message_schema(message_cls)
+            if open_paths is not None:
+                schema["components"]["securitySchemes"] = {"bearerAuth": {"type": "http", "scheme": "bearer", "description": "the service's API key"}}
+                schema["security"] = [{"bearerAuth": []}]
+                for path, operations in schema.get("paths", {}).items():
+                    if path in open_paths:
+                        for operation in operations.values():
+                            operation["security"] = []
             app.openapi_schema = schema
         return app.openapi_schema
 

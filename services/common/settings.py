@@ -19,7 +19,8 @@ class ServiceSettings(BaseSettings):
 
     host: str = Field("127.0.0.1", description="Interface to bind; 0.0.0.0 to serve other machines.")
     port: int = Field(0, ge=0, le=65535, description="TCP port.")
-    api_key: str | None = Field(None, description="When set, every endpoint but /healthz and /v2/health/live needs 'Authorization: Bearer <key>'.")
+    api_key: str | None = Field(None, description="When set, every endpoint but the probes needs 'Authorization: Bearer <key>'.")
+    open_probes: bool = Field(True, description="With an API key, readiness (/readyz, /v2/health/ready) still answers without it, as liveness (/healthz, /v2/health/live) always does: load balancers and Kubernetes probes send no credentials. false: readiness needs the key too.")
     max_batch: int = Field(32, ge=1, description="Most rows in one batched model execution.")
     max_wait_ms: float = Field(5.0, ge=0, description="Longest wait for more rows after the first one of a batch arrives.")
     queue_size: int = Field(1024, ge=1, description="Most rows admitted (being served) at once; a request that would exceed it gets 503 with Retry-After before any work. Also the most items of one request.")

@@ -353,18 +353,31 @@ def test_requests_beyond_the_admitted_rows_get_503_with_retry_after_at_the_door_
         assert metric(running.url, "flowdance_admitted_items", model="reward") == 0
 
 
-def test_api_key_guards_every_endpoint_but_healthz(model_dir):
+def test_api_key_guards_every_endpoint_but_the_probes(model_dir):
     with ServerThread(create_app(settings_for(model_dir, api_key="s3cret"))) as running:
         assert httpx.get(f"{running.url}/healthz").status_code == 200
-        for method, path in (("GET", "/readyz"), ("GET", "/metrics"), ("POST", "/reward"), ("GET", "/tracks/x"), ("GET", "/openapi.json")):
+        with RewardClient(running.url, api_key="s3cret") as client:
+            client.wait_ready(30)
+        # Load balancers and Kubernetes probes send no credentials.
+        assert httpx.get(f"{running.url}/readyz").status_code == 200
+        for method, path in (("GET", "/metrics"), ("GET", "/model"), ("POST", "/reward"), ("POST", "/streams"), ("GET", "/tracks/x"), ("GET", "/openapi.json")):
             response = httpx.request(method, f"{running.url}{path}")
             assert response.status_code == 401 and response.headers["www-authenticate"] == "Bearer", path
             assert "Authorization" in response.json()["message"]
-        wrong = httpx.get(f"{running.url}/readyz", headers={"Authorization": "Bearer guess"})
+        wrong = httpx.get(f"{running.url}/metrics", headers={"Authorization": "Bearer guess"})
         assert wrong.status_code == 401 and "wrong API key" in wrong.json()["message"]
+        # /docs gets an Authorize button: the bearer scheme on every operation but the open ones.
+        schema = httpx.get(f"{running.url}/openapi.json", headers={"Authorization": "Bearer s3cret"}).json()
+        assert schema["components"]["securitySchemes"]["bearerAuth"] == {"type": "http", "scheme": "bearer", "description": "the service's API key"}
+        assert schema["security"] == [{"bearerAuth": []}]
+        assert schema["paths"]["/healthz"]["get"]["security"] == [] and schema["paths"]["/readyz"]["get"]["security"] == []
+        assert "security" not in schema["paths"]["/reward"]["post"]
         with RewardClient(running.url, api_key="s3cret") as client:
             client.wait_ready(30)
             result = client.reward(flows=np.zeros((1, 2, 8, 8), np.float32), windows=np.zeros((1, W, 35), np.float32))
         assert result.similarity.shape == (1,)
         with RewardClient(running.url, api_key="guess") as client, pytest.raises(ServiceError, match="wrong API key"):
-            client.wait_ready(5)
+            client.wait_ready(5)  # the probe is open, so the key is checked right after it
+    with ServerThread(create_app(settings_for(model_dir, api_key="s3cret", open_probes=False))) as closed:
+        assert httpx.get(f"{closed.url}/readyz").status_code == 401
+        assert httpx.get(f"{closed.url}/healthz").status_code == 200
