@@ -2,7 +2,8 @@
 
 `DanceRewardVecEnv` does the same for a stable-baselines3 VecEnv, with one batched request for all
 envs; `DanceReward` wraps one gymnasium env and asks the scorer once per step, so several of them
-run under ``gymnasium.vector.SyncVectorEnv`` (or any vector env) as they are. Importing
+run under ``gymnasium.vector.SyncVectorEnv`` (or any vector env) as they are; `DanceRewardVector`
+wraps a whole gymnasium vector env with one batched request per step. Importing
 ``clients.rl.envs`` (which this module does) registers ``flowdance/CartPole-v0`` and
 ``flowdance/UR5e-v0`` with gymnasium.
 """
@@ -57,6 +58,59 @@ class DanceReward(gym.Wrapper):
     def _observe(self, state: np.ndarray, info: Mapping[str, Any]) -> np.ndarray:
         music = self.library.music_observation([info["track_id"]], [info["music_frame"]])
         return dancer_observation(music, np.asarray(state)[None])[0]
+
+
+class DanceRewardVector(gym.vector.VectorWrapper):
+    """`DanceReward` for a whole gymnasium vector env, with one batched request per step (CleanRL's
+    and TorchRL's ``SyncVectorEnv`` / ``AsyncVectorEnv`` loops): observations ``(num_envs,
+    embedding_dim + state_dim)``, rewards ``(num_envs,)``, ``infos["dance"]`` with ``similarity``,
+    ``penalty`` and ``reward_scale`` arrays.
+
+    ``env``: a vector env of `clients.rl.envs.make_dance_env` dancers with ``library``'s tracks, in
+    gymnasium's default autoreset mode (next step): the step that resets a finished env earns it
+    no reward and no score (``similarity`` NaN there), as in gymnasium's own convention, and that
+    env's next pair starts from its new episode's first frame.
+    """
+
+    def __init__(self, env: gym.vector.VectorEnv, scorer: RewardScorer, library: MusicLibrary):
+        super().__init__(env)
+        mode = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
+        if mode != gym.vector.AutoresetMode.NEXT_STEP:
+            raise ValueError(f"DanceRewardVector needs autoreset_mode NEXT_STEP (gymnasium's default), got {mode}")
+        self.single_observation_space = dancer_observation_space(env.single_observation_space, library.embedding_dim)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, env.num_envs)
+        self.scorer, self.library = scorer, library
+        self._previous: np.ndarray | None = None
+        self._resetting = np.zeros(env.num_envs, dtype=bool)
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        states, infos = self.env.reset(**kwargs)
+        self._previous = np.array(infos["frame"])
+        self._resetting[:] = False
+        return self._observe(states, infos), infos
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if self._previous is None:
+            raise RuntimeError("call reset() before step()")
+        states, _, terminated, truncated, infos = self.env.step(actions)
+        frames = np.asarray(infos["frame"])
+        scored = np.flatnonzero(~self._resetting)
+        similarity = np.full(self.num_envs, np.nan)
+        if len(scored):
+            pairs = np.stack([self._previous[scored], frames[scored]], axis=1)
+            track_ids = [str(t) for t in np.asarray(infos["track_id"])[scored]]
+            answer = self.scorer.reward(frames=pairs, track_ids=track_ids, track_frames=np.asarray(infos["music_frame"])[scored])
+            similarity[scored] = answer.similarity
+        scale, penalty = np.asarray(infos["reward_scale"], dtype=np.float64), np.asarray(infos["penalty"], dtype=np.float64)
+        rewards = np.where(self._resetting, 0.0, dance_reward(np.nan_to_num(similarity), scale, penalty)).astype(np.float32)
+        infos = dict(infos, dance={"similarity": similarity, "penalty": penalty, "reward_scale": scale})
+        self._previous = frames.copy()
+        self._resetting = np.logical_or(terminated, truncated)
+        return self._observe(states, infos), rewards, terminated, truncated, infos
+
+    def _observe(self, states: np.ndarray, infos: Mapping[str, Any]) -> np.ndarray:
+        music = self.library.music_observation([str(t) for t in infos["track_id"]], [int(f) for f in infos["music_frame"]])
+        return dancer_observation(music, states)
 
 
 def make_dancer(

@@ -63,3 +63,39 @@ def test_the_readme_loop_runs_verbatim(model_dir, tmp_path):
                          env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
     assert ran.returncode == 0, ran.stderr[-3000:]
     assert ran.stdout.startswith("(2, 517)")
+
+
+def test_the_vector_wrapper_scores_every_env_in_one_request_and_skips_the_reset_step(scorer, music_dir):
+    from clients.rl.envs import make_dance_env
+    from clients.rl.gym_wrappers import DanceRewardVector
+    from clients.rl.music_library import MusicLibrary
+
+    library = MusicLibrary.register(scorer, audio_files(music_dir), progress=False)
+    envs = gym.vector.SyncVectorEnv([lambda: make_dance_env("cartpole", tracks=library.episodes(), frame_size=32, max_steps=3)] * 2)
+    vector = DanceRewardVector(envs, scorer, library)
+    assert vector.single_observation_space.shape == (512 + 5,) and vector.observation_space.shape == (2, 512 + 5)
+    calls = []
+    original = scorer.reward
+    scorer.reward = lambda **kw: calls.append(len(kw["frames"])) or original(**kw)
+    try:
+        obs, infos = vector.reset(seed=0)
+        previous = np.array(infos["frame"])
+        for step in range(5):
+            obs, rewards, terminated, truncated, infos = vector.step(np.array([0, 1]))
+            frames = np.asarray(infos["frame"])
+            if step == 3:  # episodes of 3 steps: this step resets both envs (gymnasium's next-step autoreset)
+                assert np.isnan(infos["dance"]["similarity"]).all() and (rewards == 0).all()
+                assert not (terminated | truncated).any()
+            else:
+                expected = original(frames=np.stack([previous, frames], 1), track_ids=list(infos["track_id"]), track_frames=infos["music_frame"]).similarity
+                np.testing.assert_allclose(infos["dance"]["similarity"], expected, atol=1e-6)
+                np.testing.assert_allclose(rewards, infos["reward_scale"] * (expected + 1) / 2 + infos["penalty"], atol=1e-6)
+            for i in range(2):
+                track = library.tracks[infos["track_id"][i]]
+                np.testing.assert_array_equal(obs[i, :512], track.embeddings[infos["music_frame"][i]])
+            previous = frames
+    finally:
+        scorer.reward = original
+    assert calls == [2, 2, 2, 2]  # one request of both envs per scored step, none for the reset step
+    with pytest.raises(ValueError, match="NEXT_STEP"):
+        DanceRewardVector(gym.vector.SyncVectorEnv([lambda: make_dance_env("cartpole", tracks=library.episodes())], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP), scorer, library)
