@@ -24,7 +24,7 @@ class ServiceSettings(BaseSettings):
     max_batch: int = Field(32, ge=1, description="Most rows in one batched model execution.")
     max_wait_ms: float = Field(5.0, ge=0, description="Longest wait for more rows after the first one of a batch arrives.")
     queue_size: int = Field(1024, ge=1, description="Most rows admitted (being served) at once; a request that would exceed it gets 503 with Retry-After before any work. Also the most items of one request.")
-    max_delay_ms: float = Field(200.0, gt=0, description="Admission bound: a request whose rows would wait longer than this behind the rows already admitted (estimated from recent requests) gets 503 with Retry-After at once. The default is about 3x a request's latency at capacity on 2 CPU cores (bench.overload); raise it for a slower machine or a larger model, lower it on a GPU.")
+    max_delay_ms: float = Field(1000.0, gt=0, description="Admission bound: a request whose rows would wait longer than this behind the rows already admitted (estimated from recent requests) gets 503 with Retry-After at once. Matched to retry_after_s: shedding a request that would wait less than its client is told to wait costs that client time; lower both for tighter latency (bench.overload).")
     max_body_bytes: int = Field(64 * 2**20, ge=1024, description="Largest request body; larger ones get 413.")
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds sent with 503 answers.")
     flow_backend: str = Field("dis", description="dance.flow backend for in-process flow: dis or raft.")
