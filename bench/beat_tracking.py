@@ -55,7 +55,8 @@ class BeatBenchConfig:
     tracker: dict = field(default_factory=lambda: {
         "prior_bpm": beat_tracking.PRIOR_BPM, "prior_octaves": beat_tracking.PRIOR_OCTAVES,
         "tightness": beat_tracking.TIGHTNESS, "kick_hz": beat_tracking.KICK_HZ,
-        "local_range": beat_tracking.LOCAL_RANGE, "tempo_change": beat_tracking.TEMPO_CHANGE})
+        "local_range": beat_tracking.LOCAL_RANGE, "tempo_change": beat_tracking.TEMPO_CHANGE,
+        "snare_hz": beat_tracking.SNARE_HZ, "phase_veto": beat_tracking.PHASE_VETO})
 
 
 @dataclass

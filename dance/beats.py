@@ -25,10 +25,18 @@ The AIST++ recipe (``librosa.beat.beat_track`` on the plain onset envelope, temp
    pop and rock keep a steady pulse through such sections. A second pass tracks again with the
    period fitted to the first pass's beats (the periodicity's tempo is good to ~0.5 %, the
    beats' to ~0.1 %), and beats are reported a frame early, where the onsets are.
+5. **Phase.** Cymbals, an open hi-hat or guitar stabs on every off-beat can outweigh the kick and
+   put the beats half a beat off. Over bars of four tracked beats the kick's profile at the beats
+   and at their midpoints (``bar_profile``) votes: if both its mean and its strongest position
+   are on the midpoints, the beats move half a beat (tracked again, held near the midpoints),
+   unless the snare's crack (``SNARE_HZ`` in the percussive part) favours the beats by more than
+   ``PHASE_VETO``: a breakbeat's kicks are syncopated, its snare on 2 and 4.
 
 What it cannot tell: which of the beat and the off-beat is "the" beat when the drums are
 symmetric about them (a punk/thrash skank beat, kick on the beats and a louder snare on every
-off-beat, reads like a breakbeat whose snare is on the beats and kicks on the off-beats).
+off-beat, reads like a breakbeat whose snare is on the beats and kicks on the off-beats); a
+double-bass kick on every 16th gives the phase vote nothing to go on; and kicks so loud that they
+take the dynamic programme to the off-beats themselves are not voted against.
 """
 
 from __future__ import annotations
@@ -39,7 +47,7 @@ import librosa
 import numpy as np
 import scipy.ndimage
 
-TRACKER_VERSION = "beats-v1"
+TRACKER_VERSION = "beats-v2"
 """Goes into the music feature cache key: a change to this module must change it."""
 
 PRIOR_BPM = 110.0
@@ -78,6 +86,13 @@ ONSET_LATENCY_FRAMES = 1
 """The onset envelopes peak a frame after the onset (the flux from frame t-1 to t sits at t):
 measured on synthetic songs with sample-exact beats and on real songs whose reference beats were
 aligned to their onsets. Beats are reported that much earlier."""
+SNARE_HZ = (1000.0, 4000.0)
+"""The band of a snare's crack (its noise burst), in the percussive part. Cymbals reach into it
+too, but their energy lies mostly above it."""
+PHASE_VETO = 0.5
+"""The kick may move the beats half a beat only if the snare band's bar profile does not favour
+the tracked beats over their midpoints by more than this (standardised envelope units): a
+breakbeat's kicks sit on the off-beats, its snare on the beats."""
 HPSS_KERNEL = (31, 9)
 """Median filter lengths (frames in time, mel bands in frequency) of the separation."""
 N_MELS = 128
@@ -121,7 +136,7 @@ def track_beats_mel(mel: np.ndarray, sr: int, hop_length: int) -> TrackedBeats:
     """As ``track_beats``, from a mel power spectrogram (n_mels, T) of the audio (librosa's
     filters with fmax sr / 2, n_fft 2048): ``dance.music`` has one already."""
     fps = sr / hop_length
-    percussive, kick = onset_envelopes(mel, sr, hop_length)
+    percussive, kick, snare = onset_envelopes(mel, sr, hop_length)
     empty = np.zeros(0)
     if not percussive.any():
         return TrackedBeats(empty, 0.0, empty, empty, False)
@@ -148,6 +163,10 @@ def track_beats_mel(mel: np.ndarray, sr: int, hop_length: int) -> TrackedBeats:
         period = refined
         frames = dp_beats(drums, period, TIGHTNESS)
         tempo = fps * 60.0 / float(np.median(period))
+    if kick_wants_off_beats(kick, snare, frames):
+        # Tracked again rather than moved to the midpoints: held near them by the weights, each
+        # beat still settles on its own onset.
+        frames = dp_beats(drums * _near(half_beat_later(frames, n), n, float(np.median(period)) / 8), period, TIGHTNESS)
     beat_times = np.maximum(frames - ONSET_LATENCY_FRAMES, 0) / fps
     return TrackedBeats(beats=beat_times, tempo=float(tempo), tempo_times=times,
                         tempo_curve=local, tempo_varies=varies)
@@ -173,18 +192,79 @@ def _period_from_beats(frames: np.ndarray, period: np.ndarray, varies: bool) -> 
     return fitted
 
 
-def onset_envelopes(mel: np.ndarray, sr: int, hop_length: int) -> tuple[np.ndarray, np.ndarray]:
-    """(T,) percussive and (T,) kick onset envelopes of a mel power spectrogram (n_mels, T)."""
+def onset_envelopes(mel: np.ndarray, sr: int, hop_length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T,) percussive, (T,) kick and (T,) snare onset envelopes of a mel power spectrogram
+    (n_mels, T)."""
     _, percussive_mel = librosa.decompose.hpss(mel, kernel_size=HPSS_KERNEL)
     percussive = librosa.onset.onset_strength(S=librosa.power_to_db(percussive_mel), sr=sr,
                                               hop_length=hop_length)
     centres = librosa.mel_frequencies(n_mels=mel.shape[0] + 2, fmax=sr / 2)[1:-1]
     # The rise of the summed energy, not the mean flux per band: a kick moves all the low bands
     # at once, while a bass line moving from one band to the next only shifts energy between them.
-    low = mel[centres < KICK_HZ].sum(axis=0)
-    low = np.log1p(KICK_COMPRESSION * low / max(float(np.percentile(low, 99)), 1e-12))
-    kick = np.maximum(np.diff(low, prepend=low[:1]), 0.0)
-    return percussive[:mel.shape[1]], kick
+    kick = _band_rise(mel[centres < KICK_HZ].sum(axis=0))
+    # The snare's crack in the percussive part: guitars and vocals, sustained, stay out of it.
+    snare = _band_rise(percussive_mel[(centres >= SNARE_HZ[0]) & (centres < SNARE_HZ[1])].sum(axis=0))
+    return percussive[:mel.shape[1]], kick, snare
+
+
+def _band_rise(energy: np.ndarray) -> np.ndarray:
+    """(T,) rise of the log-compressed band energy (T,): log(1 + 100 E / E_99), half-wave
+    rectified first difference."""
+    level = np.log1p(KICK_COMPRESSION * energy / max(float(np.percentile(energy, 99)), 1e-12))
+    return np.maximum(np.diff(level, prepend=level[:1]), 0.0)
+
+
+def bar_profile(envelope: np.ndarray, frames: np.ndarray, beats_per_bar: int = 4) -> np.ndarray:
+    """(2 * beats_per_bar,) mean of the standardised ``envelope`` (T,) at each beat and each
+    midpoint between beats, bar by bar, from beat frames (B,): even entries are the beats, odd
+    ones the half-beats after them. Each value is the envelope's maximum within a frame, so that
+    an onset one frame off still counts. Zeros with under one bar of beats."""
+    usable = (frames.size - 1) // beats_per_bar * beats_per_bar
+    if usable < beats_per_bar:
+        return np.zeros(2 * beats_per_bar)
+    local = scipy.ndimage.maximum_filter1d(_z(envelope), 3)
+    beats = frames[:usable + 1].astype(np.float64)
+    positions = np.stack([beats[:-1], 0.5 * (beats[1:] + beats[:-1])], axis=1).reshape(-1)
+    at = np.clip(np.round(positions).astype(np.int64), 0, envelope.size - 1)
+    return local[at].reshape(-1, 2 * beats_per_bar).mean(axis=0)
+
+
+def kick_wants_off_beats(kick: np.ndarray, snare: np.ndarray, frames: np.ndarray) -> bool:
+    """Whether the beat frames (B,) sit half a beat off the kick (T,) and the snare (T,) does not
+    hold them there.
+
+    The beats are tracked on all the drums; where cymbals, guitar stabs or an open hi-hat accent
+    the off-beats, that puts them half a beat off. The kick marks the beat in most popular music,
+    its strongest hit on the downbeat. So the kick votes for the midpoints when, over the bar
+    profile, both its mean and its strongest position are on the midpoints rather than the beats
+    (a breakbeat's kicks are mostly off-beat, but its strongest, the downbeat, is on the beat).
+    A snare crack that favours the tracked beats by more than ``PHASE_VETO`` (a backbeat on 2
+    and 4) keeps them: there the kick is syncopated, not the beats misplaced."""
+    profile = bar_profile(kick, frames)
+    on, off = profile[::2], profile[1::2]
+    if max(on.mean() - off.mean(), on.max() - off.max()) >= 0.0:
+        return False
+    crack = bar_profile(snare, frames)
+    return bool(crack[::2].mean() - crack[1::2].mean() <= PHASE_VETO)
+
+
+def half_beat_later(frames: np.ndarray, n: int) -> np.ndarray:
+    """(B,) int64 frames half-way between consecutive beat frames (B,), the last one half a beat
+    after the last beat; those from ``n`` on dropped."""
+    middle = np.round(0.5 * (frames[1:] + frames[:-1])).astype(np.int64)
+    last = 2 * frames[-1] - middle[-1] if middle.size else frames[-1]
+    later = np.append(middle, last)
+    return later[later < n]
+
+
+def _near(frames: np.ndarray, n: int, width: float) -> np.ndarray:
+    """(n,) weights in 0..1: a Gaussian of ``width`` frames around the nearest of ``frames``
+    (B,), increasing. The dynamic programme on the drums times this keeps to these frames while
+    it settles each beat on its onset."""
+    t = np.arange(n)
+    i = np.clip(np.searchsorted(frames, t), 1, max(frames.size - 1, 1))
+    nearest = np.minimum(np.abs(t - frames[i - 1]), np.abs(t - frames[np.minimum(i, frames.size - 1)]))
+    return np.exp(-0.5 * (nearest / max(width, 1.0)) ** 2)
 
 
 def tempo_grid() -> np.ndarray:

@@ -167,3 +167,76 @@ def test_silence_has_no_beats_and_no_tempo():
 def test_only_mono_audio():
     with pytest.raises(ValueError, match=r"mono audio \(N,\)"):
         track_beats(np.zeros((2, SR), dtype=np.float32), SR)
+
+
+# --- the phase: beat or off-beat ------------------------------------------------------------
+
+KICK_GAIN = 0.5
+
+
+def backbeat_with_off_beat_kicks(bpm, seconds, seed=0):
+    """Snare on 2 and 4, an accented hat on every beat, and every kick, softer, on an off-beat
+    (after 1 and after 3): the kick alone would put the beats half a beat late; the snare's
+    backbeat holds them."""
+    kit = _drums(seed)
+    period = 60.0 / bpm
+    beat_times = steady(bpm, seconds)
+    hits = []
+    for k, beat in enumerate(beat_times):
+        hits.append((beat, kit["hat"], 2.0))
+        hits.append((beat, kit["snare"], 1.0) if k % 2 == 1 else (beat + period / 2, kit["kick"], KICK_GAIN))
+    return _render(seconds, hits), beat_times
+
+
+def test_a_backbeat_keeps_the_beats_when_the_kicks_are_off_beat():
+    # At 140 BPM the drums put the beats on the snare and hats; the kick votes for the off-beats
+    # and the snare's crack must overrule it. (At 100 BPM these loud kicks take the programme
+    # itself to the off-beats, before any vote: a limit, not this check.)
+    bpm = 140.0
+    y, truth = backbeat_with_off_beat_kicks(bpm, 20.0)
+    tracked = track_beats(y, SR)
+    assert tracked.tempo == pytest.approx(bpm, rel=TEMPO_TOLERANCE)
+    assert _f_measure(truth, tracked.beats) >= 0.9
+
+
+def test_bar_profile_of_an_impulse_on_each_downbeat():
+    # An impulse on the first beat of every 4-beat bar, beats every 20 frames: the standardised
+    # envelope is (1 - m) / s there and -m / s everywhere else (m, s its mean and deviation).
+    n, period = 1600, 20
+    frames = np.arange(0, n, period)
+    envelope = np.zeros(n)
+    envelope[frames[::4]] = 1.0
+    m, s = envelope.mean(), envelope.std()
+    profile = beats.bar_profile(envelope, frames)
+    expected = np.full(8, -m / s)
+    expected[0] = (1 - m) / s
+    np.testing.assert_allclose(profile, expected)
+
+
+def test_half_beat_later_is_the_midpoints_and_one_after_the_last_beat():
+    frames = np.array([10, 30, 50, 72])
+    np.testing.assert_array_equal(beats.half_beat_later(frames, 100), [20, 40, 61, 83])
+    np.testing.assert_array_equal(beats.half_beat_later(frames, 83), [20, 40, 61])
+
+
+BEAT = 24  # frames per beat in the envelopes below
+
+
+def _impulses(n, at):
+    envelope = np.zeros(n)
+    envelope[np.asarray(at, dtype=np.int64)] = 1.0
+    return envelope
+
+
+@pytest.mark.parametrize("kick_at, snare_at, moves", [
+    ("beats", None, False),             # the kick on the beats: they stay
+    ("half", None, True),               # the kick only half-way between them: half a beat off
+    ("half", "backbeat", False),        # a snare on every other beat holds them (a breakbeat)
+    ("half", "half", True),             # a snare on the off-beats too (a skank beat): the kick
+])
+def test_the_kick_moves_the_beats_half_a_beat_unless_a_backbeat_holds_them(kick_at, snare_at, moves):
+    n = 100 * BEAT
+    frames = np.arange(BEAT, n - BEAT, BEAT)
+    places = {"beats": frames, "half": frames[:-1] + BEAT // 2, "backbeat": frames[1::2], None: []}
+    kick, snare = _impulses(n, places[kick_at]), _impulses(n, places[snare_at])
+    assert beats.kick_wants_off_beats(kick, snare, frames) is moves
