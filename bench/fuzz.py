@@ -40,7 +40,7 @@ from flowdance_client.proto import common_pb2, flow_pb2, reward_pb2
 
 PROG = "python -m bench.fuzz"
 REQUEST_TIMEOUT_S = 30.0
-MESSAGES = {"RewardRequest": reward_pb2.RewardRequest, "TrackUpload": reward_pb2.TrackUpload, "FlowRequest": flow_pb2.FlowRequest}
+MESSAGES = {"RewardRequest": reward_pb2.RewardRequest, "StreamRequest": reward_pb2.StreamRequest, "TrackUpload": reward_pb2.TrackUpload, "FlowRequest": flow_pb2.FlowRequest}
 DTYPES = list(codec.WIRE_DTYPES)
 EXTREMES = [0, -0.0, 1, -1, 255, 256, -(2**63), 2**63 - 1, 2**63, 2**64, 10**30, 3e38, -3.4e38, 1e300, 1e-320, float("inf"), float("nan")]
 
@@ -90,7 +90,7 @@ SHAPES = {
     "windows": [(1, 121, 35), (2, 121, 35), (1, 7, 35), (1, 121, 34)],
     "embeddings": [(1, 512)],
 }
-SHAPES["frames_b"] = SHAPES["frames_a"]
+SHAPES["frames_b"] = SHAPES["frames"] = SHAPES["previous"] = SHAPES["frames_a"]
 
 
 @st.composite
@@ -161,11 +161,18 @@ def coherent(draw, schema_name: str) -> dict[str, Any]:
 
         sf.write(out, (0.3 * np.sin(2 * np.pi * 440 * t) * (np.sin(2 * np.pi * 2 * t) > 0)).astype(np.float32), rate, format="WAV")
         return {"audio": out.getvalue(), "filename": draw(st.sampled_from(["mBR0.wav", "song.wav", "a/b/mPO1.wav", "noext"]))}
-    values: dict[str, Any] = {"return_embeddings": draw(st.booleans())}
-    if draw(st.booleans()):
-        values.update(frames_a=frames(), frames_b=frames())
+    if schema_name == "StreamRequest":
+        # Stream ids reused across requests: some steps find their stream, most give the previous frame.
+        values: dict[str, Any] = {"stream_ids": [f"fuzz-{draw(st.integers(0, 3))}-{i}" for i in range(n)], "frames": frames()}
+        if draw(st.booleans()):
+            values.update(previous=frames(), previous_rows=np.arange(n, dtype=np.int64))
     else:
-        values["flows"] = (rng.standard_normal((n, 2, *size)) * draw(st.sampled_from([1.0, 100.0, 1e5]))).astype(draw(st.sampled_from(["float32", "float16", "float64"])))
+        values = {"return_embeddings": draw(st.booleans())}
+        if draw(st.booleans()):
+            values.update(frames_a=frames(), frames_b=frames())
+        else:
+            scale = draw(st.sampled_from([1.0, 100.0, 1e5]))
+            values["flows"] = (rng.standard_normal((n, 2, *size)) * scale).astype(draw(st.sampled_from(["float32", "float16", "float64"])))
     if draw(st.booleans()):
         values["windows"] = rng.standard_normal((n, 121, 35)).astype(np.float32)
     else:

@@ -169,6 +169,18 @@ def _track_info(values: dict[str, Any]) -> TrackInfo:
     )
 
 
+def _music_values(windows: np.ndarray | None, track_ids: list[str] | None, track_frames: np.ndarray | list[int] | None) -> dict[str, Any]:
+    """The music fields of a request, those given: windows, or track_ids + track_frames."""
+    values: dict[str, Any] = {}
+    if windows is not None:
+        values["windows"] = np.asarray(windows, dtype=np.float32)
+    if track_ids is not None:
+        values["track_ids"] = list(track_ids)
+    if track_frames is not None:
+        values["track_frames"] = np.asarray(track_frames, dtype=np.int64)
+    return values
+
+
 class RewardClient(_ServiceClient):
     """Client of ``python -m services.reward``; one ``reward`` call per vectorised env step."""
 
@@ -246,15 +258,9 @@ class RewardClient(_ServiceClient):
             values["frames_b"] = np.ascontiguousarray(frames[:, 1])
         if flows is not None:
             values["flows"] = np.asarray(flows, dtype=np.float32)
-        if windows is not None:
-            values["windows"] = np.asarray(windows, dtype=np.float32)
-        if track_ids is not None:
-            values["track_ids"] = list(track_ids)
-        if track_frames is not None:
-            values["track_frames"] = np.asarray(track_frames, dtype=np.int64)
+        values.update(_music_values(windows, track_ids, track_frames))
         reply = self._track_call(list(track_ids or []), lambda: self._post("/reward", values, reward_pb2.RewardRequest, reward_pb2.RewardResponse))
         return RewardResult(**{name: reply.get(name) for name in ("similarity", "z_flow", "z_music", "h_flow", "h_music")})
-
 
     def stream_step(
         self,
@@ -276,12 +282,7 @@ class RewardClient(_ServiceClient):
         if previous is not None and len(previous):
             values["previous"] = np.ascontiguousarray(previous, dtype=np.uint8)
             values["previous_rows"] = np.asarray(previous_rows, dtype=np.int64)
-        if windows is not None:
-            values["windows"] = np.asarray(windows, dtype=np.float32)
-        if track_ids is not None:
-            values["track_ids"] = list(track_ids)
-        if track_frames is not None:
-            values["track_frames"] = np.asarray(track_frames, dtype=np.int64)
+        values.update(_music_values(windows, track_ids, track_frames))
         reply = self._track_call(list(track_ids or []), lambda: self._post("/streams", values, reward_pb2.StreamRequest, reward_pb2.RewardResponse))
         return RewardResult(similarity=reply["similarity"])
 
