@@ -20,17 +20,9 @@ from flowdance_client import RewardClient, ServiceError, codec
 from flowdance_client.proto import common_pb2, reward_pb2
 from services.common.server import ServerThread
 from services.reward.app import create_app
-from services.reward.settings import RewardSettings
+from tests.services.reward.support import BODY_LIMIT, settings_for
 
 TOLERANCE = 1e-5
-BODY_LIMIT = 2**20
-
-
-def settings_for(model_dir, **overrides) -> RewardSettings:
-    # Batching, not admission, is under test here: a delay bound would turn away clients on a busy machine.
-    base = dict(model_dir=model_dir, max_batch=16, max_wait_ms=30.0, max_body_bytes=BODY_LIMIT, ort_intra_op_threads=1, log_level="warning",
-                max_delay_ms=600_000.0)
-    return RewardSettings(**{**base, **overrides})
 
 
 @pytest.fixture(scope="module")

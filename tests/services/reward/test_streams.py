@@ -14,7 +14,7 @@ from flowdance_client.proto import common_pb2, reward_pb2
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.streams import StreamStore, UnknownStreams
-from tests.services.reward.test_reward_api import settings_for
+from tests.services.reward.support import settings_for
 
 SIZE = 32
 

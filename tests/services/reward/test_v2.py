@@ -20,17 +20,10 @@ from flowdance_client import RewardClient
 from services.common import inference_protocol as oip
 from services.common.server import ServerThread
 from services.reward.app import create_app
-from services.reward.settings import RewardSettings
+from tests.services.reward.support import BODY_LIMIT, settings_for
 
 TOLERANCE = 1e-5
-BODY_LIMIT = 2**20
 W = 121  # 2w+1 of the small config
-
-
-def settings_for(model_dir, **overrides) -> RewardSettings:
-    # As in test_reward_api: batching, not admission, is under test, so no delay bound turns clients away.
-    base = dict(model_dir=model_dir, max_batch=16, max_wait_ms=30.0, max_body_bytes=BODY_LIMIT, ort_intra_op_threads=1, log_level="warning", max_delay_ms=600_000.0)
-    return RewardSettings(**{**base, **overrides})
 
 
 @pytest.fixture(scope="module")
