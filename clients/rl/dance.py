@@ -25,7 +25,7 @@ from clients.rl.config import ConfigError, service_api_key
 from clients.rl.envs import UR5E_ID, resolve_env_id
 from clients.rl.l1_flow_reward import RawMusicPolicy
 from clients.rl.local_reward import reward_scorer
-from clients.rl.media import plot_speed, write_video
+from clients.rl.media import marked, plot_speed, write_video
 from clients.rl.model_identity import model_mismatch
 from clients.rl.rollouts import DanceError, find_run_config, load_policy, perform, run_folder
 from dance.music import MusicError, music_features
@@ -90,7 +90,7 @@ def dance(config: DanceConfig) -> dict[str, Any]:
             seed=config.seed, deterministic=config.deterministic,
             env_options={"renderer": "mujoco"} if config.photoreal else None,
         )
-    write_video(performance, out / "dance.mp4")
+    write_video(marked(performance), out / "dance.mp4")
     plot_speed(performance, out / "speed.png", title=f"{env_id} dancing to {Path(config.audio).name}")
     metrics = {"env": env_id, "policy": str(policy_path), "audio": str(config.audio), **performance.scores()}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))

@@ -40,7 +40,7 @@ from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
 from clients.rl.l1_flow_reward import RawMusicPolicy, l1_flow_distance
 from clients.rl.local_reward import reward_scorer
-from clients.rl.media import MediaError, cut_song, hstack_videos, labelled, write_video
+from clients.rl.media import MediaError, cut_song, hstack_videos, labelled, marked, write_video
 from clients.rl.model_identity import model_mismatch
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
 from clients.rl.rollouts import DanceError, Performance, find_run_config, load_policy, perform, run_folder
@@ -249,7 +249,7 @@ class Evaluation:
                 part.parent.mkdir(parents=True, exist_ok=True)
                 # Written before the result, under a temporary name: a cached result always has its video.
                 tmp = part.with_name(f".{part.name}.tmp.mp4")
-                write_video(labelled(performance, method.label), tmp)
+                write_video(labelled(marked(performance), method.label), tmp)
                 tmp.replace(part)
             save_json(path, record)
             results[method].append(record)

@@ -51,7 +51,8 @@ def media_streams(path: str | Path) -> list[str]:
 
 
 def plot_speed(performance: Performance, path: str | Path, title: str = "") -> Path:
-    """Fig. 4: kinematic speed (grey), kinematic beats (dashed grey) and music beats (red) over time."""
+    """Fig. 4: kinematic speed (grey), kinematic beats (dashed grey) and music beats (red) over
+    time, and the reward similarity of each step (green, right axis)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -68,7 +69,15 @@ def plot_speed(performance: Performance, path: str | Path, title: str = "") -> P
     ax.set_ylabel("speed")
     ax.set_xlim(0, seconds[-1] if len(seconds) > 1 else 1)
     ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
+    handles, labels = ax.get_legend_handles_labels()
+    if len(performance.similarity):
+        # The reward each step earned, on its own scale: where the dance fits the music and where not.
+        twin = ax.twinx()
+        (line,) = twin.plot(seconds[1 : len(performance.similarity) + 1], performance.similarity, color=SIMILARITY_PLOT_COLOUR, linewidth=0.9, alpha=0.8)
+        twin.set_ylabel("reward similarity")
+        twin.set_ylim(-1, 1)
+        handles, labels = [*handles, line], [*labels, "reward similarity"]
+    ax.legend(handles, labels, loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -76,6 +85,7 @@ def plot_speed(performance: Performance, path: str | Path, title: str = "") -> P
 
 
 VIDEO_LABEL_SCALE = 0.4
+SIMILARITY_PLOT_COLOUR = "tab:green"
 
 
 def cut_song(audio: Path, out: Path, max_seconds: float) -> Path:
@@ -97,6 +107,32 @@ def labelled(performance: Performance, label: str) -> Performance:
     scale = VIDEO_LABEL_SCALE * frames.shape[2] / 128
     for frame in frames:
         cv2.putText(frame, label, (3, int(14 * frames.shape[2] / 128)), cv2.FONT_HERSHEY_SIMPLEX, scale, (200, 30, 30), thickness, cv2.LINE_AA)
+    return dataclasses.replace(performance, frames=frames)
+
+
+# A beat's mark stays on for a tenth of a second (6 frames at 60 FPS), long enough to see.
+BEAT_MARK_FRAMES = 6
+MUSIC_BEAT_COLOUR = (230, 40, 40)
+KINEMATIC_BEAT_COLOUR = (240, 240, 240)
+SIMILARITY_COLOUR = (40, 200, 80)
+
+
+def marked(performance: Performance) -> Performance:
+    """The performance with what the metrics compare drawn on every frame: a red square (top right)
+    for `BEAT_MARK_FRAMES` frames from each music beat, a white square left of it from each
+    kinematic beat, and along the bottom a green bar as long as the frame's reward similarity
+    ``s`` says, ``(s + 1) / 2`` of the width (the first frame, with no pair yet, has none)."""
+    frames = performance.frames.copy()
+    t, height, width = frames.shape[:3]
+    side = max(2, min(height, width) // 10)
+    bar = max(1, height // 32)
+    marks = ((performance.music.beats, width, MUSIC_BEAT_COLOUR), (performance.kinematic_beats(), width - side - 1, KINEMATIC_BEAT_COLOUR))
+    for beats, right, colour in marks:
+        for beat in np.asarray(beats, dtype=np.int64):
+            frames[max(beat, 0) : beat + BEAT_MARK_FRAMES, :side, right - side : right] = colour
+    lengths = np.round((np.clip(performance.similarity, -1.0, 1.0) + 1.0) / 2.0 * width).astype(np.int64)
+    for i, length in enumerate(lengths[: t - 1], start=1):
+        frames[i, height - bar :, :length] = SIMILARITY_COLOUR
     return dataclasses.replace(performance, frames=frames)
 
 

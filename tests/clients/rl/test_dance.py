@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import re
 import subprocess
@@ -211,3 +212,41 @@ def test_a_training_run_writes_no_api_key(model_dir, music_dir, tmp_path):
             "--batch-size", "64", "--ppo-n-epochs", "1", "--net-arch", "8,8"]
     assert train.main(args) == 0
     assert not [p for p in out.rglob("*") if p.is_file() and b"s3cret-key" in p.read_bytes()]
+
+
+def test_the_video_marks_music_beats_kinematic_beats_and_the_similarity(music_dir, tmp_path):
+    from clients.rl.media import KINEMATIC_BEAT_COLOUR, MUSIC_BEAT_COLOUR, SIMILARITY_COLOUR, marked
+
+    # Kinematic beats (speed minima) at 15, 45 and 75; music beats at 30 and 60.
+    speeds = np.abs(np.sin(np.pi * (np.arange(80) - 15) / 30)) + 0.1
+    performance = _performance(speeds, [30, 60], music_dir / "mPO1.wav")
+    performance = dataclasses.replace(performance, frames=np.zeros((80, 40, 40, 3), np.uint8), similarity=np.linspace(-1, 1, 79))
+    frames = marked(performance).frames
+    side = 4  # 40 px // 10
+    music_corner, kinematic_corner = (slice(0, side), slice(40 - side, 40)), (slice(0, side), slice(40 - 2 * side - 1, 40 - side - 1))
+    for t in range(80):
+        on_music = any(b <= t < b + 6 for b in (30, 60))
+        on_kinematic = any(b <= t < b + 6 for b in (15, 45, 75))
+        assert (frames[t][music_corner] == MUSIC_BEAT_COLOUR).all() == on_music, t
+        assert (frames[t][kinematic_corner] == KINEMATIC_BEAT_COLOUR).all() == on_kinematic, t
+    # Frame t shows the pair (t-1, t): similarity[t-1] = -1 + 2 (t-1) / 78 -> (s + 1) / 2 of 40 px.
+    for t in (1, 40, 79):
+        s = -1 + 2 * (t - 1) / 78
+        expected = round((s + 1) / 2 * 40)
+        row = frames[t, -1]
+        assert (row[:expected] == SIMILARITY_COLOUR).all() and (row[expected:] == 0).all(), t
+    assert (frames[0, -1] == 0).all()  # no pair before the first frame
+    assert (performance.frames == 0).all()  # the performance itself is untouched
+
+
+def test_the_speed_plot_draws_the_similarity(music_dir, tmp_path):
+    speeds = np.abs(np.sin(np.pi * np.arange(120) / 30))
+    low = _performance(speeds, [30, 60, 90], music_dir / "mPO1.wav")
+    high = dataclasses.replace(low, similarity=np.full(119, 0.8))
+    a = matplotlib.image.imread(plot_speed(dataclasses.replace(low, similarity=np.full(119, -0.8)), tmp_path / "low.png"))
+    b = matplotlib.image.imread(plot_speed(high, tmp_path / "high.png"))
+    # Same speeds and beats: only the similarity trace (green, top against bottom) differs.
+    green = lambda image: (image[..., 1] > image[..., 0] + 0.2) & (image[..., 1] > image[..., 2] + 0.2)  # noqa: E731
+    rows_a, rows_b = np.flatnonzero(green(a).any(axis=1)), np.flatnonzero(green(b).any(axis=1))
+    # Beyond the legend's swatch (the same row in both), the trace: high up for 0.8, low for -0.8.
+    assert len(rows_a) > 1 and len(rows_b) > 1 and rows_b.min() < rows_a.min() and rows_b.max() < rows_a.max()
