@@ -218,16 +218,15 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         raise TrainError(f"nothing to resume: no checkpoints in {out / 'checkpoints'}")
     torch.set_num_threads(config.torch_threads)
     client, flow = connect(config)
-    model_info = client.model_info()
-    if resume:
-        problem = model_mismatch(out, model_info, f"the run in {out}")
-        if problem:
-            client.close()
-            raise TrainError(problem)
-    record_model(out, model_info, config.reward_model or config.reward_url)
-    library = load_library(config, client)
-    venv = make_vec_env(config, library, client, flow)
+    venv = None
     try:
+        model_info = client.model_info()
+        problem = model_mismatch(out, model_info, f"the run in {out}") if resume else None
+        if problem:
+            raise TrainError(problem)
+        record_model(out, model_info, config.reward_model or config.reward_url)
+        library = load_library(config, client)
+        venv = make_vec_env(config, library, client, flow)
         algo = algorithm_for(config, venv.action_space)
         if checkpoint is not None:
             model = ALGORITHM_CLASSES[algo].load(checkpoint, env=venv, device=config.device, tensorboard_log=str(out / "tb"))
@@ -269,7 +268,8 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         model.save(final)
         return final
     finally:
-        venv.close()
+        if venv is not None:
+            venv.close()
         client.close()
         if flow is not None:
             flow.close()

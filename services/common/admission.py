@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 from starlette.requests import Request
+from starlette.responses import Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from services.common.batcher import QueueFull
@@ -77,6 +78,11 @@ class Admission:
                 self.row_seconds = sample if self.row_seconds == 0.0 else (1 - EWMA_WEIGHT) * self.row_seconds + EWMA_WEIGHT * sample
 
 
+def busy_response(request: Request, exc: QueueFull, retry_after_s: int) -> Response:
+    """The 503 of a full queue, with Retry-After: from the door and from any QueueFull raised later."""
+    return error_response(request, 503, f"busy, retry later: {exc}", {"Retry-After": str(retry_after_s)})
+
+
 class Door:
     """Plain ASGI middleware that refuses a POST to a guarded path with 503 + Retry-After when its
     admission has no room even for one row, before routing, dependencies or reading the body: under
@@ -90,7 +96,7 @@ class Door:
     def __init__(self, app: ASGIApp, doors: dict[str, Admission], retry_after_s: int) -> None:
         self.app = app
         self.doors = doors
-        self._headers = {"Retry-After": str(retry_after_s)}
+        self._retry_after_s = retry_after_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         admission = door_for(self.doors, scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
@@ -98,8 +104,7 @@ class Door:
             try:
                 admission.check_door()
             except QueueFull as exc:
-                response = error_response(Request(scope), 503, f"busy, retry later: {exc}", self._headers)
-                return await response(scope, receive, send)
+                return await busy_response(Request(scope), exc, self._retry_after_s)(scope, receive, send)
         await self.app(scope, receive, send)
 
 

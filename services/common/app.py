@@ -11,10 +11,10 @@ from fastapi.responses import Response
 from google.protobuf.message import Message
 
 from services.common import openapi
-from services.common.admission import Door
+from services.common.admission import Door, busy_response
 from services.common.auth import BearerAuth, open_paths
 from services.common.batcher import QueueFull
-from services.common.errors import ApiError, error_response, install_error_handlers
+from services.common.errors import ApiError, install_error_handlers
 from services.common.health import Readiness
 from services.common.health import router as health_router
 from services.common.metrics import ServiceMetrics
@@ -55,8 +55,7 @@ def service_app(
 
     @app.exception_handler(QueueFull)
     async def _queue_full(request: Request, exc: QueueFull) -> Response:
-        headers = {"Retry-After": str(settings.retry_after_s)}
-        return error_response(request, 503, f"busy, retry later: {exc}", headers)
+        return busy_response(request, exc, settings.retry_after_s)
 
     # Innermost of the middlewares, so that auth answers first and the metrics count its refusals.
     app.state.doors = {}

@@ -147,18 +147,18 @@ class RewardService:
         self.music_encoder.run_sync(np.zeros((batch, 2 * info.window + 1, N_FEATURES), np.float32))
         self.flow.warm_up()
 
+    def _gauge_cache(self, cache: str, entries: int, nbytes: int) -> None:
+        self._metrics.cache_entries.labels(cache).set(entries)
+        self._metrics.cache_bytes.labels(cache).set(nbytes)
+
     def _count_cache(self) -> None:
-        self._metrics.cache_entries.labels("tracks_memory").set(len(self.tracks))
-        self._metrics.cache_bytes.labels("tracks_memory").set(self.tracks.nbytes)
+        self._gauge_cache("tracks_memory", len(self.tracks), self.tracks.nbytes)
 
     def count_streams(self) -> None:
-        self._metrics.cache_entries.labels("streams").set(len(self.streams))
-        self._metrics.cache_bytes.labels("streams").set(self.streams.nbytes)
+        self._gauge_cache("streams", len(self.streams), self.streams.nbytes)
 
     def _count_store(self) -> None:
-        entries, size = self.store.usage()
-        self._metrics.cache_entries.labels("tracks_disk").set(entries)
-        self._metrics.cache_bytes.labels("tracks_disk").set(size)
+        self._gauge_cache("tracks_disk", *self.store.usage())
 
     async def track(self, track_id: str) -> Track | None:
         """A registered track from memory, else from the track store; None when neither has it."""

@@ -1,7 +1,13 @@
-"""What the reward service's API tests share: settings for an app under test."""
+"""What the reward service's API tests share: settings for an app under test, and the app served."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from flowdance_client import RewardClient
+from services.common.server import ServerThread
+from services.reward.app import create_app
 from services.reward.settings import RewardSettings
 
 BODY_LIMIT = 2**20
@@ -12,3 +18,12 @@ def settings_for(model_dir, **overrides) -> RewardSettings:
     base = dict(model_dir=model_dir, max_batch=16, max_wait_ms=30.0, max_body_bytes=BODY_LIMIT, ort_intra_op_threads=1, log_level="warning",
                 max_delay_ms=600_000.0)
     return RewardSettings(**{**base, **overrides})
+
+
+@contextmanager
+def ready_server(settings: RewardSettings) -> Iterator[ServerThread]:
+    """The reward service with ``settings`` on loopback, once it has warmed up."""
+    with ServerThread(create_app(settings)) as running:
+        with RewardClient(running.url) as client:
+            client.wait_ready(60)
+        yield running

@@ -17,9 +17,8 @@ import soundfile as sf
 from dance.data.synth_music import synth_track
 from flowdance_client import RewardClient, codec
 from flowdance_client.proto import common_pb2, reward_pb2
-from services.common.server import ServerThread
-from services.reward.app import create_app
 from services.reward.settings import RewardSettings
+from tests.services.reward.support import ready_server
 
 W = 121  # 2w+1 of the small config
 MAX_TRACK_SECONDS = 5.0
@@ -28,9 +27,7 @@ MAX_TRACK_SECONDS = 5.0
 @pytest.fixture(scope="module")
 def server(model_dir):
     settings = RewardSettings(model_dir=model_dir, max_batch=16, max_track_seconds=MAX_TRACK_SECONDS, ort_intra_op_threads=1, log_level="warning")
-    with ServerThread(create_app(settings)) as running:
-        with RewardClient(running.url) as client:
-            client.wait_ready(60)
+    with ready_server(settings) as running:
         yield running
 
 

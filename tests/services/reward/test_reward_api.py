@@ -20,16 +20,14 @@ from flowdance_client import RewardClient, ServiceError, codec
 from flowdance_client.proto import common_pb2, reward_pb2
 from services.common.server import ServerThread
 from services.reward.app import create_app
-from tests.services.reward.support import BODY_LIMIT, settings_for
+from tests.services.reward.support import BODY_LIMIT, ready_server, settings_for
 
 TOLERANCE = 1e-5
 
 
 @pytest.fixture(scope="module")
 def server(model_dir):
-    with ServerThread(create_app(settings_for(model_dir))) as running:
-        with RewardClient(running.url) as client:
-            client.wait_ready(60)
+    with ready_server(settings_for(model_dir)) as running:
         yield running
 
 

@@ -14,7 +14,7 @@ from flowdance_client.proto import common_pb2, reward_pb2
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.streams import StreamStore, UnknownStreams
-from tests.services.reward.support import settings_for
+from tests.services.reward.support import ready_server, settings_for
 
 SIZE = 32
 
@@ -31,9 +31,7 @@ def _moving(steps: int, n: int) -> list[np.ndarray]:
 
 @pytest.fixture(scope="module")
 def server(model_dir):
-    with ServerThread(create_app(settings_for(model_dir, stream_slots=3, stream_ttl_s=600.0))) as running:
-        with RewardClient(running.url) as client:
-            client.wait_ready(60)
+    with ready_server(settings_for(model_dir, stream_slots=3, stream_ttl_s=600.0)) as running:
         yield running
 
 
