@@ -37,7 +37,7 @@ import httpx
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of every stage; the defaults take about 35 minutes on 2 CPU cores."""
+    """Sizes of every stage; the defaults take well over an hour on 2 CPU cores (the 1.25M-step CartPole stage alone ~1 h at ~320 env steps/s)."""
 
     out: Path = Path("demo-out")
     songs: int = 24
