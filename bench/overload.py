@@ -6,9 +6,9 @@
 First `--capacity` clients (closed loop: send, wait, send again; no retries) for `--capacity-s`:
 the unloaded p99 at capacity. Then 4x as many for `--overload-s`. Each client sends the same
 request a trainer with `--items` envs sends (frame pairs of `--frame-size` px, track references),
-so the flow backend and both encoders do their real work. A client answered 503 waits
-`--backoff-ms` before its next request (a closed loop that came straight back would measure the
-generator's own CPU on the 2 shared cores, not the service). A probe on its own connection GETs
+so the flow backend and both encoders do their real work. A client answered 503 waits what the
+answer's `Retry-After` asks, spread as `flowdance_client` spreads it (the clients users run), or,
+with `--backoff-ms`, a fixed pause: clients that come back sooner than they were told. A probe on its own connection GETs
 /healthz every 100 ms throughout. The clients are coroutines on one event loop speaking raw
 HTTP/1.1, so the generator costs the shared cores little. Reports: how fast 503s arrive, the admitted requests' p99 against the unloaded
 p99, throughput, and /healthz's latency.
@@ -38,6 +38,7 @@ from bench.common import (
     write_song,
 )
 from flowdance_client import RewardClient, codec
+from flowdance_client.clients import spread_retry_after
 from flowdance_client.proto import reward_pb2
 
 PROG = "python -m bench.overload"
@@ -52,7 +53,7 @@ class OverloadConfig:
     overload_s: float = 60.0
     items: int = 4
     frame_size: int = 64
-    backoff_ms: float = 100.0
+    backoff_ms: float | None = None
     max_delay_ms: float | None = None
     model_dir: str | None = None
 
@@ -63,36 +64,40 @@ def _body(track_id: str, frames: int, config: OverloadConfig) -> bytes:
     return codec.encode(request, reward_pb2.RewardRequest, codec.PROTOBUF)
 
 
-async def _post(stream: tuple[asyncio.StreamReader, asyncio.StreamWriter], head: bytes, body: bytes) -> int:
-    """One keep-alive HTTP/1.1 POST; the status (the answer's body is read and dropped)."""
+async def _post(stream: tuple[asyncio.StreamReader, asyncio.StreamWriter], head: bytes, body: bytes) -> tuple[int, float | None]:
+    """One keep-alive HTTP/1.1 POST: the status and the Retry-After seconds (the body is read and dropped)."""
     reader, writer = stream
     writer.write(head + body)
     status_line = await reader.readline()
     if not status_line:
         raise ConnectionError("the service closed the connection")
-    length = 0
+    length, retry_after = 0, None
     while (line := await reader.readline()) not in (b"\r\n", b""):
         name, _, value = line.partition(b":")
-        if name.strip().lower() == b"content-length":
+        name = name.strip().lower()
+        if name == b"content-length":
             length = int(value)
+        elif name == b"retry-after":
+            retry_after = float(value)
     await reader.readexactly(length)
-    return int(status_line.split()[1])
+    return int(status_line.split()[1]), retry_after
 
 
-async def _client(port: int, head: bytes, body: bytes, until: float, backoff_s: float, records: list[tuple[int, float]]) -> None:
+async def _client(port: int, head: bytes, body: bytes, until: float, backoff_s: float | None, records: list[tuple[int, float]]) -> None:
     stream = await asyncio.open_connection("127.0.0.1", port)
     try:
         while time.perf_counter() < until:
             start = time.perf_counter()
+            retry_after = None
             try:
-                status = await _post(stream, head, body)
+                status, retry_after = await _post(stream, head, body)
             except (ConnectionError, asyncio.IncompleteReadError):
                 status = -1
                 stream[1].close()
                 stream = await asyncio.open_connection("127.0.0.1", port)
             records.append((status, time.perf_counter() - start))
             if status == 503:
-                await asyncio.sleep(backoff_s)
+                await asyncio.sleep(backoff_s if backoff_s is not None else spread_retry_after(retry_after or 1.0))
     finally:
         stream[1].close()
 
@@ -110,7 +115,7 @@ async def _probe_health(port: int, until: float, out: list[float]) -> None:
         stream[1].close()
 
 
-def _load(url: str, body: bytes, clients: int, seconds: float, backoff_s: float) -> tuple[list[tuple[int, float]], list[float]]:
+def _load(url: str, body: bytes, clients: int, seconds: float, backoff_s: float | None) -> tuple[list[tuple[int, float]], list[float]]:
     """(status, seconds) of every request ``clients`` closed-loop clients sent in ``seconds``, and
     the seconds of each /healthz probe meanwhile.
 
@@ -146,12 +151,13 @@ def run(config: OverloadConfig, out: Path | None, command: str) -> None:
             with RewardClient(url) as client:
                 track = client.register_track(write_song(folder))
             body = _body(track.track_id, track.frames, config)
-            _load(url, body, config.capacity, 3.0, config.backoff_ms / 1000)  # warm-up
+            backoff_s = None if config.backoff_ms is None else config.backoff_ms / 1000
+            _load(url, body, config.capacity, 3.0, backoff_s)  # warm-up
             rows = []
             health: dict[str, list[float]] = {}
             results = {}
             for label, clients, seconds in (("capacity", config.capacity, config.capacity_s), (f"{config.factor}x overload", config.capacity * config.factor, config.overload_s)):
-                records, probe = _load(url, body, clients, seconds, config.backoff_ms / 1000)
+                records, probe = _load(url, body, clients, seconds, backoff_s)
                 ok = [s for status, s in records if status == 200]
                 shed = [s for status, s in records if status == 503]
                 other = sum(1 for status, _ in records if status not in (200, 503))
@@ -183,7 +189,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[OverloadConfig, Path | None]
     parser.add_argument("--overload-s", type=float, default=defaults.overload_s, help="seconds of overload (default %(default)s)")
     parser.add_argument("--items", type=int, default=defaults.items, help="frame pairs per request (default %(default)s)")
     parser.add_argument("--frame-size", type=int, default=defaults.frame_size, help="frame side in px (default %(default)s)")
-    parser.add_argument("--backoff-ms", type=float, default=defaults.backoff_ms, help="a client's pause after a 503 (default %(default)s)")
+    parser.add_argument("--backoff-ms", type=float, default=defaults.backoff_ms, help="a fixed pause after a 503 instead of the answer's Retry-After (default: Retry-After, spread as flowdance_client does)")
     parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission bound (default: the service's own default)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
     parser.add_argument("--quick", action="store_true", help="4 clients at capacity for 3 s, 4x for 5 s")

@@ -37,6 +37,12 @@ RETRY_DEADLINE_S = 60.0
 READY_POLL_S = 0.25
 
 
+def spread_retry_after(seconds: float) -> float:
+    """The pause before retrying after a server said ``Retry-After: seconds``: up to 50 % more, so
+    that the clients it told the same at once do not all come back at once."""
+    return seconds * random.uniform(1.0, 1.5)
+
+
 class _ServiceClient:
     service = "service"
     start_hint = ""
@@ -129,8 +135,7 @@ class _ServiceClient:
                 failure, wait, cause = f"HTTP {response.status_code}: {self._error_message(response)}", self._retry_after(response), None
             attempt += 1
             backoff = random.uniform(0.5, 1.0) * min(BACKOFF_START_S * 2 ** (attempt - 1), BACKOFF_MAX_S)
-            # Retry-After spread by up to 50 %, so that clients told the same do not come back at once.
-            delay = wait * random.uniform(1.0, 1.5) if wait is not None else backoff
+            delay = spread_retry_after(wait) if wait is not None else backoff
             elapsed = time.monotonic() - started
             if (self.retries is not None and attempt > self.retries) or elapsed >= self.retry_deadline_s:
                 status = None if cause is not None else response.status_code

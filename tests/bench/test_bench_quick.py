@@ -215,3 +215,32 @@ def test_env_steps_quick(model_dir, tmp_path):
     for row in rows[1:]:
         # Adding a reward to every step can only cost time.
         assert 0 < float(row["env steps/s"]) < alone
+
+
+def test_overload_client_reads_the_status_and_retry_after_of_a_real_answer():
+    """bench.overload's raw HTTP/1.1 client against a loopback server answering by hand: two
+    answers on one keep-alive connection, the second with a body it must read past."""
+    import asyncio
+
+    from bench.overload import _post
+
+    answers = [b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 2\r\nContent-Length: 4\r\n\r\nbusy", b"HTTP/1.1 200 OK\r\ncontent-length: 3\r\n\r\nok!"]
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        for answer in answers:
+            await reader.readuntil(b"\r\n\r\nxy")
+            writer.write(answer)
+            await writer.drain()
+        writer.close()
+
+    async def main() -> list[tuple[int, float | None]]:
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        stream = await asyncio.open_connection("127.0.0.1", port)
+        head = b"POST /reward HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\n"
+        got = [await _post(stream, head, b"xy"), await _post(stream, head, b"xy")]
+        stream[1].close()
+        server.close()
+        return got
+
+    assert asyncio.run(main()) == [(503, 2.0), (200, None)]
