@@ -407,6 +407,19 @@ def server_ms_per_request(delta: MetricsSnapshot, endpoint: str) -> float:
     return 1e3 * delta.value("flowdance_request_duration_seconds_sum", endpoint=endpoint) / count if count else 0.0
 
 
+def service_cpu_ms_per_request(delta: MetricsSnapshot, endpoint: str) -> tuple[float, float]:
+    """CPU the service process spent per request at ``endpoint`` (its process_cpu_seconds_total,
+    all threads), and of that what was not a batched model execution (each batcher runs its
+    model on one thread, so its compute time is CPU time). Meaningful when ``endpoint`` is the
+    only one under load."""
+    count = delta.value("flowdance_request_duration_seconds_count", endpoint=endpoint)
+    if not count:
+        return 0.0, 0.0
+    cpu = delta.value("process_cpu_seconds_total")
+    models = sum(value for (name, _), value in delta.samples.items() if name == "flowdance_compute_duration_seconds_sum")
+    return 1e3 * cpu / count, 1e3 * max(cpu - models, 0.0) / count
+
+
 # --- closed-loop load -----------------------------------------------------------------------
 
 

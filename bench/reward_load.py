@@ -45,6 +45,7 @@ from bench.common import (
     report_header,
     run_closed_loop,
     server_ms_per_request,
+    service_cpu_ms_per_request,
     timing_from_args,
     write_report,
     write_song,
@@ -58,6 +59,8 @@ FLOW_SCALE = 2.0
 DIAGNOSTIC_TIMING = WindowTiming(window_s=0.15, warmup_s=0.05, max_windows=3)
 RATIO_TARGET = 0.8
 PROTOBUF_TARGET = 2.0
+# Issue 18: what a 1-item request may cost the service beyond the model runs themselves.
+CPU_TARGET_MS = 1.0
 
 
 @dataclass(frozen=True)
@@ -270,7 +273,7 @@ def measure_case(case: Case, url: str, track: tuple[str, int], inputs: Inputs, l
 LEVEL_HEADERS = (
     "variant", "wire", "motion", "music", "clients", "items/req", "req/s", "items/s", "p50 ms", "p90 ms", "p99 ms",
     "errors", "windows", "formed batch", "limit items/s", "service/limit", "server ms/req", "queue ms/job",
-    "encoder ms/exec", "music enc ms/req", "flow ms/req", "client CPU ms/req",
+    "encoder ms/exec", "music enc ms/req", "flow ms/req", "service CPU ms/req", "of it outside models", "client CPU ms/req",
 )
 
 
@@ -282,7 +285,7 @@ def level_row(m: Measured) -> list[str]:
         *(fmt(x) for x in lvl.latency_ms), str(lvl.errors), lvl.stability.describe(), fmt(m.flow_encoder.items_per_execution),
         fmt(m.limit.rate), fmt(m.ratio, 2), fmt(server_ms_per_request(lvl.server, "/reward")), fmt(m.flow_encoder.queue_ms_per_job),
         fmt(m.flow_encoder.compute_ms_per_execution), fmt(m.music_ms_per_request, 2), fmt(m.flow_ms_per_request, 2),
-        fmt(lvl.client_cpu_ms_per_request, 2),
+        *(fmt(x, 2) for x in service_cpu_ms_per_request(lvl.server, "/reward")), fmt(lvl.client_cpu_ms_per_request, 2),
     ]
 
 
@@ -298,7 +301,7 @@ def _verdict(met: bool) -> str:
 
 
 def targets(results: Sequence[Measured], config: RewardLoadConfig) -> list[str]:
-    """Issue 9's targets, each with the figures it was judged on."""
+    """Issue 9's and issue 18's targets, each with the figures it was judged on."""
     c, n = config.variant_concurrency, config.variant_items
     lines = []
     for items in config.items:
@@ -309,6 +312,12 @@ def targets(results: Sequence[Measured], config: RewardLoadConfig) -> list[str]:
                 f"formed batch {m.formed_batch}: ratio {fmt(m.ratio, 2)} (target >= {RATIO_TARGET}) {_verdict(m.ratio >= RATIO_TARGET)}"
             )
     on, off = _find(results, variant="sweep", concurrency=c, items=1), _find(results, variant="batching off", concurrency=c, items=1)
+    if on:
+        cpu, outside = service_cpu_ms_per_request(on.level.server, "/reward")
+        lines.append(
+            f"- {c} clients x 1 item: service CPU {fmt(cpu, 2)} ms per request, {fmt(outside, 2)} ms of it outside the models "
+            f"(target <= {CPU_TARGET_MS:g} ms outside the models) {_verdict(outside <= CPU_TARGET_MS)}"
+        )
     if on and off:
         p99_on, p99_off = on.level.latency_ms[2], off.level.latency_ms[2]
         lines.append(

@@ -24,10 +24,22 @@ def _as_flow_tensor(flow: np.ndarray | torch.Tensor) -> torch.Tensor:
     return tensor.float()
 
 
+def needs_resize(flow: np.ndarray | torch.Tensor, size: int) -> bool:
+    """Whether `prepare_flow` of ``flow`` ``(N, 2, H, W)`` resizes (else it is a cheap cast)."""
+    return tuple(flow.shape[-2:]) != (size, size)
+
+
 def prepare_flow(flow: np.ndarray | torch.Tensor, size: int) -> np.ndarray:
     """Resizes the whole flow ``(N, 2, H, W)`` (pixels per frame) to ``(N, 2, size, size)`` float32."""
     if size < 1:
         raise ValueError(f"size must be positive; got {size}")
+    if not needs_resize(flow, size):
+        # torch's resize to the same size is the identity, bit for bit (tests/dance/reward), and
+        # skipping it saves the serving path a torch call per request.
+        flow = flow.numpy() if isinstance(flow, torch.Tensor) else np.asarray(flow)
+        if flow.ndim != 4 or flow.shape[1] != 2:
+            raise ValueError(f"flow must be (N, 2, H, W); got shape {flow.shape}")
+        return np.ascontiguousarray(flow, dtype=np.float32)
     with torch.no_grad():
         return _resize(_as_flow_tensor(flow), size).numpy()
 

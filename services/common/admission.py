@@ -37,7 +37,7 @@ class Admission:
         self.max_delay_s = max_delay_s
         self.in_flight = 0
         self.row_seconds = 0.0
-        self._metrics = metrics
+        self._rejected, self._admitted = metrics.rejected.labels(name), metrics.admitted.labels(name)
 
     def predicted_s(self, rows: int) -> float:
         return (self.in_flight + rows) * self.row_seconds
@@ -52,7 +52,7 @@ class Admission:
         """QueueFull unless ``rows`` more fit: an idle door admits any size."""
         if not self.in_flight or (self.in_flight + rows <= self.max_rows and self.predicted_s(rows) <= self.max_delay_s):
             return
-        self._metrics.rejected.labels(self.name).inc()
+        self._rejected.inc()
         raise QueueFull(
             f"{self.name} queue is full ({self.in_flight} rows admitted, limit {self.max_rows}; "
             f"~{self.predicted_s(rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms)"
@@ -64,7 +64,7 @@ class Admission:
         self._refuse_beyond_room(rows)
         ahead = self.in_flight + rows
         self.in_flight += rows
-        self._metrics.admitted.labels(self.name).set(self.in_flight)
+        self._admitted.set(self.in_flight)
         started = time.monotonic()
         completed = False
         try:
@@ -72,7 +72,7 @@ class Admission:
             completed = True
         finally:
             self.in_flight -= rows
-            self._metrics.admitted.labels(self.name).set(self.in_flight)
+            self._admitted.set(self.in_flight)
             if completed:
                 sample = (time.monotonic() - started) / ahead
                 self.row_seconds = sample if self.row_seconds == 0.0 else (1 - EWMA_WEIGHT) * self.row_seconds + EWMA_WEIGHT * sample

@@ -52,7 +52,10 @@ class MicroBatcher:
         self.max_batch = max_batch
         self._max_wait = max_wait_ms / 1000.0
         self.queue_size = queue_size
-        self._metrics = metrics
+        # Bound once: prometheus_client's labels() takes a lock and validates on every call.
+        self._rejected, self._pending_gauge = metrics.rejected.labels(name), metrics.pending.labels(name)
+        self._queue_seconds, self._compute_seconds = metrics.queue_seconds.labels(name), metrics.compute_seconds.labels(name)
+        self._batches, self._items, self._batch_size = metrics.batches.labels(name), metrics.items.labels(name), metrics.batch_size.labels(name)
         self._queue: collections.deque[_Job] = collections.deque()
         self._pending = 0
         self._cond = threading.Condition()
@@ -72,9 +75,9 @@ class MicroBatcher:
     async def run(self, inputs: np.ndarray) -> tuple[np.ndarray, ...]:
         """fn(inputs), computed in batches with other callers' rows; QueueFull when there is no room."""
         jobs = self._enqueue(inputs)
+        if len(jobs) == 1:
+            return await asyncio.wrap_future(jobs[0].future)
         parts = await asyncio.gather(*(asyncio.wrap_future(job.future) for job in jobs))
-        if len(parts) == 1:
-            return parts[0]
         return tuple(np.concatenate(column) for column in zip(*parts))
 
     def run_sync(self, inputs: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -92,7 +95,7 @@ class MicroBatcher:
         if self._stopping:
             raise QueueFull(f"{self.name} is shutting down")
         if self._pending + rows > self.queue_size:
-            self._metrics.rejected.labels(self.name).inc()
+            self._rejected.inc()
             raise QueueFull(f"{self.name} queue is full ({self._pending} of {self.queue_size} rows waiting)")
 
     def _enqueue(self, inputs: np.ndarray) -> list[_Job]:
@@ -102,7 +105,7 @@ class MicroBatcher:
             self._check_room(len(inputs))
             self._queue.extend(jobs)
             self._pending += len(inputs)
-            self._metrics.pending.labels(self.name).set(self._pending)
+            self._pending_gauge.set(self._pending)
             self._cond.notify_all()
         return jobs
 
@@ -130,7 +133,7 @@ class MicroBatcher:
                     kept.append(job)
             self._queue = kept
             self._pending -= rows
-            self._metrics.pending.labels(self.name).set(self._pending)
+            self._pending_gauge.set(self._pending)
             return batch
 
     def _work(self) -> None:
@@ -138,7 +141,7 @@ class MicroBatcher:
         while (batch := self._take_batch()) is not None:
             started = time.monotonic()
             for job in batch:
-                self._metrics.queue_seconds.labels(self.name).observe(started - job.enqueued)
+                self._queue_seconds.observe(started - job.enqueued)
             try:
                 outputs = self._fn(np.concatenate([job.inputs for job in batch]))
             except Exception as exc:  # handed to every caller of the batch; the worker lives on
@@ -146,11 +149,11 @@ class MicroBatcher:
                     job.future.set_exception(exc)
                 continue
             finally:
-                self._metrics.compute_seconds.labels(self.name).observe(time.monotonic() - started)
+                self._compute_seconds.observe(time.monotonic() - started)
             rows = sum(len(job.inputs) for job in batch)
-            self._metrics.batches.labels(self.name).inc()
-            self._metrics.items.labels(self.name).inc(rows)
-            self._metrics.batch_size.labels(self.name).observe(rows)
+            self._batches.inc()
+            self._items.inc(rows)
+            self._batch_size.observe(rows)
             offset = 0
             for job in batch:
                 n = len(job.inputs)

@@ -6,7 +6,7 @@ import time
 
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, generate_latest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.common.errors import error_response, log
@@ -35,6 +35,8 @@ class ServiceMetrics:
         self.admitted = Gauge("flowdance_admitted_items", "Rows admitted at the door and not yet answered.", ["model"], registry=r)
         self.cache_entries = Gauge("flowdance_cache_entries", "Entries held by a cache.", ["cache"], registry=r)
         self.cache_bytes = Gauge("flowdance_cache_bytes", "Bytes held by a cache (memory: array bytes; disk: file sizes).", ["cache"], registry=r)
+        # process_cpu_seconds_total, resident memory, open files: what a request costs the machine.
+        ProcessCollector(registry=r)
 
     def response(self) -> Response:
         return Response(generate_latest(self.registry), media_type=CONTENT_TYPE_LATEST)
@@ -50,6 +52,8 @@ class _RequestMetrics:
     def __init__(self, app: ASGIApp, metrics: ServiceMetrics) -> None:
         self.app = app
         self.metrics = metrics
+        # (endpoint, method, status) -> its bound series; labels() locks and validates every call.
+        self._series: dict[tuple[str, str, int], tuple] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -75,7 +79,14 @@ class _RequestMetrics:
                 await error_response(Request(scope), 500, "internal error (the service log has the details); please report it")(scope, receive, send)
         # The router writes the matched route into this same scope.
         endpoint = getattr(scope.get("route"), "path", "unmatched")
-        self.metrics.requests.labels(endpoint, scope["method"], str(status)).inc()
-        if status >= 400:
-            self.metrics.failures.labels(endpoint, str(status)).inc()
-        self.metrics.request_seconds.labels(endpoint).observe(time.perf_counter() - start)
+        key = (endpoint, scope["method"], status)
+        series = self._series.get(key)
+        if series is None:
+            m = self.metrics
+            failures = m.failures.labels(endpoint, str(status)) if status >= 400 else None
+            series = self._series[key] = (m.requests.labels(endpoint, scope["method"], str(status)), failures, m.request_seconds.labels(endpoint))
+        requests, failures, seconds = series
+        requests.inc()
+        if failures is not None:
+            failures.inc()
+        seconds.observe(time.perf_counter() - start)

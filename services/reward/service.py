@@ -11,7 +11,7 @@ import numpy as np
 
 from dance.flow import FlowError
 from dance.music import N_FEATURES, MusicError, MusicFeatures, music_features, tempo_prior
-from dance.reward.preprocess import prepare_flow
+from dance.reward.preprocess import needs_resize, prepare_flow
 from dance.reward.runtime import OnnxEncoders, ScoreError, Track, similarity, track_id, track_rows
 from dance.reward.windows import track_windows
 from flowdance_client import FlowClient
@@ -186,7 +186,9 @@ class RewardService:
                 flows = await self.flow.estimate(query.frames_a, query.frames_b)
             except FlowError as exc:
                 raise ApiError(422, f"flow backend refused the frames: {exc}") from None
-        prepared = await asyncio.to_thread(prepare_flow, flows, self.encoders.info.input_size)
+        size = self.encoders.info.input_size
+        # A resize is worth a thread hop; flows already at the model's size only need a cast.
+        prepared = await asyncio.to_thread(prepare_flow, flows, size) if needs_resize(flows, size) else prepare_flow(flows, size)
         return await self.flow_encoder.run(prepared)
 
     async def score(self, query: RewardQuery) -> dict[str, np.ndarray]:

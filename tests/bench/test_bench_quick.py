@@ -100,6 +100,32 @@ def test_batcher_split_from_metric_deltas():
     assert batcher_split(after.minus(before), "flow").executions == 0
 
 
+def test_service_cpu_per_request_from_a_real_services_metrics():
+    """The service's own /metrics (ProcessCollector) against hand-made deltas: 3 s of CPU over 1,000
+    requests is 3 ms each; 1.2 s of it in two batchers' model runs leaves 1.8 ms outside them."""
+    from bench.common import service_cpu_ms_per_request
+    from services.common.metrics import ServiceMetrics
+
+    metrics = ServiceMetrics()
+    text = metrics.response().body.decode()
+    assert "process_cpu_seconds_total" in text  # what the bench reads, from the real registry
+
+    def endpoint(name, value):
+        return (name, (("endpoint", "/reward"),)), value
+
+    def model(value, name):
+        return ("flowdance_compute_duration_seconds_sum", (("model", name),)), value
+
+    delta = MetricsSnapshot(dict([
+        endpoint("flowdance_request_duration_seconds_count", 1000.0),
+        (("process_cpu_seconds_total", ()), 3.0),
+        model(1.0, "flow_encoder"),
+        model(0.2, "music_encoder"),
+    ]))
+    assert service_cpu_ms_per_request(delta, "/reward") == pytest.approx((3.0, 1.8))
+    assert service_cpu_ms_per_request(delta, "/streams") == (0.0, 0.0)
+
+
 # --- command lines --------------------------------------------------------------------------
 
 

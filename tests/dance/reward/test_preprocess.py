@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
+import torch
 
-from dance.reward.preprocess import prepare_flow, random_crop_flow
+from dance.reward.preprocess import _resize, needs_resize, prepare_flow, random_crop_flow
 
 
 def test_whole_frame_resize_rescales_x_by_width_and_y_by_height():
@@ -41,3 +42,19 @@ def test_random_crops_differ_between_samples():
 def test_bad_flow_shape_is_rejected():
     with pytest.raises(ValueError, match=r"\(N, 2, H, W\)"):
         prepare_flow(np.zeros((2, 3, 8, 8)), 4)
+
+
+def test_flow_at_the_model_size_skips_the_resize_with_the_same_bits():
+    """prepare_flow's shortcut for flows already at the model's size gives what torch's antialiased
+    resize to that size gives (the identity), bit for bit, for numpy and torch inputs."""
+    flow = (np.random.default_rng(0).normal(size=(3, 2, 32, 32)) * 7).astype(np.float64)
+    with torch.no_grad():
+        resized = _resize(torch.as_tensor(flow).float(), 32).numpy()
+    for given in (flow, torch.as_tensor(flow)):
+        assert not needs_resize(given, 32) and needs_resize(given, 31)
+        out = prepare_flow(given, 32)
+        assert out.dtype == np.float32 and out.flags.c_contiguous
+        np.testing.assert_array_equal(out, resized)
+        np.testing.assert_array_equal(out, flow.astype(np.float32))
+    with pytest.raises(ValueError, match=r"\(N, 2, H, W\)"):
+        prepare_flow(np.zeros((3, 3, 32, 32)), 32)
