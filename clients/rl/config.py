@@ -98,6 +98,7 @@ class TrainConfig:
     save_replay_buffer: bool = field(default=False, metadata=_help("SAC: save the replay buffer with the checkpoints (only the newest is kept; the whole buffer's size, 1.3 GB at 300k, 13 GB at 3M) so that --resume continues exactly; without it a resumed run refills the buffer"))
     hyperparams: dict[str, Any] = field(default_factory=dict, metadata=_help("other arguments of the SB3 algorithm, as RL Zoo takes them: --hyperparams ent_coef:0.01 gae_lambda:0.9 (values read as YAML); they win over the fields above"))
     torch_threads: int = field(default=1, metadata=_help("torch CPU threads of the learner"))
+    reward_threads: int = field(default=1, metadata=_help("with --reward-model: threads of its ONNX runs and of the DIS flow of a step's frame pairs (with --vec-env dummy on an otherwise idle machine, its number of cores)"))
     device: str = field(default="auto", metadata=_help("torch device of the learner: auto, cpu or cuda"))
 
     def __post_init__(self) -> None:
@@ -120,7 +121,7 @@ class TrainConfig:
         if self.activation not in ("gelu", "relu", "tanh"):
             raise ConfigError(f"activation must be gelu, relu or tanh, got {self.activation!r}")
         positive = ("n_envs", "total_steps", "frame_size", "max_episode_steps", "checkpoint_every", "batch_size",
-                    "ppo_n_steps", "ppo_n_epochs", "sac_buffer_size", "sac_train_freq", "sac_gradient_steps", "torch_threads")
+                    "ppo_n_steps", "ppo_n_epochs", "sac_buffer_size", "sac_train_freq", "sac_gradient_steps", "torch_threads", "reward_threads")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")

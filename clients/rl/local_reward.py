@@ -29,18 +29,19 @@ MUSIC_CHUNK = 64
 
 class LocalRewardModel:
     """An exported reward model (``model_dir`` with ``flow_encoder.onnx`` and ``music_encoder.onnx``)
-    scored here. ``onnx_threads`` intra-op threads per ONNX run (1 is fastest on small CPUs
-    shared with simulators). `ServiceError` for unusable models, audio or requests, as the client
-    raises for the service's errors, so callers handle both the same way."""
+    scored here. ``threads``: intra-op threads per ONNX run and DIS pairs computed at once (1 suits
+    CPUs shared with simulator processes; with the simulators in this process, the cores they
+    leave idle while the reward is computed). `ServiceError` for unusable models, audio or
+    requests, as the client raises for the service's errors, so callers handle both the same way."""
 
     service = "local reward model"
 
-    def __init__(self, model_dir: str | Path, *, flow_backend: str = "dis", onnx_threads: int = 1, device: str = "auto") -> None:
+    def __init__(self, model_dir: str | Path, *, flow_backend: str = "dis", threads: int = 1, device: str = "auto") -> None:
         try:
-            self.encoders = OnnxEncoders(model_dir, intra_op_threads=onnx_threads, device=device)
+            self.encoders = OnnxEncoders(model_dir, intra_op_threads=threads, device=device)
         except ModelError as exc:
             raise ServiceError(f"cannot load the reward model: {exc}") from None
-        self.flow = get_backend(flow_backend)
+        self.flow = get_backend(flow_backend, **({"threads": threads} if flow_backend == "dis" else {}))
         self.url = str(model_dir)
         self._tracks: dict[str, Track] = {}
 
@@ -137,9 +138,9 @@ def _service_error(exc: ScoreError) -> ServiceError:
     return ServiceError(str(exc), status=exc.status)
 
 
-def reward_scorer(reward_model: str | None, reward_url: str, api_key: str | None = None) -> RewardScorer:
-    """The reward model in ``reward_model`` scored in this process when it is set, else a client of
-    the reward service at ``reward_url``: what ``--reward-model`` / ``--reward-url`` select."""
+def reward_scorer(reward_model: str | None, reward_url: str, api_key: str | None = None, threads: int = 1) -> RewardScorer:
+    """The reward model in ``reward_model`` scored in this process (on ``threads``) when it is set,
+    else a client of the reward service at ``reward_url``: what ``--reward-model`` / ``--reward-url`` select."""
     if reward_model:
-        return LocalRewardModel(reward_model)
+        return LocalRewardModel(reward_model, threads=threads)
     return RewardClient(reward_url, api_key=api_key)

@@ -59,7 +59,7 @@ def connect(config: TrainConfig) -> tuple[RewardScorer, FlowClient | None]:
     """Clients of the services, once they answer ready (`ServiceUnavailable` otherwise), or the
     reward model loaded here with ``reward_model`` (which the config allows only without a flow URL)."""
     api_key = service_api_key(config.api_key)
-    reward = reward_scorer(config.reward_model, config.reward_url, api_key)
+    reward = reward_scorer(config.reward_model, config.reward_url, api_key, threads=config.reward_threads)
     reward.wait_ready(timeout=config.ready_timeout)
     flow = None
     if config.flow_url:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import collections
 import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -23,32 +25,42 @@ class DISBackend:
 
     name = "dis"
 
-    def __init__(self, preset: str = "medium", finest_scale: int | None = None) -> None:
+    def __init__(self, preset: str = "medium", finest_scale: int | None = None, threads: int = 1) -> None:
         """``finest_scale``: the pyramid level DIS stops at (None: the preset's; medium stops at 1,
-        half resolution). 0 follows thin limbs in small frames far better, at ~3x the time."""
+        half resolution). 0 follows thin limbs in small frames far better, at ~3x the time.
+        ``threads``: pairs of one call computed on this many threads at once (OpenCV releases the
+        GIL; its own parallelism gains little on frames this small); the flows are the same."""
         if preset not in PRESETS:
             raise FlowError(f"unknown DIS preset {preset!r}; choose one of {', '.join(PRESETS)}")
         if finest_scale is not None and not 0 <= finest_scale <= 4:
             raise FlowError(f"DIS finest_scale must be 0..4, got {finest_scale}")
+        if threads < 1:
+            raise FlowError(f"DIS threads must be >= 1, got {threads}")
         self.preset = preset
+        self.threads = threads
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="dis") if threads > 1 else None
+        self._local = threading.local()
         self._finest_scale = finest_scale
-        # OpenCV's DIS object gives a different flow for one frame size once it has run on another,
-        # so each frame size gets its own: a result must not depend on what the backend saw before.
-        self._by_size: collections.OrderedDict[tuple[int, int], cv2.DISOpticalFlow] = collections.OrderedDict()
         preset_defaults = cv2.DISOpticalFlow_create(PRESETS[preset])
         self.finest_scale = finest_scale if finest_scale is not None else preset_defaults.getFinestScale()
         self._patch_size = preset_defaults.getPatchSize()
 
     def _dis_for(self, size: tuple[int, int]) -> cv2.DISOpticalFlow:
-        dis = self._by_size.get(size)
+        # OpenCV's DIS object gives a different flow for one frame size once it has run on another,
+        # so each frame size gets its own: a result must not depend on what the backend saw before.
+        # And one per thread, since a DIS object is not safe to share.
+        by_size = getattr(self._local, "by_size", None)
+        if by_size is None:
+            by_size = self._local.by_size = collections.OrderedDict()
+        dis = by_size.get(size)
         if dis is None:
             dis = cv2.DISOpticalFlow_create(PRESETS[self.preset])
             if self._finest_scale is not None:
                 dis.setFinestScale(self._finest_scale)
-            self._by_size[size] = dis
-            while len(self._by_size) > SIZES_KEPT:
-                self._by_size.popitem(last=False)
-        self._by_size.move_to_end(size)
+            by_size[size] = dis
+            while len(by_size) > SIZES_KEPT:
+                by_size.popitem(last=False)
+        by_size.move_to_end(size)
         return dis
 
     def check_size(self, height: int, width: int) -> None:
@@ -73,12 +85,20 @@ class DISBackend:
         n, h, w, _ = frames_a.shape
         self.check_size(h, w)
         out = np.empty((n, 2, h, w), dtype=np.float32)
-        dis = self._dis_for((h, w))
-        for i in range(n):
-            gray_a = cv2.cvtColor(frames_a[i], cv2.COLOR_RGB2GRAY)
-            gray_b = cv2.cvtColor(frames_b[i], cv2.COLOR_RGB2GRAY)
-            flow = dis.calc(gray_a, gray_b, None)
-            out[i] = flow.transpose(2, 0, 1)
+
+        def pairs(indices: range) -> None:
+            dis = self._dis_for((h, w))
+            for i in indices:
+                gray_a = cv2.cvtColor(frames_a[i], cv2.COLOR_RGB2GRAY)
+                gray_b = cv2.cvtColor(frames_b[i], cv2.COLOR_RGB2GRAY)
+                out[i] = dis.calc(gray_a, gray_b, None).transpose(2, 0, 1)
+
+        if self._pool is None or n < 2:
+            pairs(range(n))
+        else:
+            parts = min(self.threads, n)
+            for done in [self._pool.submit(pairs, range(k, n, parts)) for k in range(parts)]:
+                done.result()
         return out
 
 

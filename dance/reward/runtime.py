@@ -63,6 +63,9 @@ def session_options(intra_op_threads: int, inter_op_threads: int) -> ort.Session
     # The encoders are chains of convolutions/attention: nothing to gain from parallel branches.
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Between runs the intra-op threads sleep instead of spinning: the runs alternate with Python
+    # work (an event loop, simulators, a learner) that needs the same few cores.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return options
 
 

@@ -19,7 +19,7 @@ import pytest
 from bench.common import MetricsSnapshot, WindowTiming, agree, batcher_split, markdown_table, windows_until_stable
 
 REPO = Path(__file__).resolve().parents[2]
-BENCHES = ("bench.reward_load", "bench.flow", "bench.env_steps")
+BENCHES = ("bench.reward_load", "bench.flow", "bench.env_steps", "bench.train_steps")
 
 
 def _run(module: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -143,6 +143,8 @@ def test_help_documents_every_flag(module):
     ("bench.reward_load", ["--tolerance", "1.5"], "--tolerance"),
     ("bench.flow", ["--presets", "slow"], "--presets"),
     ("bench.env_steps", ["--agents", "hopper"], "--agents"),
+    ("bench.train_steps", ["--variants", "1x0"], "--variants"),
+    ("bench.train_steps", ["--rollouts", "1"], "--rollouts"),
 ])
 def test_bad_flags_are_refused_in_words(module, args, message):
     done = _run(module, *args, timeout=120)
@@ -241,6 +243,17 @@ def test_env_steps_quick(model_dir, tmp_path):
     for row in rows[1:]:
         # Adding a reward to every step can only cost time.
         assert 0 < float(row["env steps/s"]) < alone
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_train_steps_quick(model_dir, tmp_path):
+    (rows,), record = _quick("bench.train_steps", model_dir, tmp_path / "train_steps.md")
+    assert [(r["torch threads"], r["reward threads"]) for r in rows] == [("1", "1"), ("1", "2"), ("2", "1"), ("2", "2")]
+    base = _positive(rows[0]["env steps/s"])
+    for row in rows:
+        assert float(row["vs torch 1 / reward 1"]) == pytest.approx(_positive(row["env steps/s"]) / base, abs=0.01)
+    assert "flows/s (the machine's reference figure)" in (tmp_path / "train_steps.md").read_text()
 
 
 def test_overload_client_reads_the_status_and_retry_after_of_a_real_answer():

@@ -146,3 +146,16 @@ def test_estimate_refuses_a_crashing_size_instead_of_crashing():
     frames = np.zeros((1, 8, 64, 3), np.uint8)
     with pytest.raises(FlowError, match=r"frames of 8x64 \(H x W\) are not supported by DIS \(preset medium\): frames 64 px wide need at least 16 px of height"):
         get_backend("dis").estimate(frames, frames)
+
+
+def test_pairs_on_several_threads_give_the_same_flows_as_on_one():
+    """threads=3 splits a call's pairs over 3 DIS objects on 3 threads; each pair's flow must be the
+    one the single-threaded backend gives, bit for bit, across sizes and uneven splits."""
+    rng = np.random.default_rng(5)
+    one, three = get_backend("dis"), get_backend("dis", threads=3)
+    for n, size in ((7, 48), (1, 64), (8, 64), (5, 48)):
+        base = (rng.random((n, size, size, 3)) * 255).astype(np.uint8)
+        moved = np.roll(base, (1, 2), axis=(1, 2))
+        np.testing.assert_array_equal(three.estimate(base, moved), one.estimate(base, moved))
+    with pytest.raises(FlowError, match="threads must be >= 1"):
+        get_backend("dis", threads=0)

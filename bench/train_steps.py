@@ -1,0 +1,159 @@
+"""CartPole PPO training speed in-process with `make demo`'s flags, and what threads buy.
+
+    python -m bench.train_steps --out bench/results/train_steps.md
+    python -m bench.train_steps --quick
+
+Each variant trains the demo's CartPole (8 envs in this process, rollouts of 2048 steps per env,
+batches of 2048, 64 px frames, the reward model scored here: `clients.rl.train` with
+``--vec-env dummy --reward-model``) from the same seed for ``--rollouts`` rollouts, and times
+the last one with the PPO update after it: env steps per second of training as the progress bar
+counts them. Variants differ only in ``--torch-threads`` (the PPO learner) and
+``--reward-threads`` (the reward model's ONNX runs and DIS pairs); they run one after another in
+this process, so their ratios compare like with like on a machine shared with other work.
+
+The report also gives the flow encoder's own in-process rate at batch 8 on one thread: machines
+of one kind differ by up to 3x, and that figure says which one a report came from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import bench_main, ensure_model, fmt, machine_info, markdown_table, report_header, write_report, write_song
+
+PROG = "python -m bench.train_steps"
+REFERENCE_BATCH = 8
+
+
+@dataclass(frozen=True)
+class TrainStepsConfig:
+    """Everything that shapes a train_steps run; saved as <out>.json next to the report."""
+
+    variants: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (2, 1), (2, 2))
+    n_envs: int = 8
+    n_steps: int = 2048
+    batch_size: int = 2048
+    frame_size: int = 64
+    rollouts: int = 2
+    model_dir: str | None = None
+    quick: bool = False
+
+
+def flow_encoder_reference(model: Path, seconds: float = 3.0) -> float:
+    """Flows/s of the model's flow encoder in this process at batch 8 on one thread."""
+    from dance.reward.runtime import OnnxEncoders
+
+    encoders = OnnxEncoders(model, intra_op_threads=1)
+    size = encoders.info.input_size
+    batch = np.random.default_rng(0).normal(size=(REFERENCE_BATCH, 2, size, size)).astype(np.float32)
+    encoders.encode_flow(batch)
+    runs, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        encoders.encode_flow(batch)
+        runs += 1
+    return runs * REFERENCE_BATCH / (time.perf_counter() - start)
+
+
+def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int) -> float:
+    """Env steps/s of the last rollout plus its PPO update, for one variant."""
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from clients.rl.config import TrainConfig
+    from clients.rl.train import connect, load_library, make_model, make_vec_env
+
+    steps = config.n_envs * config.n_steps
+    train_config = TrainConfig(
+        env="cartpole", music=str(music), store=str(out / "no-store"), reward_model=str(model), out=str(out), n_envs=config.n_envs,
+        vec_env="dummy", total_steps=steps * config.rollouts, ppo_n_steps=config.n_steps, batch_size=config.batch_size,
+        frame_size=config.frame_size, seed=0, torch_threads=torch_threads, reward_threads=reward_threads,
+    )
+    starts: list[float] = []
+
+    class RolloutClock(BaseCallback):
+        def _on_rollout_start(self) -> None:
+            starts.append(time.perf_counter())
+
+        def _on_step(self) -> bool:
+            return True
+
+    torch.set_num_threads(torch_threads)
+    client, _ = connect(train_config)
+    try:
+        library = load_library(train_config, client)
+        venv = make_vec_env(train_config, library, client, None)
+        try:
+            learner = make_model(train_config, venv, "ppo")
+            learner.learn(total_timesteps=train_config.total_steps, callback=RolloutClock())
+            return steps / (time.perf_counter() - starts[-1])
+        finally:
+            venv.close()
+    finally:
+        client.close()
+
+
+def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
+    import torch
+
+    machine = machine_info()
+    threads_before = torch.get_num_threads()
+    with tempfile.TemporaryDirectory(prefix="flowdance-train-steps-") as work:
+        folder = Path(work)
+        model = ensure_model(Path(config.model_dir) if config.model_dir else None, folder)
+        music = folder / "music"
+        music.mkdir()
+        write_song(music, seconds=20.0)
+        reference = flow_encoder_reference(model)
+        rates = {}
+        for torch_threads, reward_threads in config.variants:
+            print(f"[train_steps] torch threads {torch_threads}, reward threads {reward_threads} ...", flush=True)
+            rates[(torch_threads, reward_threads)] = timed_training(config, music, model, folder / f"run-{torch_threads}-{reward_threads}", torch_threads, reward_threads)
+    torch.set_num_threads(threads_before)
+    base = rates[config.variants[0]]
+    rows = [(t, r, fmt(rate), fmt(rate / base, 2)) for (t, r), rate in rates.items()]
+    table = markdown_table(["torch threads", "reward threads", "env steps/s", f"vs torch {config.variants[0][0]} / reward {config.variants[0][1]}"], rows)
+    reference_line = f"Flow encoder in this process, batch {REFERENCE_BATCH}, one thread: {reference:.0f} flows/s (the machine's reference figure).\n"
+    write_report("\n".join([report_header("CartPole PPO training speed, in-process reward, the demo's flags", command, config, machine), reference_line, table]), out, config, machine, command)
+
+
+def _variants(text: str) -> tuple[tuple[int, int], ...]:
+    try:
+        pairs = tuple(tuple(int(x) for x in part.split("x")) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected TORCHxREWARD pairs such as 1x1,2x2, got {text!r}") from None
+    if not pairs or any(len(p) != 2 or min(p) < 1 for p in pairs):
+        raise argparse.ArgumentTypeError(f"expected TORCHxREWARD pairs of positive thread counts such as 1x1,2x2, got {text!r}")
+    return pairs  # type: ignore[return-value]
+
+
+def parse_args(argv: Sequence[str] | None) -> tuple[TrainStepsConfig, Path | None]:
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    defaults = TrainStepsConfig()
+    parser.add_argument("--variants", type=_variants, default=defaults.variants,
+                        help="comma-separated TORCHxREWARD thread counts; the first is the baseline of the ratios (default 1x1,1x2,2x1,2x2)")
+    parser.add_argument("--rollouts", type=int, default=defaults.rollouts, help="rollouts per variant; the last one is timed (default %(default)s)")
+    parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
+    parser.add_argument("--quick", action="store_true", help="2 envs, rollouts of 64 steps: checks the bench runs, not a figure")
+    parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")
+    args = parser.parse_args(argv)
+    if args.rollouts < 2:
+        parser.error("--rollouts must be >= 2: the first one warms up")
+    config = TrainStepsConfig(variants=args.variants, rollouts=args.rollouts, model_dir=args.model_dir)
+    if args.quick:
+        config = replace(config, n_envs=2, n_steps=64, batch_size=64, frame_size=32, quick=True)
+    return config, args.out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return bench_main(PROG, parse_args, run, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
