@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup lint test test-all demo real-music clean
+.PHONY: setup lint test test-all browser demo real-music clean
 
 setup: $(STAMP)
 
@@ -24,6 +24,14 @@ test: lint
 
 test-all: lint
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q
+
+# Debian's Chromium for the browser test of evaluate's index.html (tests/clients/rl/test_evaluate.py),
+# which skips, saying so, without one. Nothing to do when it is there; apt-get needs root.
+browser:
+	@if [ -x /usr/bin/chromium ]; then echo "chromium: /usr/bin/chromium"; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		DEBIAN_FRONTEND=noninteractive apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; \
+	else echo "warning: no /usr/bin/chromium and no root apt-get to install it; the browser test will skip"; fi
 
 # The whole pipeline on the embedded default (synthetic corpus, CPU); writes demo-out/.
 demo: setup

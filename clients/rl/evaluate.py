@@ -12,8 +12,9 @@ there than against another song.
 
 Writes into ``--out``: ``table.md``, ``table.json``, ``evaluate_config.json``, one cached result
 per (method, song, seed) in ``results/`` (a rerun skips those), the songs as danced (cut to
-``--max-seconds``) in ``songs/``, and with ``--videos`` side-by-side dance videos per song with
-the music (``videos/<song>.mp4``) for a listener to compare.
+``--max-seconds``) in ``songs/``, with ``--videos`` side-by-side dance videos per song with
+the music (``videos/<song>.mp4``) for a listener to compare, and ``index.html``: the table and
+those videos on one self-contained page (relative links only; open it from the folder or serve it).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import argparse
 import dataclasses
 import functools
 import hashlib
+import html
 import json
 import sys
 import zlib
@@ -29,6 +31,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import gymnasium as gym
 import numpy as np
@@ -44,7 +47,7 @@ from clients.rl.media import MediaError, cut_song, hstack_videos, labelled, mark
 from clients.rl.model_identity import model_mismatch
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
 from clients.rl.rollouts import DanceError, Performance, find_run_config, load_policy, perform, run_folder
-from clients.rl.table import METHOD_LABELS, TableRow, dataset_rows, markdown_table, paper_rows, row, score_record
+from clients.rl.table import METHOD_LABELS, TableRow, dataset_rows, html_table, markdown_table, paper_rows, row, score_record
 from dance.data.real_music import RealMusicError, beats_file_for, read_beats_file
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
 from dance.music import AUDIO_SUFFIXES, N_FEATURES, MusicError, MusicFeatures, music_features
@@ -125,6 +128,15 @@ class Song:
     audio: Path
     music: MusicFeatures
     beats: str = "tracked"
+
+
+@dataclass(frozen=True)
+class SongVideo:
+    """One song's side-by-side video (``path``) and the labels of the methods in it, left to right."""
+
+    song: Song
+    path: Path
+    labels: list[str]
 
 
 def with_reference_beats(music: MusicFeatures, beats_file: Path) -> MusicFeatures:
@@ -295,13 +307,14 @@ class Evaluation:
     def video_part(self, method: Method, song: Song) -> Path:
         return self.out / "videos" / "parts" / f"{song.name}_{method.tag}.mp4"
 
-    def side_by_side(self, methods: Sequence[Method], songs: Sequence[Song]) -> list[Path]:
+    def side_by_side(self, methods: Sequence[Method], songs: Sequence[Song]) -> list[SongVideo]:
         """One video per song: the methods' first-seed dances next to each other, with the song."""
         written = []
         for song in tqdm(songs, desc="videos", unit="song", disable=not self.progress):
-            parts = [self.video_part(m, song) for m in methods if self.video_part(m, song).is_file()]
-            if parts:
-                written.append(hstack_videos(parts, song.audio, self.out / "videos" / f"{song.name}.mp4"))
+            dancing = [m for m in methods if self.video_part(m, song).is_file()]
+            if dancing:
+                path = hstack_videos([self.video_part(m, song) for m in dancing], song.audio, self.out / "videos" / f"{song.name}.mp4")
+                written.append(SongVideo(song, path, [m.label for m in dancing]))
         return written
 
 
@@ -357,6 +370,41 @@ def method_rows(method: Method, records: Sequence[dict[str, Any]], songs: Sequen
     return rows
 
 
+INDEX_STYLE = """
+body { font-family: sans-serif; margin: 1.5em; color: #222; background: #fff; }
+table { border-collapse: collapse; font-size: 0.9em; }
+th, td { border: 1px solid #bbb; padding: 0.25em 0.5em; text-align: left; vertical-align: top; }
+thead th { background: #eee; }
+tbody.paper { color: #666; }
+figure { margin: 1em 0; }
+video { max-width: 100%; background: #000; }
+"""
+
+
+def index_page(title: str, rows: Sequence[TableRow], videos: Sequence[SongVideo], out: Path) -> str:
+    """``index.html``: the table and each song's side-by-side video, linked relative to ``out``
+    (the folder the page is written to), inline styles only, so the folder can be moved or served."""
+    figures = []
+    for video in videos:
+        source = quote(video.path.relative_to(out).as_posix())
+        caption = f"{video.song.name} ({video.song.beats} beats), left to right: {', '.join(video.labels)}"
+        figures.append(f'<figure><video controls preload="auto" src="{source}"></video><figcaption>{html.escape(caption)}</figcaption></figure>')
+    dances = "\n".join(figures) if figures else "<p>No videos (run with --videos).</p>"
+    return f"""<!DOCTYPE html>
+<html lang="en">
+<head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{INDEX_STYLE}</style></head>
+<body>
+<h1>{html.escape(title)}</h1>
+{html_table(rows)}
+<h2>The dances</h2>
+<p>Marks on every frame: a red square at each music beat, a white square at each kinematic beat of the
+dance, and along the bottom a green bar as long as the step's reward similarity ((s + 1) / 2 of the width).</p>
+{dances}
+</body>
+</html>
+"""
+
+
 def check_policy_models(methods: Sequence[Method], info: RewardModelInfo) -> None:
     """DanceError before any dance when a policy's run recorded another reward model than ``info``
     (w/o RM policies hear raw music features, so any model scores them)."""
@@ -403,7 +451,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     table = {
         "agent": config.agent, "env": evaluation.env_id, "songs": [s.name for s in songs], "seeds": config.seeds,
         "beats": {s.name: s.beats for s in songs},
-        "max_seconds": config.max_seconds, "rows": [r.to_json() for r in rows], "videos": [str(v) for v in videos],
+        "max_seconds": config.max_seconds, "rows": [r.to_json() for r in rows], "videos": [str(v.path) for v in videos],
     }
     save_json(out / "table.json", table)
     title = f"{config.agent}: {len(songs)} held-out songs x {len(config.seeds)} seeds, up to {config.max_seconds:g} s each"
@@ -411,6 +459,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     if referenced:
         title += f"; scored against reference beats for {referenced} of them"
     (out / "table.md").write_text(markdown_table(rows, title))
+    (out / "index.html").write_text(index_page(title, rows, videos, out))
     return table
 
 
@@ -472,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     failed = [r["label"] for r in table["rows"] if r["status"] == "failed"]
-    print(f"wrote {config.out_dir}/table.md and table.json ({len(table['songs'])} songs)" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    print(f"wrote {config.out_dir}/table.md, table.json and index.html ({len(table['songs'])} songs)" + (f"; failed: {', '.join(failed)}" if failed else ""))
     return 0
 
 

@@ -137,7 +137,8 @@ def marked(performance: Performance) -> Performance:
 
 
 def hstack_videos(parts: Sequence[Path], audio: Path, out: Path) -> Path:
-    """Videos of equal height side by side, with ``audio`` muxed in, as H.264 + AAC MP4 (imageio-ffmpeg)."""
+    """Videos of equal height side by side, with ``audio`` muxed in, as H.264 + AAC MP4 (imageio-ffmpeg);
+    Debian's Chromium plays it in a web page (tests/clients/rl/test_evaluate.py)."""
     import imageio_ffmpeg
 
     inputs = [arg for part in parts for arg in ("-i", str(part))]
@@ -146,7 +147,8 @@ def hstack_videos(parts: Sequence[Path], audio: Path, out: Path) -> Path:
     command = [
         imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", *inputs, "-i", str(audio),
         "-filter_complex", graph, "-map", "[v]", "-map", f"{len(parts)}:a", "-c:v", "libx264", "-pix_fmt", "yuv420p",
-        "-c:a", "aac", "-shortest", str(out),
+        # faststart: the index up front, so a browser (evaluate's index.html) plays it before the whole file is in.
+        "-c:a", "aac", "-shortest", "-movflags", "+faststart", str(out),
     ]
     out.parent.mkdir(parents=True, exist_ok=True)
     result = subprocess.run(command, capture_output=True, text=True)

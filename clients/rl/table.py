@@ -4,6 +4,7 @@ over songs and seeds, the rows (`TableRow`), the paper's own numbers and the mar
 from __future__ import annotations
 
 import dataclasses
+import html
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -147,6 +148,25 @@ def markdown_table(rows: Sequence[TableRow], title: str) -> str:
             note = r.note if first else ""
             lines.append(f"| {label} | {kind.capitalize()} | " + " | ".join(cells) + f" | {n} | {note} |")
     return "\n".join(lines) + "\n"
+
+
+def html_table(rows: Sequence[TableRow]) -> str:
+    """`markdown_table`'s rows as an HTML ``<table>``: one ``<tbody>`` per row, its Beat and Peak
+    lines, the method, n and note spanning both; text escaped, no styles of its own."""
+    head = "".join(f"<th>{name}</th>" for name in ("Method", "", "F1@1/16", "F1@1/32", "F1@1/64", "AlignScore", "n", "note"))
+    parts = [f"<table>\n<thead><tr>{head}</tr></thead>"]
+    for r in rows:
+        lines = []
+        for kind in KINDS:
+            cells = [r.status] * len(SCORE_KEYS) if r.scores is None else [_cell(r.scores[kind][key]) for key in SCORE_KEYS]
+            line = "".join(f"<td>{html.escape(c)}</td>" for c in [kind.capitalize(), *cells])
+            if kind == KINDS[0]:
+                span = f'rowspan="{len(KINDS)}"'
+                n = "" if r.n is None else str(r.n)
+                line = f"<th {span}>{html.escape(r.label)}</th>{line}<td {span}>{n}</td><td {span}>{html.escape(r.note)}</td>"
+            lines.append(f"<tr>{line}</tr>")
+        parts.append(f'<tbody class="{html.escape(r.group)}" data-status="{html.escape(r.status)}">{"".join(lines)}</tbody>')
+    return "\n".join(parts) + "\n</table>\n"
 
 
 def _cell(value: dict[str, float | None]) -> str:

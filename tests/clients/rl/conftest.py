@@ -1,13 +1,18 @@
 """Real services for the RL client tests: an untrained `small` reward model exported to ONNX, the
 reward and flow services started as subprocesses on free loopback ports (always stopped), and
-short synthetic songs written as wav files."""
+short synthetic songs written as wav files; a headless browser and a loopback file server for the
+pages the clients write."""
 
 from __future__ import annotations
 
+import functools
+import http.server
 import os
+import shutil
 import socket
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -104,3 +109,50 @@ def flow_url(tmp_path_factory) -> Iterator[str]:
 def reward_client(reward_url) -> Iterator[RewardClient]:
     with RewardClient(reward_url) as client:
         yield client
+
+
+# Headless Chromium on a machine without a network: without these it waits on the network
+# (QUIC, component updates, sync) and can hang.
+CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture(scope="session")
+def chromium():
+    """A headless Chromium (the system's, driven by Playwright; `make browser` installs Debian's), or a
+    skip that says what is missing. Playwright gives it a fresh profile of its own."""
+    try:
+        from playwright.sync_api import Error, sync_playwright
+    except ImportError:
+        pytest.skip("playwright is not installed (pip install -e '.[dev]')")
+    executable = os.environ.get("FLOWDANCE_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+    if executable is None:
+        pytest.skip("no chromium on PATH (make browser installs Debian's; or set FLOWDANCE_CHROMIUM)")
+    with sync_playwright() as playwright:
+        try:
+            browser = playwright.chromium.launch(executable_path=executable, headless=True, args=CHROMIUM_FLAGS, timeout=60_000)
+        except Error as exc:
+            pytest.skip(f"{executable} did not start: {str(exc)[:500]}")
+        yield browser
+        browser.close()
+
+
+@pytest.fixture
+def serve_folder():
+    """``serve_folder(path)`` → the loopback URL of an HTTP server for that folder (stopped after the test)."""
+    servers = []
+
+    class QuietHandler(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, format, *args):  # noqa: A002 - the base class's name
+            pass
+
+    def serve(folder: Path) -> str:
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(QuietHandler, directory=str(folder)))
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        servers.append(server)
+        return f"http://127.0.0.1:{server.server_port}"
+
+    yield serve
+    for server in servers:
+        server.shutdown()
+        server.server_close()

@@ -1,4 +1,5 @@
 import dataclasses
+import html
 import json
 from pathlib import Path
 
@@ -134,6 +135,9 @@ def test_the_table_has_every_row(evaluated):
     for label in labels:
         assert f"**{label}**" in markdown
     assert "±" in markdown and json.loads((config.out_dir / "table.json").read_text()) == table
+    page = (config.out_dir / "index.html").read_text()  # played in a browser by test_index_html_...
+    for label in labels:
+        assert f"<th rowspan=\"2\">{html.escape(label)}</th>" in page
 
 
 def test_the_random_policy_dances_each_song_its_own_way(evaluated):
@@ -205,6 +209,55 @@ def test_side_by_side_videos_have_each_dancing_method_and_the_music(evaluated):
         meta = next(reader)
         assert tuple(meta["size"]) == (4 * VIDEO, VIDEO)  # w/ RM, w/o RM, BPM and random side by side (not the broken one)
         reader.close()
+
+
+VIDEO_STATES = """[...document.querySelectorAll('video')].map(v => ({
+    src: v.getAttribute('src'), readyState: v.readyState, width: v.videoWidth, height: v.videoHeight,
+    error: v.error && v.error.code, duration: v.duration}))"""
+
+
+def test_index_html_shows_the_table_and_plays_every_video_in_a_browser(evaluated, chromium, serve_folder, tmp_path):
+    config, table = evaluated
+    url = serve_folder(config.out_dir)
+    page = chromium.new_page(viewport={"width": 1000, "height": 700})
+    requests, problems = [], []
+    page.on("request", lambda request: requests.append(request.url))
+    page.on("pageerror", lambda error: problems.append(f"page error: {error}"))
+    page.on("response", lambda response: response.status >= 400 and problems.append(f"{response.status} {response.url}"))
+    try:
+        page.goto(f"{url}/index.html")
+        # Each row is a <tbody> whose Beat line starts with the row's label, as in table.md.
+        assert page.locator("tbody th").all_inner_texts() == [r["label"] for r in table["rows"]]
+        assert page.locator("tbody tr").count() == 2 * len(table["rows"])
+        assert page.locator("tbody[data-status=failed] th").all_inner_texts() == ["broken", "broken vs other song"]
+        # readyState 2 (HAVE_CURRENT_DATA): the browser has decoded a frame of the H.264 video.
+        page.wait_for_function("[...document.querySelectorAll('video')].every(v => v.readyState >= 2 || v.error)", timeout=30_000)
+        videos = page.evaluate(VIDEO_STATES)
+        assert [v["src"] for v in videos] == ["videos/mBR0.mp4", "videos/mPO1.mp4"]  # relative: the folder can move
+        for video in videos:
+            assert video["error"] is None and video["readyState"] >= 2, video
+            assert (video["width"], video["height"]) == (4 * VIDEO, VIDEO) and video["duration"] == pytest.approx(SECONDS, abs=0.1)
+        captions = page.locator("figcaption").all_inner_texts()
+        assert all("Proposed w/ RM" in c and c.endswith("Random policy") for c in captions), captions
+        # Seek into the dance, so a danced frame with its marks is on screen rather than the first.
+        page.evaluate("Promise.all([...document.querySelectorAll('video')].map(v => new Promise(done => {"
+                      " v.addEventListener('seeked', done, {once: true}); v.currentTime = 1.0; })))")
+        shot = tmp_path / "index.png"
+        page.screenshot(path=str(shot), full_page=True)
+        video_shot = tmp_path / "video.png"
+        page.locator("video").first.screenshot(path=str(video_shot))
+    finally:
+        page.close()
+    assert not problems, problems
+    assert all(r.startswith(url) for r in requests), [r for r in requests if not r.startswith(url)]  # no outside assets
+    import cv2
+
+    image = cv2.imread(str(shot))
+    assert image.shape[1] == 1000 and image.shape[0] > 700  # the whole page: table and videos below the fold
+    assert image.std() > 20 and len(np.unique(image.reshape(-1, 3), axis=0)) > 50, "the screenshot is blank"
+    frame = cv2.imread(str(video_shot))
+    # The video's own pixels, not the even black box of a video that did not paint: CartPole's light cart and pole.
+    assert frame.std() > 10 and (frame > 200).all(axis=2).any(), (frame.mean(), frame.std())
 
 
 def test_a_rerun_reuses_the_cached_dances(evaluated, monkeypatch):
