@@ -2,7 +2,8 @@
 
 Writes ``dance.mp4`` (the agent's frames at 60 FPS with the music muxed in), ``speed.png`` (kinematic
 speed with kinematic beats against the music beats, paper Fig. 4), ``metrics.json`` (the Table 1
-scores of `dance.metrics.motion_music_scores`) and ``dance_config.yaml``.
+scores of `dance.metrics.motion_music_scores`) and ``dance_config.yaml``; with ``--gif PATH`` also a
+short looping GIF of the marked frames (the README's pictures).
 
 The reusable parts are `clients.rl.rollouts` (policy + env + audio → `Performance`) and
 `clients.rl.media` (the video and the plot).
@@ -25,7 +26,7 @@ from clients.rl.config import ConfigError, service_api_key
 from clients.rl.envs import UR5E_ID, resolve_env_id
 from clients.rl.l1_flow_reward import RawMusicPolicy
 from clients.rl.local_reward import reward_scorer
-from clients.rl.media import marked, plot_speed, write_video
+from clients.rl.media import MediaError, marked, plot_speed, write_gif, write_video
 from clients.rl.model_identity import model_mismatch
 from clients.rl.rollouts import DanceError, find_run_config, load_policy, perform, run_folder
 from dance.music import MusicError, music_features
@@ -49,6 +50,9 @@ class DanceConfig:
     deterministic: bool = True
     ready_timeout: float = 60.0
     photoreal: bool = False
+    gif: str | None = None
+    gif_start: float = 0.0
+    gif_seconds: float = 5.0
 
 
 def default_out(policy: Path, audio: Path) -> Path:
@@ -90,13 +94,16 @@ def dance(config: DanceConfig) -> dict[str, Any]:
             seed=config.seed, deterministic=config.deterministic,
             env_options={"renderer": "mujoco"} if config.photoreal else None,
         )
-    write_video(marked(performance), out / "dance.mp4")
+    shown = marked(performance)
+    write_video(shown, out / "dance.mp4")
     plot_speed(performance, out / "speed.png", title=f"{env_id} dancing to {Path(config.audio).name}")
     metrics = {"env": env_id, "policy": str(policy_path), "audio": str(config.audio), **performance.scores()}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     # The API key is a secret: never written next to the outputs.
     saved = dataclasses.replace(config, out=str(out), api_key=None)
     (out / "dance_config.yaml").write_text(yaml.safe_dump(dataclasses.asdict(saved), sort_keys=False))
+    if config.gif:
+        write_gif(shown, config.gif, start=config.gif_start, seconds=config.gif_seconds)
     return {**metrics, "out": str(out)}
 
 
@@ -117,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--photoreal", action="store_true",
                         help="UR5e: film the dance with robosuite's visual meshes (MuJoCo, MUJOCO_GL=egl; ~0.1 s a frame in "
                              "software) instead of the drawn frames it trained on; the similarity is then scored on those frames")
+    parser.add_argument("--gif", metavar="PATH", help="also write a looping GIF (no sound, 20 FPS) of the marked frames to PATH")
+    parser.add_argument("--gif-start", type=float, default=DanceConfig.gif_start, help="second of the dance the GIF starts at (default: %(default)s)")
+    parser.add_argument("--gif-seconds", type=float, default=DanceConfig.gif_seconds, help="how long the GIF lasts (default: %(default)s)")
     return parser
 
 
@@ -125,18 +135,22 @@ def main(argv: list[str] | None = None) -> int:
     config = DanceConfig(
         policy=args.policy, audio=args.audio, out=args.out, env=args.env, reward_url=args.reward_url, reward_model=args.reward_model,
         api_key=args.api_key, frame_size=args.frame_size, video_size=args.video_size, seed=args.seed, deterministic=not args.stochastic,
-        ready_timeout=args.ready_timeout, photoreal=args.photoreal,
+        ready_timeout=args.ready_timeout, photoreal=args.photoreal, gif=args.gif, gif_start=args.gif_start, gif_seconds=args.gif_seconds,
     )
     if config.video_size < 16 or (config.frame_size is not None and config.frame_size < 16):
         print("error: --video-size and --frame-size must be at least 16", file=sys.stderr)
         return 2
+    if config.gif and not (config.gif_start >= 0 and config.gif_seconds > 0):
+        print("error: --gif-start must be at least 0 and --gif-seconds above 0", file=sys.stderr)
+        return 2
     try:
         metrics = dance(config)
-    except (DanceError, ConfigError, MusicError, ServiceError) as exc:
+    except (DanceError, ConfigError, MediaError, MusicError, ServiceError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     beat = metrics["beat"]
-    print(f"wrote {metrics['out']}/dance.mp4, speed.png, metrics.json: beat F1@1/16 {beat['f1_16']:.3f}, BeatAlign {beat['align']:.3f}")
+    gif = f" and {config.gif}" if config.gif else ""
+    print(f"wrote {metrics['out']}/dance.mp4, speed.png, metrics.json{gif}: beat F1@1/16 {beat['f1_16']:.3f}, BeatAlign {beat['align']:.3f}")
     return 0
 
 

@@ -42,6 +42,26 @@ def write_video(performance: Performance, path: str | Path) -> Path:
     return path
 
 
+GIF_FPS = 20
+"""A GIF's frame delays are in hundredths of a second and browsers slow any under 2 to 10: every
+third frame of the 60 FPS dance (5 each) keeps its pace, and a beat's mark (`BEAT_MARK_FRAMES`)
+still shows on two frames."""
+
+
+def write_gif(performance: Performance, path: str | Path, start: float = 0.0, seconds: float = 5.0) -> Path:
+    """A looping GIF of ``seconds`` of the frames from ``start`` (s) at `GIF_FPS`, no sound; for
+    pages that show a dance inline (the README)."""
+    import imageio.v3 as iio
+
+    step = max(1, round(performance.fps / GIF_FPS))
+    first = int(round(start * performance.fps))
+    frames = performance.frames[first : first + int(round(seconds * performance.fps)) : step]
+    if not len(frames):
+        raise MediaError(f"no frames to write to {path}: the dance lasts {len(performance.frames) / performance.fps:.1f} s, the GIF starts at {start:g} s")
+    iio.imwrite(path, np.ascontiguousarray(frames), extension=".gif", plugin="pillow", duration=1000 * step / performance.fps, loop=0)
+    return Path(path)
+
+
 def media_streams(path: str | Path) -> list[str]:
     """Stream kinds (``"Video"``, ``"Audio"``) in a media file, read from ``ffmpeg -i``'s report."""
     import imageio_ffmpeg

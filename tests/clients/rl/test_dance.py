@@ -6,10 +6,11 @@ import subprocess
 import imageio_ffmpeg
 import matplotlib.image
 import numpy as np
+import PIL.Image
 import pytest
 
 from clients.rl import dance, rollouts, train
-from clients.rl.media import media_streams, plot_speed, write_video
+from clients.rl.media import MediaError, media_streams, plot_speed, write_gif, write_video
 from clients.rl.rollouts import Performance, flow_speed
 from dance.music import MusicFeatures
 
@@ -33,7 +34,9 @@ def duration_s(path) -> float:
 def test_dance_writes_a_playable_mp4_with_sound_a_plot_and_metrics(policy, reward_url, music_dir, tmp_path):
     out = tmp_path / "dance"
     song = music_dir / "mBR0.wav"
-    assert dance.main(["--policy", str(policy), "--audio", str(song), "--out", str(out), "--reward-url", reward_url, "--video-size", "96"]) == 0
+    gif = tmp_path / "dance.gif"
+    assert dance.main(["--policy", str(policy), "--audio", str(song), "--out", str(out), "--reward-url", reward_url, "--video-size", "96",
+                       "--gif", str(gif), "--gif-start", "1", "--gif-seconds", "2"]) == 0
     video = out / "dance.mp4"
     assert media_streams(video) == ["Video", "Audio"]
     assert duration_s(video) == pytest.approx(361 / 60, abs=0.05)  # the whole 6 s song is performed
@@ -49,6 +52,8 @@ def test_dance_writes_a_playable_mp4_with_sound_a_plot_and_metrics(policy, rewar
     assert set(metrics["beat"]) == {"f1_16", "f1_32", "f1_64", "align"} and set(metrics["peak"]) == set(metrics["beat"])
     assert all(0.0 <= v <= 1.0 for v in metrics["beat"].values())
     assert (out / "dance_config.yaml").is_file()
+    with PIL.Image.open(gif) as image:  # 2 s at 20 FPS, looping
+        assert (image.n_frames, image.size, image.info["duration"], image.info["loop"]) == (40, (96, 96), 50, 0)
 
 
 def test_bad_inputs_are_reported_without_a_traceback(policy, reward_url, tmp_path, capsys):
@@ -115,6 +120,14 @@ def test_video_and_plot_writers_on_a_known_performance(music_dir, tmp_path):
     decoded = np.frombuffer(first, np.uint8).reshape(16, 16, 3)
     assert abs(int(decoded[8, 8, 0]) - 200) < 20 and decoded[0, 0, 0] < 20
     assert plot_speed(performance, tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    performance.frames[:, :, :, 1] = np.arange(120, dtype=np.uint8)[:, None, None]  # each frame's index in green
+    with PIL.Image.open(write_gif(performance, tmp_path / "g.gif", start=0.5, seconds=1.0)) as image:
+        assert image.n_frames == 20  # every third frame of 0.5-1.5 s
+        image.seek(1)
+        rgb = np.asarray(image.convert("RGB"))
+    assert abs(int(rgb[0, 0, 1]) - 33) <= 2 and abs(int(rgb[8, 8, 0]) - 200) <= 8  # frame 30 + 3, the square kept
+    with pytest.raises(MediaError, match="starts at 5 s"):
+        write_gif(performance, tmp_path / "late.gif", start=5.0)
 
 
 def test_penalised_steps_are_the_steps_the_env_punished(reward_client, music_dir):
