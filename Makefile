@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup lint test test-all browser demo real-music clean
+.PHONY: setup lint test test-all test-docker browser demo real-music clean
 
 setup: $(STAMP)
 
@@ -24,6 +24,13 @@ test: lint
 
 test-all: lint
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q
+
+# `docker compose up` for real (tests/e2e/test_docker_compose.py, minutes; the first build downloads
+# PyPI's torch): prepare.sh gets a daemon, a compose and a local base image (or says why not, and the
+# test skips with that reason); stop.sh stops the dockerd that prepare.sh started, pass or fail.
+test-docker: setup
+	bash docker/e2e/prepare.sh
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -m docker -q tests/e2e/test_docker_compose.py; status=$$?; bash docker/e2e/stop.sh; exit $$status
 
 # Debian's Chromium for the browser test of evaluate's index.html (tests/clients/rl/test_evaluate.py),
 # which skips, saying so, without one. Nothing to do when it is there; apt-get needs root.

@@ -1,6 +1,7 @@
 # flowdance services: `docker compose up`, then http://127.0.0.1:8000 (reward) and :8001 (flow).
+# Runs on any machine, on the CPU; with an NVIDIA GPU add docker-compose.gpu.yml:
+#   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up
 # See docker/README.md.
-name: flowdance
 
 services:
   flow:
@@ -25,6 +26,9 @@ services:
     build:
       context: .
       dockerfile: docker/reward.Dockerfile
+      # onnxruntime's CPU build; docker-compose.gpu.yml installs onnxruntime-gpu instead.
+      args:
+        ONNXRUNTIME: onnxruntime
     command: ["python", "-m", "services.reward", "--host", "0.0.0.0", "--port", "8000"]
     environment:
       FLOWDANCE_MODEL_DIR: /models
@@ -39,13 +43,6 @@ services:
     depends_on:
       flow:
         condition: service_healthy
-    deploy:
-      resources:
-        reservations:
-          devices:
-            - driver: nvidia
-              count: 1
-              capabilities: [gpu]
     healthcheck:
       test: ["CMD", "python", "/app/docker/healthcheck.py", "http://127.0.0.1:8000/readyz"]
       interval: 10s

@@ -1,7 +1,10 @@
 # syntax=docker/dockerfile:1
 # The reward service (python -m services.reward), built from the repository root:
 #   docker build -f docker/reward.Dockerfile .        (docker compose does this)
-FROM python:3.11-slim
+# The public image. Only tests/e2e/test_docker_compose.py passes another: a local stand-in built by
+# docker/e2e/prepare.sh, for machines that reach no image registry.
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app

@@ -1,4 +1,4 @@
-"""docker-compose.yml and docker/ checked against the code (Docker cannot run here)."""
+"""docker-compose.yml and docker/ checked against the code, without Docker (tests/e2e/test_docker_compose.py runs them)."""
 
 from __future__ import annotations
 
@@ -37,6 +37,8 @@ def flag(command: list[str], name: str) -> str:
 
 def test_compose_has_exactly_the_two_services():
     assert set(COMPOSE["services"]) == set(SERVICES)
+    # Only what Debian's docker-compose (v1) reads too: it rejects the newer top-level `name`.
+    assert set(COMPOSE) == {"services", "volumes"}
 
 
 @pytest.mark.parametrize("name", list(SERVICES))
@@ -78,9 +80,21 @@ def test_reward_waits_for_a_healthy_flow_service_and_reaches_it_by_name():
     assert url.hostname == "flow" and url.port == SERVICES["flow"][1]
 
 
-def test_reward_reserves_an_nvidia_gpu():
-    devices = COMPOSE["services"]["reward"]["deploy"]["resources"]["reservations"]["devices"]
+def test_compose_runs_on_the_cpu_and_the_gpu_override_reserves_an_nvidia_gpu():
+    # docker-compose.yml must start where there is no NVIDIA runtime (a reservation fails there).
+    assert all("deploy" not in service for service in COMPOSE["services"].values())
+    assert COMPOSE["services"]["reward"]["build"]["args"] == {"ONNXRUNTIME": "onnxruntime"}
+    gpu = yaml.safe_load((ROOT / "docker-compose.gpu.yml").read_text())
+    assert set(gpu["services"]) == {"reward"}
+    assert gpu["services"]["reward"]["build"] == {"args": {"ONNXRUNTIME": "onnxruntime-gpu"}}
+    devices = gpu["services"]["reward"]["deploy"]["resources"]["reservations"]["devices"]
     assert devices == [{"driver": "nvidia", "count": 1, "capabilities": ["gpu"]}]
+
+
+@pytest.mark.parametrize("name", list(SERVICES))
+def test_the_base_image_is_the_public_one_unless_a_build_argument_says_otherwise(name):
+    instructions = dockerfile(name)
+    assert instructions[:2] == [("ARG", "BASE_IMAGE=python:3.11-slim"), ("FROM", "${BASE_IMAGE}")]
 
 
 def test_models_volume_is_declared_and_mounted_at_the_model_dir():
@@ -110,7 +124,9 @@ def test_every_path_the_dockerfile_copies_or_runs_exists(name):
             script = yaml.safe_load(args)[0]
             path = ROOT / script.removeprefix("/app/")
             assert path.is_file() and os.access(path, os.X_OK), script
-    assert (ROOT / f"{COMPOSE['services'][name]['build']['dockerfile']}.dockerignore").is_file()
+    # At the context's root, where the classic builder (docker-compose v1) reads it too.
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert {".git", ".venv", "demo-out", "runs"} <= set(ignored)
 
 
 def test_entrypoint_exports_a_servable_model_into_an_empty_folder_then_runs_the_command(tmp_path):
