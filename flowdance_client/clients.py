@@ -30,6 +30,10 @@ PROTOCOLS = {"protobuf": codec.PROTOBUF, "json": codec.JSON}
 RETRYABLE_ERRORS = (httpx.TransportError,)
 # Busy (503), or a proxy or the reward service telling that what is behind it is down (502, 504).
 RETRYABLE_STATUSES = (502, 503, 504)
+# A 500 that the service did not write (its own errors are flowdance.Error in protobuf or JSON) is
+# a proxy's: Ray Serve's proxy answers 500 in plain text when the replica serving the request died
+# mid-request. Retried; the service's own 500 (a bug) is not, as it would fail again.
+PROXY_FAILURE_STATUS = 500
 BACKOFF_START_S = 0.1
 BACKOFF_MAX_S = 5.0
 # Longer than a service takes to restart (10-15 s with a model to load), so a restart is ridden out.
@@ -124,7 +128,7 @@ class _ServiceClient:
             else:
                 if response.status_code == 200:
                     return response
-                if response.status_code not in RETRYABLE_STATUSES:
+                if response.status_code not in RETRYABLE_STATUSES and not self._proxy_failure(response):
                     raise ServiceError(f"{self.service} {method} {path}: HTTP {response.status_code}: {self._error_message(response)}", response.status_code)
                 failure, wait, cause = f"HTTP {response.status_code}: {self._error_message(response)}", self._retry_after(response), None
             attempt += 1
@@ -134,12 +138,17 @@ class _ServiceClient:
             elapsed = time.monotonic() - started
             if (self.retries is not None and attempt > self.retries) or elapsed >= self.retry_deadline_s:
                 status = None if cause is not None else response.status_code
-                cls = ServiceUnavailable if status in (None, *RETRYABLE_STATUSES) else ServiceError
+                cls = ServiceUnavailable if status in (None, PROXY_FAILURE_STATUS, *RETRYABLE_STATUSES) else ServiceError
                 hint = f"; {self.start_hint}" if cause is not None else ""
                 raise cls(
                     f"{self.service} at {self.url}: {method} {path} {failure} after {attempt} tries in {elapsed:.1f} s{hint}", status
                 ) from cause
             time.sleep(min(delay, self.retry_deadline_s - elapsed))
+
+    @staticmethod
+    def _proxy_failure(response: httpx.Response) -> bool:
+        """A 500 from a proxy in front of the service (see PROXY_FAILURE_STATUS), not from the service."""
+        return response.status_code == PROXY_FAILURE_STATUS and codec.media_type(response.headers.get("content-type")) not in codec.MEDIA_TYPES
 
     @staticmethod
     def _retry_after(response: httpx.Response) -> float | None:

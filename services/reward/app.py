@@ -16,8 +16,9 @@ from services.reward.routers import reward as reward_router
 from services.reward.routers import streams as streams_router
 from services.reward.routers import tracks as tracks_router
 from services.reward.routers import v2 as v2_router
-from services.reward.service import RemoteFlow, RewardService
+from services.reward.service import FlowSource, RemoteFlow, RewardService
 from services.reward.settings import RewardSettings
+from services.reward.tracks import TrackStorage
 
 log = logging.getLogger("flowdance.services.reward")
 
@@ -27,14 +28,17 @@ def build_encoders(settings: RewardSettings) -> OnnxEncoders:
     return OnnxEncoders(settings.model_dir, intra_op_threads=settings.ort_intra_op_threads, inter_op_threads=settings.ort_inter_op_threads, device=settings.device)
 
 
-def create_app(settings: RewardSettings | None = None, encoders: OnnxEncoders | None = None) -> FastAPI:
+def create_app(
+    settings: RewardSettings | None = None, encoders: OnnxEncoders | None = None, flow: FlowSource | None = None, track_store: TrackStorage | None = None,
+) -> FastAPI:
     """The app. The model is loaded at start-up (ModelError stops it) unless ``encoders`` are given;
-    warm-up runs in the background and /readyz answers 200 once it is done."""
+    warm-up runs in the background and /readyz answers 200 once it is done. ``flow`` and
+    ``track_store``: as for RewardService (the settings' own unless given)."""
     settings = settings or RewardSettings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        service = RewardService(encoders or build_encoders(settings), settings, app.state.metrics, app.state.readiness)
+        service = RewardService(encoders or build_encoders(settings), settings, app.state.metrics, app.state.readiness, flow=flow, store=track_store)
         app.state.service = service
         app.state.doors["/reward"] = app.state.doors["/streams"] = service.admission
         # The Open Inference Protocol's models take rows from the same encoders, so the same door.

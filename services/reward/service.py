@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import tempfile
+from typing import Protocol
 
 import httpx
 import numpy as np
@@ -27,7 +28,7 @@ from services.common.validation import SizeCheck
 from services.reward.query import RewardQuery
 from services.reward.settings import RewardSettings
 from services.reward.streams import StreamStore
-from services.reward.tracks import TrackCache, TrackStore
+from services.reward.tracks import TrackCache, TrackStorage, TrackStore
 from services.reward.upload import decode_audio, safe_filename
 
 log = logging.getLogger("flowdance.services.reward")
@@ -97,10 +98,32 @@ class RemoteFlow:
             raise ApiError(502, f"the flow service at {self.url} failed: {exc}", self._retry) from None
 
 
+class FlowSource(Protocol):
+    """Where frame pairs get their flow: a FlowEstimator in this process, the flow service over HTTP
+    (RemoteFlow), or the flow deployment of a Ray Serve application (services.cluster.app)."""
+
+    check_size: SizeCheck | None
+    description: str
+
+    def start(self, metrics: ServiceMetrics) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def warm_up(self) -> None:
+        """Blocking: called from a worker thread."""
+
+    async def estimate(self, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray: ...
+
+
 class RewardService:
     """The encoders behind two micro-batchers, admission at the door, the flow source and the tracks."""
 
-    def __init__(self, encoders: OnnxEncoders, settings: RewardSettings, metrics: ServiceMetrics, readiness: Readiness) -> None:
+    def __init__(
+        self, encoders: OnnxEncoders, settings: RewardSettings, metrics: ServiceMetrics, readiness: Readiness,
+        flow: FlowSource | None = None, store: TrackStorage | None = None,
+    ) -> None:
+        """``flow`` and ``store`` replace what the settings would give (flow_url or flow_backend;
+        track_store), for a service whose flow and tracks live elsewhere (services.cluster)."""
         self.encoders = encoders
         self.settings = settings
         self.admission = Admission("reward", max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics)
@@ -110,12 +133,16 @@ class RewardService:
         self.music_encoder = MicroBatcher("music_encoder", encoders.encode_music, metrics=metrics, **batching)
         self.tracks = TrackCache(settings.track_cache_size, int(settings.track_cache_mb * MIB))
         self.streams = StreamStore(settings.stream_slots, int(settings.stream_cache_mb * MIB), settings.stream_ttl_s)
-        self.store = TrackStore(settings.track_store / encoders.fingerprint, int(settings.track_store_mb * MIB)) if settings.track_store else None
+        if store is None and settings.track_store:
+            store = TrackStore(settings.track_store / encoders.fingerprint, int(settings.track_store_mb * MIB))
+        self.store = store
         self._registering = 0
         self._metrics = metrics
         self._retry = {"Retry-After": str(settings.retry_after_s)}
-        if settings.flow_url:
-            self.flow: FlowEstimator | RemoteFlow = RemoteFlow(settings.flow_url, settings.api_key, settings.flow_wait_s, settings.flow_check_s, readiness, settings.retry_after_s)
+        if flow is not None:
+            self.flow: FlowSource = flow
+        elif settings.flow_url:
+            self.flow = RemoteFlow(settings.flow_url, settings.api_key, settings.flow_wait_s, settings.flow_check_s, readiness, settings.retry_after_s)
         else:
             self.flow = FlowEstimator(settings.flow_backend, settings.flow_options, **batching)
 
@@ -123,7 +150,7 @@ class RewardService:
         return self.admission.in_flight
 
     def describe(self) -> str:
-        store = f"; tracks stored in {self.store.folder}" if self.store else ""
+        store = f"; tracks stored in {self.store.location}" if self.store else ""
         providers = ", ".join(self.encoders.active_providers)
         return f"{self.encoders.info.describe()} (fingerprint {self.encoders.fingerprint}) on {providers}; {self.flow.description}{store}"
 
@@ -131,8 +158,6 @@ class RewardService:
         self.flow_encoder.start()
         self.music_encoder.start()
         self.flow.start(self._metrics)
-        if self.store is not None:
-            self._count_store()
 
     def stop(self) -> None:
         self.flow_encoder.stop()
@@ -146,6 +171,9 @@ class RewardService:
         self.flow_encoder.run_sync(np.zeros((batch, 2, size, size), np.float32))
         self.music_encoder.run_sync(np.zeros((batch, 2 * info.window + 1, N_FEATURES), np.float32))
         self.flow.warm_up()
+        # Here, on a worker thread, not in start(): a shared store answers over the network.
+        if self.store is not None:
+            self._count_store()
 
     def _gauge_cache(self, cache: str, entries: int, nbytes: int) -> None:
         self._metrics.cache_entries.labels(cache).set(entries)
@@ -158,7 +186,12 @@ class RewardService:
         self._gauge_cache("streams", len(self.streams), self.streams.nbytes)
 
     def _count_store(self) -> None:
-        self._gauge_cache("tracks_disk", *self.store.usage())
+        self._gauge_cache(self.store.kind, *self.store.usage())
+
+    def _keep(self, track: Track) -> None:
+        """The track into the store, and the store's gauges (blocking)."""
+        self.store.save(track)
+        self._count_store()
 
     async def track(self, track_id: str) -> Track | None:
         """A registered track from memory, else from the track store; None when neither has it."""
@@ -234,10 +267,9 @@ class RewardService:
         self._count_cache()
         if self.store is not None:
             try:
-                await asyncio.to_thread(self.store.save, track)
+                await asyncio.to_thread(self._keep, track)
             except OSError as exc:  # the track is still served from memory
-                log.warning("could not store track %s in %s: %s", tid, self.store.folder, exc)
-            self._count_store()
+                log.warning("could not store track %s in %s: %s", tid, self.store.location, exc)
         return track
 
 

@@ -1,5 +1,6 @@
-"""Registered tracks: an LRU cache in memory bounded by count and bytes, and an optional store on
-disk (bounded by bytes) that a restarted service reads back."""
+"""Registered tracks: an LRU cache in memory bounded by count and bytes, and an optional store
+behind it (`TrackStorage`): on disk (bounded by bytes), which a restarted service reads back, or
+shared by the replicas of a Ray Serve deployment (services.cluster.tracks)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import os
 import tempfile
 import threading
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -55,6 +57,25 @@ class TrackCache:
         return track_id in self._tracks
 
 
+class TrackStorage(Protocol):
+    """Where registered tracks are kept beyond the memory cache. Blocking: the service calls it
+    from worker threads, never from the event loop."""
+
+    kind: str
+    """The ``cache`` label of its gauges (flowdance_cache_entries/bytes)."""
+    location: str
+    """Where it keeps tracks, for messages."""
+
+    def save(self, track: Track) -> None:
+        """Keep ``track``; OSError when it cannot (the track is still served from memory)."""
+
+    def load(self, track_id: str) -> Track | None:
+        """The kept track, or None when it has none by that id."""
+
+    def usage(self) -> tuple[int, int]:
+        """(tracks, bytes) kept."""
+
+
 class TrackStore:
     """Tracks as ``<folder>/<track_id>.npz``, at most ``max_bytes`` in all (oldest use dropped).
 
@@ -63,8 +84,11 @@ class TrackStore:
     name. Blocking: call it from a worker thread.
     """
 
+    kind = "tracks_disk"
+
     def __init__(self, folder: Path, max_bytes: int) -> None:
         self.folder = folder
+        self.location = str(folder)
         self.max_bytes = max_bytes
         self.folder.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()

@@ -200,3 +200,23 @@ def test_a_client_rides_out_a_kill_9_and_restart_of_the_reward_service(model_dir
         assert _registrations(url) == (0 if track_store else 1)
     finally:
         _kill(process)
+
+
+def test_a_proxys_500_is_retried_but_the_services_own_500_is_not():
+    """Ray Serve's proxy answers 500 in plain text when the replica serving a request dies: another
+    try reaches a live replica. A 500 the service wrote (flowdance.Error) would only fail again."""
+    answers = {"proxy": [httpx.Response(500, text="Internal Server Error"), httpx.Response(200, json={"track_id": "t1", "frames": 3})],
+               "service": [httpx.Response(500, json={"status": 500, "message": "internal error"}), httpx.Response(200, json={"track_id": "t1"})]}
+    tried = []
+
+    def answer(request: httpx.Request) -> httpx.Response:
+        tried.append(request.url.path)
+        return answers[request.url.path.split("/")[1]].pop(0)
+
+    with RewardClient("http://test", protocol="json") as client:
+        client._http = httpx.Client(base_url="http://test", transport=httpx.MockTransport(answer))
+        assert client._call("GET", "/proxy/tracks/t1").status_code == 200
+        with pytest.raises(ServiceError, match="HTTP 500: internal error") as failed:
+            client._call("GET", "/service/tracks/t1")
+    assert failed.value.status == 500 and not isinstance(failed.value, ServiceUnavailable)
+    assert tried == ["/proxy/tracks/t1", "/proxy/tracks/t1", "/service/tracks/t1"]
