@@ -69,3 +69,18 @@ def test_the_client_sdk_needs_only_its_extra():
 
     outside = [f"{module} imports {name}" for module, names in imports_of("flowdance_client").items() for name in sorted(names) if not allowed(name)]
     assert outside == []
+
+
+# The optional extra `ray`: only these import Ray, and nothing else imports them, so the services
+# and the trainer run without Ray installed.
+RAY_MODULES = ("services/cluster/", "clients/rl/ray_train.py")
+
+
+def test_only_the_ray_modules_import_ray_and_nothing_imports_them():
+    importers = [f"{m} imports {n}" for package in FIRST_PARTY for m, ns in imports_of(package).items() for n in ns
+                 if n.split(".")[0] == "ray" and not m.startswith(RAY_MODULES)]
+    assert importers == []
+    users = [f"{m} imports {n}" for package in FIRST_PARTY for m, ns in imports_of(package).items() for n in ns
+             if (n.startswith("services.cluster") or n == "clients.rl.ray_train") and not m.startswith(RAY_MODULES) and not m.startswith("bench/")]
+    assert users == []
+    assert (ROOT / "services" / "cluster" / "app.py").is_file() and (ROOT / RAY_MODULES[1]).is_file()

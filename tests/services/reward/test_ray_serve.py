@@ -1,0 +1,197 @@
+"""The reward service as a Ray Serve application on a real local Ray head (loopback, 2 CPUs): two
+replicas share the load and the tracks, a killed replica is replaced while the client's retries
+answer every request, and the autoscaler adds a replica under load and removes it after.
+
+One cluster and one deployment for the module (bringing up the replicas is most of its time);
+the tests run in file order, the autoscaling one last, as it redeploys with other bounds."""
+
+from __future__ import annotations
+
+import collections
+import socket
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+import ray
+from ray import serve
+
+from dance.data.synth_music import synth_track
+from flowdance_client import RewardClient, codec
+from flowdance_client.proto import reward_pb2
+from services.cluster.app import APP_NAME, REPLICA_HEADER
+from services.cluster.local import deploy, local_cluster, replica_states, wait_for_replicas
+
+REPLICA = REPLICA_HEADER.decode()
+# Serve's autoscaler hears of ongoing requests every 10 s by default; 1 s keeps the test short.
+FAST_METRICS = {"RAY_SERVE_HANDLE_AUTOSCALING_METRIC_PUSH_INTERVAL_S": "1", "RAY_SERVE_REPLICA_AUTOSCALING_METRIC_PUSH_INTERVAL_S": "1"}
+CLIENTS = 16
+SCALE_TIMEOUT_S = 90.0
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _args(model_dir, **scaling) -> dict:
+    # Fractions of the 2 CPUs, so that 2 reward replicas (3 while autoscaling), the flow replica,
+    # Serve's controller and proxy all fit; one onnxruntime thread per replica for the same reason.
+    return {
+        "reward": {"model_dir": str(model_dir), "ort_intra_op_threads": 1, "max_batch": 16, "max_wait_ms": 5.0, "log_level": "warning",
+                   "max_delay_ms": 600_000.0},
+        "flow": {"max_batch": 16, "log_level": "warning"},
+        "cpus_per_replica": 0.5, "flow_cpus_per_replica": 0.25, "max_ongoing_requests": 32,
+        **scaling,
+    }
+
+
+@pytest.fixture(scope="module")
+def cluster(model_dir):
+    """The application with 2 reward replicas on a local Ray head; yields the proxy's URL."""
+    with local_cluster(num_cpus=2, http_port=_free_port(), env=FAST_METRICS) as url:
+        deploy(_args(model_dir, min_replicas=2, max_replicas=2))
+        with RewardClient(url) as client:
+            client.wait_ready(60)
+        yield url
+
+
+def _frames(n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (n, 2, 64, 64, 3), dtype=np.uint8)
+
+
+def _windows(n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).standard_normal((n, 121, 35)).astype(np.float32)
+
+
+class Load:
+    """``clients`` threads, each with its own RewardClient, scoring frame pairs against windows
+    until stopped; counts answers per replica (the X-Flowdance-Replica header) and failures."""
+
+    def __init__(self, url: str, clients: int) -> None:
+        self.url = url
+        self.by_replica: collections.Counter[str] = collections.Counter()
+        self.failures: list[str] = []
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._threads = [threading.Thread(target=self._client, args=(seed,), daemon=True) for seed in range(clients)]
+
+    def _client(self, seed: int) -> None:
+        frames, windows = _frames(2, seed), _windows(2, seed)
+        with RewardClient(self.url) as client:
+            # Each answer's replica, read off the client's own connection pool.
+            client._http.event_hooks["response"].append(self._count)
+            while not self._stop.is_set():
+                try:
+                    client.reward(frames=frames, windows=windows)
+                except Exception as exc:  # noqa: BLE001 - every failure is the test's finding
+                    with self._lock:
+                        self.failures.append(f"{type(exc).__name__}: {exc}")
+
+    def _count(self, response: httpx.Response) -> None:
+        if response.status_code == 200 and response.request.url.path == "/reward":
+            with self._lock:
+                self.by_replica[response.headers.get(REPLICA, "?")] += 1
+
+    def __enter__(self) -> "Load":
+        for thread in self._threads:
+            thread.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout=120)
+
+    def answered(self) -> int:
+        with self._lock:
+            return sum(self.by_replica.values())
+
+
+def _wait(condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what} did not happen within {timeout_s:g} s")
+        time.sleep(0.2)
+
+
+def test_requests_spread_over_both_replicas(cluster):
+    with Load(cluster, clients=8) as load:
+        _wait(lambda: load.answered() >= 80, 60, "80 answers")
+    assert load.failures == []
+    assert len(load.by_replica) == 2, load.by_replica
+    # Serve's power-of-two-choices routing: neither replica is left idle.
+    assert min(load.by_replica.values()) >= 0.2 * load.answered(), load.by_replica
+
+
+def test_a_track_registered_once_is_scored_on_every_replica(cluster, tmp_path):
+    song = tmp_path / "mBR0.wav"
+    synth_track(song, 80.0, "BR", 3.0, seed=1)
+    # Registered with one bare POST, then scored with bare POSTs: a replica without the track
+    # answers 404, and no client is there to register it again.
+    registered = httpx.post(f"{cluster}/tracks", content=song.read_bytes(), params={"filename": song.name}, headers={"Content-Type": "audio/wav"}, timeout=120)
+    assert registered.status_code == 200, registered.text
+    track_id = registered.json()["track_id"]
+    frames = _frames(3, 7)
+    body = codec.encode({"frames_a": frames[:, 0], "frames_b": frames[:, 1], "track_ids": [track_id] * 3, "track_frames": np.array([0, 60, 120])},
+                        reward_pb2.RewardRequest, codec.PROTOBUF)
+    similarities: dict[str, list[np.ndarray]] = collections.defaultdict(list)
+    with httpx.Client(base_url=cluster, headers={"Content-Type": codec.PROTOBUF, "Accept": codec.PROTOBUF}, timeout=60) as http:
+        for _ in range(30):
+            response = http.post("/reward", content=body)
+            assert response.status_code == 200, response.text
+            similarities[response.headers[REPLICA]].append(codec.decode(response.content, reward_pb2.RewardResponse, codec.PROTOBUF)["similarity"])
+    assert len(similarities) == 2, list(similarities)
+    # The same embeddings on both: the replica that did not register the track read it off the board.
+    first, second = (np.stack(v) for v in similarities.values())
+    np.testing.assert_array_equal(np.unique(np.concatenate([first, second]), axis=0), first[:1])
+    board = serve.get_deployment_handle("TrackBoard", APP_NAME)
+    tracks, nbytes = board.usage.remote().result(timeout_s=30)
+    assert tracks == 1 and nbytes > 0
+    # And only one replica ran the music encoder over the song.
+    assert sorted(_posted_tracks(cluster).values()) == [0.0, 1.0]
+
+
+def _posted_tracks(url: str) -> dict[str, float]:
+    """POST /tracks answered 200 by each replica (each counts its own in /metrics)."""
+    counts: dict[str, float] = {}
+    deadline = time.monotonic() + 30
+    while len(counts) < 2 and time.monotonic() < deadline:
+        response = httpx.get(f"{url}/metrics")
+        line = [x for x in response.text.splitlines() if x.startswith('flowdance_requests_total{endpoint="/tracks",method="POST",status="200"}')]
+        counts[response.headers[REPLICA]] = float(line[0].split()[-1]) if line else 0.0
+    return counts
+
+
+def test_a_replica_killed_under_load_is_replaced_and_no_request_fails(cluster):
+    with Load(cluster, clients=CLIENTS) as load:
+        _wait(lambda: len(load.by_replica) == 2, 60, "answers from both replicas")
+        victim = sorted(load.by_replica)[0]
+        ray.kill(ray.get_actor(victim, namespace="serve"), no_restart=True)
+        killed_at = load.answered()
+        # Replaced: a third replica answers, and two run again.
+        _wait(lambda: len(load.by_replica) == 3, SCALE_TIMEOUT_S, "answers from a new replica")
+        wait_for_replicas("RewardDeployment", lambda s: s == {"RUNNING": 2}, SCALE_TIMEOUT_S)
+        after_kill = load.answered() - killed_at
+    assert load.failures == [], load.failures[:5]
+    assert after_kill > 0
+    assert victim in load.by_replica and len(load.by_replica) == 3
+
+
+def test_autoscaling_adds_a_replica_under_load_and_removes_it_after(cluster, model_dir):
+    deploy(_args(model_dir, min_replicas=1, max_replicas=2, target_ongoing_requests=2, upscale_delay_s=1, downscale_delay_s=3, look_back_period_s=2))
+    wait_for_replicas("RewardDeployment", lambda s: s == {"RUNNING": 1}, SCALE_TIMEOUT_S)
+    with Load(cluster, clients=8) as load:
+        wait_for_replicas("RewardDeployment", lambda s: s.get("RUNNING", 0) == 2, SCALE_TIMEOUT_S)
+        # The new replica takes requests before the load stops.
+        before = set(load.by_replica)
+        _wait(lambda: len(set(load.by_replica) - before) >= 1 or len(before) == 2, SCALE_TIMEOUT_S, "answers from the added replica")
+    assert load.failures == [], load.failures[:5]
+    wait_for_replicas("RewardDeployment", lambda s: s == {"RUNNING": 1}, SCALE_TIMEOUT_S)
+    assert replica_states("RewardDeployment") == {"RUNNING": 1}
