@@ -157,7 +157,8 @@ class HandleFlow:
             raise ApiError(503, f"the flow deployment is unavailable ({type(exc).__name__}); retry later", self._retry) from None
         if answer.flow is None:
             raise ApiError(answer.status, f"the flow deployment refused the frames: {answer.message}", self._retry if answer.retry else None)
-        return answer.flow
+        # Arrays from Ray's object store are read-only; the encoders' preprocessing wants its own.
+        return np.array(answer.flow)
 
 
 @serve.deployment

@@ -11,11 +11,13 @@ import collections
 import socket
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 import ray
+import yaml
 from ray import serve
 
 from dance.data.synth_music import synth_track
@@ -25,6 +27,7 @@ from services.cluster.app import APP_NAME, REPLICA_HEADER
 from services.cluster.local import deploy, local_cluster, replica_states, wait_for_replicas
 
 REPLICA = REPLICA_HEADER.decode()
+SERVE_CONFIG = Path(__file__).resolve().parents[3] / "deploy" / "ray" / "serve.yaml"
 # Serve's autoscaler hears of ongoing requests every 10 s by default; 1 s keeps the test short.
 FAST_METRICS = {"RAY_SERVE_HANDLE_AUTOSCALING_METRIC_PUSH_INTERVAL_S": "1", "RAY_SERVE_REPLICA_AUTOSCALING_METRIC_PUSH_INTERVAL_S": "1"}
 CLIENTS = 16
@@ -40,15 +43,14 @@ def _free_port() -> int:
 
 
 def _args(model_dir, **scaling) -> dict:
-    # Fractions of the 2 CPUs, so that 2 reward replicas (3 while autoscaling), the flow replica,
-    # Serve's controller and proxy all fit; one onnxruntime thread per replica for the same reason.
-    return {
-        "reward": {"model_dir": str(model_dir), "ort_intra_op_threads": 1, "max_batch": 16, "max_wait_ms": 5.0, "log_level": "warning",
-                   "max_delay_ms": 600_000.0},
-        "flow": {"max_batch": 16, "log_level": "warning"},
-        "cpus_per_replica": 0.5, "flow_cpus_per_replica": 0.25, "max_ongoing_requests": 32,
-        **scaling,
-    }
+    """deploy/ray/serve.yaml's args for this machine: the test model, and fractions of the 2 CPUs so
+    that 2 reward replicas (3 while one is replaced), the flow replica, Serve's controller and proxy
+    all fit. Admission is not under test: no delay bound that would turn clients away."""
+    (app,) = yaml.safe_load(SERVE_CONFIG.read_text())["applications"]
+    args = app["args"]
+    args["reward"] = {**args["reward"], "model_dir": str(model_dir), "max_batch": 16, "log_level": "warning", "max_delay_ms": 600_000.0}
+    args["flow"] = {**args["flow"], "max_batch": 16, "log_level": "warning"}
+    return {**args, "cpus_per_replica": 0.5, "flow_cpus_per_replica": 0.25, "max_ongoing_requests": 32, **scaling}
 
 
 @pytest.fixture(scope="module")
@@ -184,6 +186,9 @@ def test_a_replica_killed_under_load_is_replaced_and_no_request_fails(cluster):
     assert victim in load.by_replica and len(load.by_replica) == 3
 
 
+# Serve checks look_back_period_s against the deprecated metrics_interval_s (10 s), not against the
+# push intervals that FAST_METRICS sets to 1 s.
+@pytest.mark.filterwarnings("ignore:`look_back_period_s`:FutureWarning")
 def test_autoscaling_adds_a_replica_under_load_and_removes_it_after(cluster, model_dir):
     deploy(_args(model_dir, min_replicas=1, max_replicas=2, target_ongoing_requests=2, upscale_delay_s=1, downscale_delay_s=3, look_back_period_s=2))
     wait_for_replicas("RewardDeployment", lambda s: s == {"RUNNING": 1}, SCALE_TIMEOUT_S)

@@ -1,0 +1,38 @@
+# flowdance on a running Ray cluster (Ray Serve):
+#   FLOWDANCE_API_KEY=... ray start --head          # and `ray start --address HEAD:6379` on the other machines
+#   serve run deploy/ray/serve.yaml                  # or `serve deploy deploy/ray/serve.yaml` to leave it running
+# then http://HEAD:8000 is the reward service's API (POST /reward, /tracks, /readyz, ...).
+# Every node needs flowdance installed with the `ray` extra (pip install '.[ray]', or
+# docker/ray.Dockerfile) and the exported model at reward.model_dir (an absolute path).
+# The same application runs on Kubernetes from deploy/kuberay/rayservice.yaml.
+proxy_location: EveryNode
+http_options:
+  host: 0.0.0.0
+  port: 8000
+applications:
+  - name: flowdance
+    route_prefix: /
+    import_path: services.cluster.app:build_app
+    # services.cluster.app.ClusterArgs; reward and flow take the services' settings (services/README.md),
+    # over the FLOWDANCE_* variables the nodes were started with.
+    args:
+      reward:
+        model_dir: /models
+        # One onnxruntime thread per operator: replicas share a machine's cores.
+        ort_intra_op_threads: 1
+      flow:
+        flow_backend: dis
+      # Autoscaling on requests in flight per reward replica, between these bounds. With GPUs each
+      # replica takes one (gpus_per_replica: auto), so at most one replica per GPU starts.
+      min_replicas: 1
+      max_replicas: 2
+      target_ongoing_requests: 8
+      max_ongoing_requests: 64
+      upscale_delay_s: 10
+      downscale_delay_s: 120
+      gpus_per_replica: auto
+      cpus_per_replica: 1
+      flow_replicas: 1
+      flow_cpus_per_replica: 1
+      track_board_size: 256
+      track_board_mb: 4096
