@@ -59,7 +59,9 @@ def test_every_python_m_command_exists_with_its_flags(words):
     helped = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True,
                             cwd=REPO, timeout=120)
     assert helped.returncode == 0, helped.stderr[-2000:]
-    for word in words[3:]:
+    # After a bare "--" the words belong to the command a launcher runs (clients.rl.ray_train -> clients.rl.train).
+    own = words[3:words.index("--")] if "--" in words else words[3:]
+    for word in own:
         if word.startswith("--"):
             flag = word.split("=", 1)[0]
             assert flag in helped.stdout, f"{module} --help does not list {flag}"

@@ -19,7 +19,7 @@ import pytest
 from bench.common import MetricsSnapshot, WindowTiming, agree, batcher_split, markdown_table, windows_until_stable
 
 REPO = Path(__file__).resolve().parents[2]
-BENCHES = ("bench.reward_load", "bench.flow", "bench.env_steps")
+BENCHES = ("bench.reward_load", "bench.flow", "bench.env_steps", "bench.ray_serve")
 
 
 def _run(module: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -117,6 +117,7 @@ def test_help_documents_every_flag(module):
     ("bench.reward_load", ["--tolerance", "1.5"], "--tolerance"),
     ("bench.flow", ["--presets", "slow"], "--presets"),
     ("bench.env_steps", ["--agents", "hopper"], "--agents"),
+    ("bench.ray_serve", ["--replicas", "0"], "--replicas"),
 ])
 def test_bad_flags_are_refused_in_words(module, args, message):
     done = _run(module, *args, timeout=120)
