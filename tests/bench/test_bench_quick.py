@@ -19,7 +19,7 @@ import pytest
 from bench.common import MetricsSnapshot, WindowTiming, agree, batcher_split, markdown_table, windows_until_stable
 
 REPO = Path(__file__).resolve().parents[2]
-BENCHES = ("bench.reward_load", "bench.flow", "bench.env_steps", "bench.train_steps")
+BENCHES = ("bench.reward_load", "bench.flow", "bench.env_steps", "bench.train_steps", "bench.ray_serve")
 
 
 def _run(module: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -145,6 +145,7 @@ def test_help_documents_every_flag(module):
     ("bench.env_steps", ["--agents", "hopper"], "--agents"),
     ("bench.train_steps", ["--variants", "1x0"], "--variants"),
     ("bench.train_steps", ["--rollouts", "1"], "--rollouts"),
+    ("bench.ray_serve", ["--replicas", "0"], "--replicas"),
 ])
 def test_bad_flags_are_refused_in_words(module, args, message):
     done = _run(module, *args, timeout=120)
