@@ -34,10 +34,12 @@ from pathlib import Path
 
 import httpx
 
+from clients.rl.validation import BEST_MODEL
+
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of every stage; the defaults take well over an hour on 2 CPU cores (the 1.25M-step CartPole stage alone ~1 h at ~320 env steps/s)."""
+    """Sizes of every stage; the defaults take about 35-45 min on 2 CPU cores (README, "What `make demo` does")."""
 
     out: Path = Path("demo-out")
     songs: int = 24
@@ -46,9 +48,14 @@ class DemoConfig:
     video_size: int = 128
     reward_steps: int = 2000
     reward_batch: int = 128
-    # PPO with the paper's batch (8 envs x 2048 steps per rollout, batches of 2048). Of a 2M-step
-    # run's checkpoints at 250k, 1M, 1.25M and 1.5M, scored on 5 training songs, 1.25M danced best.
-    rl_steps: int = 1_250_000
+    # PPO with the paper's batch (8 envs x 2048 steps per rollout, batches of 2048). A run's dance
+    # swings from one update to the next (held-out F1@1/16 0.437, 0.430, 0.318 at 150k, 250k and
+    # 400k of one run; 0.355 after the update at 262k), so the demo keeps the checkpoint that danced
+    # best on training songs (validation every rl_validate_every steps): 250k steps keep one that
+    # beats the random policy (README), 1.25M steps danced better still (0.474) at 5x the time.
+    rl_steps: int = 250_000
+    rl_validate_every: int = 50_000
+    validate_seconds: float = 20.0
     rl_envs: int = 8
     rl_n_steps: int = 2048
     rl_batch: int = 2048
@@ -61,7 +68,7 @@ class DemoConfig:
         """Smallest sizes that still run every stage: for the end-to-end test."""
         return cls(out=out, songs=3, dancers=1, seconds=4.0, video_size=64, reward_steps=20,
                    reward_batch=16, rl_steps=256, rl_envs=2, rl_n_steps=64, rl_batch=64,
-                   frame_size=32, eval_seconds=3.0)
+                   frame_size=32, eval_seconds=3.0, rl_validate_every=128, validate_seconds=2.0)
 
 
 class DemoError(RuntimeError):
@@ -205,17 +212,20 @@ class Pipeline:
                       "--out", str(dancer),
                       "--n-envs", str(c.rl_envs), "--total-steps", str(c.rl_steps),
                       "--ppo-n-steps", str(c.rl_n_steps), "--batch-size", str(c.rl_batch),
-                      "--frame-size", str(c.frame_size), "--seed", str(c.seed)]
+                      "--frame-size", str(c.frame_size), "--seed", str(c.seed),
+                      "--validate-every", str(c.rl_validate_every), "--validate-seconds", str(c.validate_seconds)]
         self.stage("rl-train", train_args, [dancer / "model.zip"], self.continue_training("rl-train", train_args, dancer))
+        # No best_model.zip when no validation round kept the penalty within its limit.
+        policy = next(p for p in (dancer / BEST_MODEL, dancer / "model.zip") if p.is_file())
         flow_url = self.start_service("services.flow", _free_port(), {})
         reward_url = self.start_service("services.reward", _free_port(),
                                         {"FLOWDANCE_MODEL_DIR": str(models), "FLOWDANCE_FLOW_URL": flow_url})
-        self.stage("rl-evaluate", ["clients.rl.evaluate", "--agent", "cartpole", "--policy", f"rm={dancer / 'model.zip'}",
+        self.stage("rl-evaluate", ["clients.rl.evaluate", "--agent", "cartpole", "--policy", f"rm={policy}",
                                    "--data", str(store), "--max-seconds", str(c.eval_seconds),
                                    "--out", str(self.path("evaluation"))],
                    [self.path("evaluation", "table.md")], ("--reward-url", reward_url, "--flow-url", flow_url))
         song = self.held_out_song()
-        self.stage("dance", ["clients.rl.dance", "--policy", str(dancer / "model.zip"), "--audio", str(song),
+        self.stage("dance", ["clients.rl.dance", "--policy", str(policy), "--audio", str(song),
                              "--out", str(self.path("dance"))],
                    [self.path("dance", "dance.mp4"), self.path("dance", "speed.png")], ("--reward-url", reward_url))
         self.stop_services()

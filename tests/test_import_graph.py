@@ -74,11 +74,13 @@ def test_the_client_sdk_needs_only_its_extra():
 # The optional extra `ray`: only these import Ray, and nothing else imports them, so the services
 # and the trainer run without Ray installed.
 RAY_MODULES = ("services/cluster/", "clients/rl/ray_train.py")
+# The benchmark of the Ray path, run only with the extra installed.
+RAY_BENCH = "bench/ray_serve.py"
 
 
 def test_only_the_ray_modules_import_ray_and_nothing_imports_them():
     importers = [f"{m} imports {n}" for package in FIRST_PARTY for m, ns in imports_of(package).items() for n in ns
-                 if n.split(".")[0] == "ray" and not m.startswith(RAY_MODULES)]
+                 if n.split(".")[0] == "ray" and not m.startswith((*RAY_MODULES, RAY_BENCH))]
     assert importers == []
     users = [f"{m} imports {n}" for package in FIRST_PARTY for m, ns in imports_of(package).items() for n in ns
              if (n.startswith("services.cluster") or n == "clients.rl.ray_train") and not m.startswith(RAY_MODULES) and not m.startswith("bench/")]
