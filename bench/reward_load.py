@@ -77,7 +77,7 @@ class RewardLoadConfig:
     frame_size: int = 64
     protocol_frame_size: int = 128
     max_batch: int = 32
-    max_wait_ms: float = 5.0
+    max_wait_ms: float = 0.0
     flow_preset: str = "medium"
     timing: WindowTiming = field(default_factory=WindowTiming)
     variants: bool = True

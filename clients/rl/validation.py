@@ -45,12 +45,13 @@ def validation_tracks(library: MusicLibrary, count: int) -> list[LibraryTrack]:
 
 @dataclass(frozen=True)
 class ValidationRound:
-    """One round: mean BeatAlign and penalised fraction over the validation songs at ``steps``."""
+    """One round: mean BeatAlign, penalised fraction and Beat F1@1/16 over the validation songs at ``steps``."""
 
     steps: int
     beat_align: float
     penalised_fraction: float
     qualified: bool
+    beat_f1: float = float("nan")  # not in the logs of runs from before it was recorded
 
     def better_than(self, other: ValidationRound | None) -> bool:
         """Qualified rounds beat unqualified ones; then higher BeatAlign, or (both unqualified) fewer penalties."""
@@ -104,15 +105,17 @@ class ValidationCallback(BaseCallback):
 
     def validate(self) -> ValidationRound:
         """Dance every validation song now; save the policy as `BEST_MODEL` if it is the best yet."""
-        beat_aligns, penalised, steps = [], 0, 0
+        beat_aligns, beat_f1s, penalised, steps = [], [], 0, 0
         for track, frames in self.songs:
             track_id = track.info.track_id
             run = rollout(self.model, self._env, self.library, track_id, frames, seed=0)
             speed, _ = run.speed(np.stack(run.frames))
-            beat_aligns.append(score_record(kinematic_beats(speed), self._music[track_id], frames)["beat"]["align"])
+            beat = score_record(kinematic_beats(speed), self._music[track_id], frames)["beat"]
+            beat_aligns.append(beat["align"])
+            beat_f1s.append(beat["f1_16"])
             penalised, steps = penalised + run.penalised, steps + frames - 1
         fraction = penalised / max(steps, 1)
-        done = ValidationRound(int(self.num_timesteps), float(np.mean(beat_aligns)), fraction, fraction <= self.penalty_limit)
+        done = ValidationRound(int(self.num_timesteps), float(np.mean(beat_aligns)), fraction, fraction <= self.penalty_limit, float(np.mean(beat_f1s)))
         saved = done.better_than(self.best)
         if saved:
             self.best = done
@@ -121,7 +124,8 @@ class ValidationCallback(BaseCallback):
             log.write(json.dumps({**done.__dict__, "saved": saved, "songs": [t.path.name for t, _ in self.songs]}) + "\n")
         self.logger.record("validation/beat_align", done.beat_align)
         self.logger.record("validation/penalised_fraction", fraction)
-        tqdm.write(f"validation at {done.steps} steps: BeatAlign {done.beat_align:.3f}, {100 * fraction:.1f} % of steps "
+        self.logger.record("validation/beat_f1_16", done.beat_f1)
+        tqdm.write(f"validation at {done.steps} steps: BeatAlign {done.beat_align:.3f}, Beat F1@1/16 {done.beat_f1:.3f}, {100 * fraction:.1f} % of steps "
                    f"penalised{' -> ' + BEST_MODEL if saved else ''}")
         return done
 

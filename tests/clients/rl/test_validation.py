@@ -62,8 +62,14 @@ def test_best_model_is_the_checkpoint_of_the_best_round_and_a_resume_keeps_a_bet
     assert train.main([*args, "--total-steps", "1024"]) == 0
     rows = [json.loads(line) for line in (out / LOG).read_text().splitlines()]
     assert [r["steps"] for r in rows] == [256, 512, 768, 1024]
-    assert all(0 <= r["beat_align"] <= 1 and 0 <= r["penalised_fraction"] <= 1 for r in rows)
+    assert all(0 <= r["beat_align"] <= 1 and 0 <= r["penalised_fraction"] <= 1 and 0 <= r["beat_f1"] <= 1 for r in rows)
     assert all(len(r["songs"]) == 2 for r in rows)
+    # Each round's scalars reach TensorBoard under validation/.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = [EventAccumulator(str(p.parent)) for p in (out / "tb").rglob("events.out.tfevents.*")]
+    tags = {tag for e in events for tag in e.Reload().Tags()["scalars"]}
+    assert {"validation/beat_align", "validation/penalised_fraction", "validation/beat_f1_16"} <= tags
     # Worked out here from the logged scores: a round is saved when it beats every earlier one.
     best = None
     for r in rows:
