@@ -117,10 +117,12 @@ CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first
                   "--disable-component-update", "--disable-sync"]
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def chromium():
     """A headless Chromium (the system's, driven by Playwright; `make browser` installs Debian's), or a
-    skip that says what is missing. Playwright gives it a fresh profile of its own."""
+    skip that says what is missing. Playwright gives it a fresh profile of its own. One per test:
+    while Playwright's sync API is open, an event loop counts as running in the main thread, and
+    any other test that calls asyncio.run (or Ray Serve's sync handles) meanwhile would fail."""
     try:
         from playwright.sync_api import Error, sync_playwright
     except ImportError:
