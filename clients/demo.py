@@ -39,7 +39,7 @@ from clients.rl.validation import BEST_MODEL
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of every stage; the defaults take about 35-45 min on 2 CPU cores (README, "What `make demo` does")."""
+    """Sizes of every stage; the defaults took 21.6 min on 2 idle CPU cores (README, "What `make demo` does")."""
 
     out: Path = Path("demo-out")
     songs: int = 24
