@@ -18,6 +18,7 @@ of one kind differ by up to 3x, and that figure says which one a report came fro
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -26,7 +27,18 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import bench_main, ensure_model, fmt, machine_info, markdown_table, report_header, write_report, write_song
+from bench.common import (
+    WindowTiming,
+    bench_main,
+    ensure_model,
+    fmt,
+    in_process_rate,
+    machine_info,
+    markdown_table,
+    report_header,
+    write_report,
+    write_song,
+)
 
 PROG = "python -m bench.train_steps"
 REFERENCE_BATCH = 8
@@ -46,19 +58,19 @@ class TrainStepsConfig:
     quick: bool = False
 
 
-def flow_encoder_reference(model: Path, seconds: float = 3.0) -> float:
+def flow_encoder_reference(model: Path) -> float:
     """Flows/s of the model's flow encoder in this process at batch 8 on one thread."""
     from dance.reward.runtime import OnnxEncoders
 
     encoders = OnnxEncoders(model, intra_op_threads=1)
     size = encoders.info.input_size
     batch = np.random.default_rng(0).normal(size=(REFERENCE_BATCH, 2, size, size)).astype(np.float32)
-    encoders.encode_flow(batch)
-    runs, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
+
+    def work() -> int:
         encoders.encode_flow(batch)
-        runs += 1
-    return runs * REFERENCE_BATCH / (time.perf_counter() - start)
+        return REFERENCE_BATCH
+
+    return in_process_rate(work, WindowTiming()).rate
 
 
 def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int) -> float:
@@ -113,7 +125,7 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
         reference = flow_encoder_reference(model)
         rates = {}
         for torch_threads, reward_threads in config.variants:
-            print(f"[train_steps] torch threads {torch_threads}, reward threads {reward_threads} ...", flush=True)
+            print(f"[train_steps] torch threads {torch_threads}, reward threads {reward_threads} ...", file=sys.stderr, flush=True)
             rates[(torch_threads, reward_threads)] = timed_training(config, music, model, folder / f"run-{torch_threads}-{reward_threads}", torch_threads, reward_threads)
     torch.set_num_threads(threads_before)
     base = rates[config.variants[0]]
