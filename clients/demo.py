@@ -34,8 +34,6 @@ from pathlib import Path
 
 import httpx
 
-from clients.rl.validation import BEST_MODEL
-
 
 @dataclass(frozen=True)
 class DemoConfig:
@@ -215,6 +213,9 @@ class Pipeline:
                       "--frame-size", str(c.frame_size), "--seed", str(c.seed),
                       "--validate-every", str(c.rl_validate_every), "--validate-seconds", str(c.validate_seconds)]
         self.stage("rl-train", train_args, [dancer / "model.zip"], self.continue_training("rl-train", train_args, dancer))
+        # Imported here: the module brings torch and SB3, which the rest of this driver never needs.
+        from clients.rl.validation import BEST_MODEL
+
         # No best_model.zip when no validation round kept the penalty within its limit.
         policy = next(p for p in (dancer / BEST_MODEL, dancer / "model.zip") if p.is_file())
         flow_url = self.start_service("services.flow", _free_port(), {})

@@ -17,10 +17,14 @@ def _resize(flow: torch.Tensor, size: int) -> torch.Tensor:
     return resized * gain
 
 
+def _check_flow_shape(shape: tuple[int, ...]) -> None:
+    if len(shape) != 4 or shape[1] != 2:
+        raise ValueError(f"flow must be (N, 2, H, W); got shape {tuple(shape)}")
+
+
 def _as_flow_tensor(flow: np.ndarray | torch.Tensor) -> torch.Tensor:
     tensor = torch.as_tensor(np.asarray(flow) if not isinstance(flow, torch.Tensor) else flow)
-    if tensor.ndim != 4 or tensor.shape[1] != 2:
-        raise ValueError(f"flow must be (N, 2, H, W); got shape {tuple(tensor.shape)}")
+    _check_flow_shape(tuple(tensor.shape))
     return tensor.float()
 
 
@@ -37,8 +41,7 @@ def prepare_flow(flow: np.ndarray | torch.Tensor, size: int) -> np.ndarray:
         # torch's resize to the same size is the identity, bit for bit (tests/dance/reward), and
         # skipping it saves the serving path a torch call per request.
         flow = flow.numpy() if isinstance(flow, torch.Tensor) else np.asarray(flow)
-        if flow.ndim != 4 or flow.shape[1] != 2:
-            raise ValueError(f"flow must be (N, 2, H, W); got shape {flow.shape}")
+        _check_flow_shape(flow.shape)
         return np.ascontiguousarray(flow, dtype=np.float32)
     with torch.no_grad():
         return _resize(_as_flow_tensor(flow), size).numpy()

@@ -23,8 +23,8 @@ class ServiceSettings(BaseSettings):
     open_probes: bool = Field(True, description="With an API key, readiness (/readyz, /v2/health/ready) still answers without it, as liveness (/healthz, /v2/health/live) always does: load balancers and Kubernetes probes send no credentials. false: readiness needs the key too.")
     max_batch: int = Field(32, ge=1, description="Most rows in one batched model execution.")
     # 0: a batch takes the rows queued when the model is free, and the rows that arrive while it
-    # runs make the next one (Triton's default too). On 2 CPU cores, 16 one-row clients got 1,490
-    # answers/s with 0 against 1,050 with 5 ms; 8-row clients the same either way.
+    # runs make the next one (Triton's default too). On 2 CPU cores, 16 one-row clients got 811
+    # req/s with 0 against 651 with 5 ms, 8-row clients the same either way (bench/README.md).
     max_wait_ms: float = Field(0.0, ge=0, description="Longest wait for more rows after the first one of a batch arrives (0: run with what is queued; the rows that come meanwhile form the next batch).")
     queue_size: int = Field(1024, ge=1, description="Most rows admitted (being served) at once; a request that would exceed it gets 503 with Retry-After before any work. Also the most items of one request.")
     max_delay_ms: float = Field(1000.0, gt=0, description="Admission bound: a request whose rows would wait longer than this behind the rows already admitted (estimated from recent requests) gets 503 with Retry-After at once. Matched to retry_after_s: shedding a request that would wait less than its client is told to wait costs that client time; lower both for tighter latency (bench.overload).")
