@@ -7,10 +7,12 @@ Stages, each a command a user could run by hand (they are printed as they run):
 3. ``dance.reward.train``    the ``small`` reward model
 4. ``dance.reward.export``   ONNX encoders into ``models/``
 5. ``dance.reward.evaluate`` retrieval / timing report on held-out songs
-6. ``clients.rl.train``      a CartPole dancer, the reward model in-process (``--reward-model``)
-7. services                 ``services.flow`` and ``services.reward`` on loopback
-8. ``clients.rl.evaluate``   beat metrics on held-out songs against a random policy (through the services)
-9. ``clients.rl.dance``      a dance video (with sound) + beat plot for a held-out song (through the services)
+6. ``dance.data.synth``      5 held-out songs (music ids the corpus does not have) for validation
+7. ``clients.rl.train``      a CartPole dancer, the reward model in-process (``--reward-model``),
+                            keeping the checkpoint that dances best to the held-out songs
+8. services                 ``services.flow`` and ``services.reward`` on loopback
+9. ``clients.rl.evaluate``   beat metrics on held-out songs against a random policy (through the services)
+10. ``clients.rl.dance``     a dance video (with sound) + beat plot for a held-out song (through the services)
 
 A stage that finished is skipped on the next run as long as its command is unchanged, so a second
 ``make demo`` only redoes what changed. The services it starts are stopped at the end, on failure
@@ -49,10 +51,11 @@ class DemoConfig:
     # PPO with the paper's batch (8 envs x 2048 steps per rollout, batches of 2048). A run's dance
     # swings from one update to the next (held-out F1@1/16 0.437, 0.430, 0.318 at 150k, 250k and
     # 400k of one run; 0.355 after the update at 262k), so the demo keeps the checkpoint that danced
-    # best on training songs (validation every rl_validate_every steps): 250k steps keep one that
-    # beats the random policy (README), 1.25M steps danced better still (0.474) at 5x the time.
+    # best (validation every rl_validate_every steps) on validate_songs songs that are neither in the
+    # corpus nor among the test songs evaluate scores, 1.25M steps danced better still (0.474) at 5x the time.
     rl_steps: int = 250_000
     rl_validate_every: int = 50_000
+    validate_songs: int = 5
     validate_seconds: float = 20.0
     rl_envs: int = 8
     rl_n_steps: int = 2048
@@ -66,7 +69,7 @@ class DemoConfig:
         """Smallest sizes that still run every stage: for the end-to-end test."""
         return cls(out=out, songs=3, dancers=1, seconds=4.0, video_size=64, reward_steps=20,
                    reward_batch=16, rl_steps=256, rl_envs=2, rl_n_steps=64, rl_batch=64,
-                   frame_size=32, eval_seconds=3.0, rl_validate_every=128, validate_seconds=2.0)
+                   frame_size=32, eval_seconds=3.0, rl_validate_every=128, validate_songs=2, validate_seconds=2.0)
 
 
 class DemoError(RuntimeError):
@@ -202,6 +205,12 @@ class Pipeline:
                                        "--out", str(self.path("reward-report"))],
                    [self.path("reward-report", "metrics.md")])
 
+        validation_music = self.path("validation-music")
+        self.stage("validation-music", ["dance.data.synth", "--out", str(validation_music), "--songs", str(c.songs),
+                                        "--seconds", str(c.seconds), "--seed", str(c.seed),
+                                        "--held-out-songs", str(c.validate_songs)],
+                   [validation_music / "held_out_config.json"])
+
         dancer = self.path("cartpole")
         # The reward model in this process (--reward-model): on 2 CPU cores PPO steps ~10x faster
         # than through the services, and CartPole needs about a million steps to dance.
@@ -211,7 +220,8 @@ class Pipeline:
                       "--n-envs", str(c.rl_envs), "--total-steps", str(c.rl_steps),
                       "--ppo-n-steps", str(c.rl_n_steps), "--batch-size", str(c.rl_batch),
                       "--frame-size", str(c.frame_size), "--seed", str(c.seed),
-                      "--validate-every", str(c.rl_validate_every), "--validate-seconds", str(c.validate_seconds)]
+                      "--validate-every", str(c.rl_validate_every), "--validate-seconds", str(c.validate_seconds),
+                      "--validate-music", str(validation_music), "--validate-songs", str(c.validate_songs)]
         self.stage("rl-train", train_args, [dancer / "model.zip"], self.continue_training("rl-train", train_args, dancer))
         # Imported here: the module brings torch and SB3, which the rest of this driver never needs.
         from clients.rl.validation import BEST_MODEL

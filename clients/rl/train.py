@@ -76,6 +76,28 @@ def load_library(config: TrainConfig, client: RewardScorer) -> MusicLibrary:
     return MusicLibrary.register(client, files)
 
 
+def load_validation_library(config: TrainConfig, client: RewardScorer, library: MusicLibrary) -> tuple[MusicLibrary, MusicLibrary]:
+    """The songs the validation rounds dance and the training songs less any of them.
+
+    Without ``validate_music`` those are ``library`` itself (the rounds dance training songs);
+    with it, the held-out folder's songs, and a song in both folders (the same audio: the same
+    track id) is not trained on, so that the rounds measure songs the policy never heard.
+    """
+    if not config.validate_music:
+        return library, library
+    try:
+        held_out = MusicLibrary.register(client, audio_files(config.validate_music))
+    except MusicLibraryError as exc:
+        raise MusicLibraryError(f"--validate-music: {exc}") from exc
+    shared = library.tracks.keys() & held_out.tracks.keys()
+    if shared:
+        if shared == library.tracks.keys():
+            raise TrainError(f"every --music song is also in --validate-music {config.validate_music}: none is left to train on")
+        library = MusicLibrary([t for track_id, t in library.tracks.items() if track_id not in shared])
+        tqdm.write(f"note: {len(shared)} of the --validate-music songs are also in --music; they are not trained on")
+    return held_out, library
+
+
 def make_vec_env(config: TrainConfig, library: MusicLibrary, client: RewardScorer, flow: FlowClient | None) -> VecEnv:
     """``n_envs`` dancers (in subprocesses unless ``vec_env`` is dummy) under the reward wrapper."""
     make = functools.partial(
@@ -226,6 +248,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
             raise TrainError(problem)
         record_model(out, model_info, config.reward_model or config.reward_url)
         library = load_library(config, client)
+        validation_library, library = load_validation_library(config, client, library)
         venv = make_vec_env(config, library, client, flow)
         algo = algorithm_for(config, venv.action_space)
         if checkpoint is not None:
@@ -251,8 +274,8 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
                 tqdm.write("note: no validation rounds: a w/o RM policy hears raw music features, which they do not give it")
             elif config.validate_every:
                 callbacks.append(ValidationCallback(
-                    library, validation_tracks(library, config.validate_songs), config.env, config.frame_size, config.validate_every,
-                    config.validate_seconds, config.validate_penalty_limit, out))
+                    validation_library, validation_tracks(validation_library, config.validate_songs), client, config.env,
+                    config.frame_size, config.validate_every, config.validate_seconds, config.validate_penalty_limit, out))
             try:
                 model.learn(
                     total_timesteps=remaining,

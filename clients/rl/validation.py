@@ -3,10 +3,12 @@
 A dance run's later checkpoints are not always its best (a UR5e run's BeatAlign on training songs
 went 0.277, 0.349, 0.338, 0.314 over 250k-400k steps), so, as RL Zoo keeps ``best_model.zip``,
 every ``validate_every`` env steps the policy dances the first ``validate_seconds`` of
-``validate_songs`` of its training songs, deterministically from the same start, and the
-checkpoint with the highest mean BeatAlign among those that keep the penalised fraction of steps
-(UR5e: a link below the base) within ``validate_penalty_limit`` is saved. The held-out songs are
-never danced here, so `clients.rl.evaluate`'s table on them stays a test.
+``validate_songs`` songs, deterministically from the same start, and the checkpoint with the
+highest mean BeatAlign among those that keep the penalised fraction of steps (UR5e: a link below
+the base) within ``validate_penalty_limit`` is saved. The songs are held-out ones (``--validate-music``,
+a folder the policy is not trained on) or else training songs; the test split (`clients.rl.evaluate`'s
+table) is never danced here, so that table stays a test. A round also scores the reward model's
+similarity of the dance, the reward the policy is trained on, beside the beat metrics it is judged by.
 
 Each round is a line of ``validation.jsonl`` in the run folder; a resumed run reads it back so a
 worse checkpoint never replaces the best one.
@@ -26,10 +28,11 @@ from tqdm import tqdm
 
 from clients.rl.envs import make_dance_env
 from clients.rl.music_library import LibraryTrack, MusicLibrary
-from clients.rl.rollouts import rollout
+from clients.rl.rollouts import frame_similarity, rollout
 from clients.rl.table import score_record
 from dance.metrics import kinematic_beats
 from dance.music import FPS, MusicFeatures, music_features
+from flowdance_client import RewardScorer
 
 BEST_MODEL = "best_model.zip"
 LOG = "validation.jsonl"
@@ -45,13 +48,14 @@ def validation_tracks(library: MusicLibrary, count: int) -> list[LibraryTrack]:
 
 @dataclass(frozen=True)
 class ValidationRound:
-    """One round: mean BeatAlign, penalised fraction and Beat F1@1/16 over the validation songs at ``steps``."""
+    """One round at ``steps``: mean BeatAlign, penalised fraction, Beat F1@1/16 and reward-model similarity over the validation songs."""
 
     steps: int
     beat_align: float
     penalised_fraction: float
     qualified: bool
-    beat_f1: float = float("nan")  # not in the logs of runs from before it was recorded
+    beat_f1: float = float("nan")  # these two are not in the logs of runs from before they were recorded
+    similarity: float = float("nan")
 
     def better_than(self, other: ValidationRound | None) -> bool:
         """Qualified rounds beat unqualified ones; then higher BeatAlign, or (both unqualified) fewer penalties."""
@@ -67,15 +71,16 @@ class ValidationRound:
 class ValidationCallback(BaseCallback):
     """Dances the validation songs every ``every`` env steps and saves the best policy in ``out``.
 
-    ``tracks``: validation tracks of the training library (`validation_tracks`); ``env_id`` and
-    ``frame_size`` as the run's envs; ``seconds`` of each song from its start; ``penalty_limit``
-    the largest penalised fraction of steps a saved checkpoint may have.
+    ``tracks``: validation tracks of ``library`` (`validation_tracks`), registered with ``client``, the
+    run's reward, which scores each dance's similarity; ``env_id`` and ``frame_size`` as the run's envs;
+    ``seconds`` of each song from its start; ``penalty_limit`` the largest penalised fraction of steps
+    a saved checkpoint may have.
     """
 
-    def __init__(self, library: MusicLibrary, tracks: list[LibraryTrack], env_id: str, frame_size: int, every: int,
-                 seconds: float, penalty_limit: float, out: Path, env_options: dict[str, Any] | None = None):
+    def __init__(self, library: MusicLibrary, tracks: list[LibraryTrack], client: RewardScorer, env_id: str, frame_size: int,
+                 every: int, seconds: float, penalty_limit: float, out: Path, env_options: dict[str, Any] | None = None):
         super().__init__()
-        self.library, self.every, self.penalty_limit, self.out = library, every, penalty_limit, out
+        self.library, self.client, self.every, self.penalty_limit, self.out = library, client, every, penalty_limit, out
         self.songs = [(track, min(track.frames, int(seconds * FPS) + 1)) for track in tracks]
         self.env_id, self.frame_size, self.env_options = env_id, frame_size, env_options
         self.best: ValidationRound | None = None
@@ -105,17 +110,21 @@ class ValidationCallback(BaseCallback):
 
     def validate(self) -> ValidationRound:
         """Dance every validation song now; save the policy as `BEST_MODEL` if it is the best yet."""
-        beat_aligns, beat_f1s, penalised, steps = [], [], 0, 0
+        beat_aligns, beat_f1s, similarities, penalised, steps = [], [], [], 0, 0
         for track, frames in self.songs:
             track_id = track.info.track_id
             run = rollout(self.model, self._env, self.library, track_id, frames, seed=0)
-            speed, _ = run.speed(np.stack(run.frames))
+            video = np.stack(run.frames)
+            speed, _ = run.speed(video)
             beat = score_record(kinematic_beats(speed), self._music[track_id], frames)["beat"]
             beat_aligns.append(beat["align"])
             beat_f1s.append(beat["f1_16"])
+            # Each step's similarity as the training reward scored it, so a song weighs by its length.
+            similarities.append(frame_similarity(self.client, video, track_id))
             penalised, steps = penalised + run.penalised, steps + frames - 1
         fraction = penalised / max(steps, 1)
-        done = ValidationRound(int(self.num_timesteps), float(np.mean(beat_aligns)), fraction, fraction <= self.penalty_limit, float(np.mean(beat_f1s)))
+        done = ValidationRound(int(self.num_timesteps), float(np.mean(beat_aligns)), fraction, fraction <= self.penalty_limit,
+                               float(np.mean(beat_f1s)), float(np.concatenate(similarities).mean()))
         saved = done.better_than(self.best)
         if saved:
             self.best = done
@@ -125,7 +134,9 @@ class ValidationCallback(BaseCallback):
         self.logger.record("validation/beat_align", done.beat_align)
         self.logger.record("validation/penalised_fraction", fraction)
         self.logger.record("validation/beat_f1_16", done.beat_f1)
-        tqdm.write(f"validation at {done.steps} steps: BeatAlign {done.beat_align:.3f}, Beat F1@1/16 {done.beat_f1:.3f}, {100 * fraction:.1f} % of steps "
+        self.logger.record("validation/similarity", done.similarity)
+        tqdm.write(f"validation at {done.steps} steps: BeatAlign {done.beat_align:.3f}, Beat F1@1/16 {done.beat_f1:.3f}, "
+                   f"similarity {done.similarity:.3f}, {100 * fraction:.1f} % of steps "
                    f"penalised{' -> ' + BEST_MODEL if saved else ''}")
         return done
 

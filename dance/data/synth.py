@@ -7,6 +7,12 @@ several rendered dancers (dance.data.synth_dancer)::
     DIR/music/m{GG}{k}.wav                              (+ .json: its true beats)
     DIR/joints/<video stem>.npy                         (T, 15, 2) float32 pixels
     DIR/synth_config.json                               the SynthConfig that built it
+
+``--held-out-songs N`` writes only music instead: the N songs that a corpus of ``--songs`` + N
+would add to this one, so their music ids are none of the corpus's, for a dancer's validation
+rounds on songs that neither the reward model nor the dancer is trained on::
+
+    DIR/m{GG}{k}.wav (+ .json)                          DIR/held_out_config.json
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from dance.music import tempo_prior
 SONGS_PER_GENRE = 6  # AIST has music ids m{GG}0 .. m{GG}5 per genre
 MAX_DANCERS = 99  # dancer ids are two digits
 CONFIG_FILE = "synth_config.json"
+HELD_OUT_CONFIG_FILE = "held_out_config.json"
 
 
 @dataclass(frozen=True)
@@ -137,6 +144,35 @@ def build_corpus(out: Path, config: SynthConfig, progress: bool = True) -> list[
     return plans
 
 
+@dataclass(frozen=True)
+class HeldOutConfig:
+    """What ``--held-out-songs`` builds; saved as DIR/held_out_config.json."""
+
+    corpus: SynthConfig
+    songs: int
+
+
+def write_held_out_music(out: Path, corpus: SynthConfig, count: int) -> list[SongPlan]:
+    """Write the ``count`` songs that come after ``corpus``'s in its plan to ``out`` (wav + truth json).
+
+    The plan draws each genre's music ids without repetition, so these ids are not the corpus's; the
+    corpus's songs are the plan's first ``corpus.songs`` whatever ``count`` is (its songs and seeds are
+    drawn before any video's), which a test checks. Existing wavs are rewritten identically.
+    """
+    if count < 1:
+        raise SynthError(f"--held-out-songs must be at least 1, got {count}")
+    limit = SONGS_PER_GENRE * len(corpus.genres)
+    if corpus.songs + count > limit:
+        raise SynthError(f"--songs {corpus.songs} + --held-out-songs {count} is more than the {limit} AIST music ids of "
+                         f"{len(corpus.genres)} genres; ask for at most {limit - corpus.songs} held-out songs")
+    claim_config(out / HELD_OUT_CONFIG_FILE, HeldOutConfig(corpus, count))
+    plans = plan_corpus(replace(corpus, songs=corpus.songs + count))
+    songs = list(dict.fromkeys(p.song for p in plans))[corpus.songs:]
+    for song in songs:
+        synth_track(out / f"{song.music_id}.wav", song.bpm, song.genre, corpus.seconds, song.seed)
+    return songs
+
+
 def _size(text: str) -> tuple[int, int]:
     try:
         if "x" in text:
@@ -163,6 +199,11 @@ def main(argv: list[str] | None = None) -> int:
         "--genres", nargs="+", default=list(defaults.genres), metavar="GG",
         help=f"AIST genres to use, songs round-robin over them (default: all: {' '.join(GENRES)})",
     )  # fmt: skip
+    parser.add_argument(
+        "--held-out-songs", type=int, default=0, metavar="N",
+        help="write only music: the N songs a corpus of these settings does not have (other music ids), e.g. "
+             "for `clients.rl.train --validate-music`; 0 (default) builds the corpus",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     config = SynthConfig(
         songs=args.songs, dancers=args.dancers, seconds=args.seconds, width=args.size[0], height=args.size[1],
@@ -174,6 +215,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
+        if args.held_out_songs:
+            songs = write_held_out_music(args.out, config, args.held_out_songs)
+            print(f"wrote {len(songs)} held-out songs ({' '.join(s.music_id for s in songs)}) to {args.out}")
+            return 0
         plans = build_corpus(args.out, config)
     except (SynthError, ConfigMismatch, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -68,6 +68,10 @@ def test_every_artefact_is_written(demo_run):
     assert {"f1_16", "f1_32", "f1_64", "align"} <= set(metrics["beat"])
     for what in ("dance video", "beat plot", "metrics table"):
         assert what in log
+    # Validation rounds dance songs that neither the corpus (reward model, dancer) nor the test split has.
+    corpus_songs = {wav.name for wav in (out / "corpus" / "music").glob("*.wav")}
+    rounds = [json.loads(line) for line in (out / "cartpole" / "validation.jsonl").read_text().splitlines()]
+    assert rounds and all(len(r["songs"]) == 2 and not set(r["songs"]) & corpus_songs for r in rounds)
 
 
 def test_no_service_left_running(demo_run):
@@ -100,7 +104,7 @@ def test_second_run_reuses_work_and_ctrl_c_stops_services(demo_run):
     proc.wait(timeout=120)
     reader.join(timeout=10)
     log = "".join(lines)
-    for stage in ("corpus", "extract", "reward-train", "reward-export", "reward-evaluate", "rl-train", "rl-evaluate"):
+    for stage in ("corpus", "extract", "reward-train", "reward-export", "reward-evaluate", "validation-music", "rl-train", "rl-evaluate"):
         assert f"{stage}: done before, skipped" in log, log[-3000:]
     assert proc.returncode in (0, 130), log[-3000:]
     _gone(json.loads((out / "logs" / "services.json").read_text()))

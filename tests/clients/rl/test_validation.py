@@ -1,4 +1,5 @@
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,9 @@ from stable_baselines3 import PPO
 from clients.rl import train
 from clients.rl.config import ConfigError, TrainConfig
 from clients.rl.music_library import LibraryTrack, MusicLibrary
+from clients.rl.local_reward import LocalRewardModel
 from clients.rl.validation import BEST_MODEL, LOG, ValidationRound, validation_tracks
+from dance.data.synth_music import synth_track
 from flowdance_client import TrackInfo
 
 SHORT = ["--n-envs", "4", "--vec-env", "dummy", "--frame-size", "32", "--ppo-n-steps", "64", "--batch-size", "256",
@@ -63,13 +66,14 @@ def test_best_model_is_the_checkpoint_of_the_best_round_and_a_resume_keeps_a_bet
     rows = [json.loads(line) for line in (out / LOG).read_text().splitlines()]
     assert [r["steps"] for r in rows] == [256, 512, 768, 1024]
     assert all(0 <= r["beat_align"] <= 1 and 0 <= r["penalised_fraction"] <= 1 and 0 <= r["beat_f1"] <= 1 for r in rows)
+    assert all(-1 <= r["similarity"] <= 1 for r in rows)  # a mean of cosine similarities (NaN fails too)
     assert all(len(r["songs"]) == 2 for r in rows)
     # Each round's scalars reach TensorBoard under validation/.
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     events = [EventAccumulator(str(p.parent)) for p in (out / "tb").rglob("events.out.tfevents.*")]
     tags = {tag for e in events for tag in e.Reload().Tags()["scalars"]}
-    assert {"validation/beat_align", "validation/penalised_fraction", "validation/beat_f1_16"} <= tags
+    assert {"validation/beat_align", "validation/penalised_fraction", "validation/beat_f1_16", "validation/similarity"} <= tags
     # Worked out here from the logged scores: a round is saved when it beats every earlier one.
     best = None
     for r in rows:
@@ -97,3 +101,32 @@ def test_a_run_without_validation_writes_no_best_model(model_dir, music_dir, tmp
             "--total-steps", "256"]
     assert train.main(args) == 0
     assert not (out / BEST_MODEL).exists() and not (out / LOG).exists()
+
+
+def test_held_out_validation_songs_are_danced_and_never_trained_on(model_dir, music_dir, tmp_path):
+    held_out = tmp_path / "held-out"
+    held_out.mkdir()
+    shutil.copy(music_dir / "mBR0.wav", held_out / "copy-of-mBR0.wav")  # the same audio under another name
+    synth_track(held_out / "mHO2.wav", 120.0, "HO", 6.0, seed=3)
+    config = TrainConfig(music=str(music_dir), store=str(tmp_path / "no-store"), validate_music=str(held_out))
+    with LocalRewardModel(model_dir) as client:
+        validation, training = train.load_validation_library(config, client, train.load_library(config, client))
+        assert sorted(t.path.name for t in validation.tracks.values()) == ["copy-of-mBR0.wav", "mHO2.wav"]
+        assert [t.path.name for t in training.tracks.values()] == ["mPO1.wav"]  # mBR0 is held out by its content
+        assert [track_id for track_id, _ in training.episodes()] == list(training.tracks)
+
+        # A run dances the held-out songs in its rounds.
+        out = tmp_path / "run"
+        args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), "--out", str(out), *SHORT,
+                "--validate-music", str(held_out), "--total-steps", "256"]
+        assert train.main(args) == 0
+        rows = [json.loads(line) for line in (out / LOG).read_text().splitlines()]
+        assert [sorted(r["songs"]) for r in rows] == [["copy-of-mBR0.wav", "mHO2.wav"]]
+
+        lone = tmp_path / "lone"
+        lone.mkdir()
+        shutil.copy(music_dir / "mPO1.wav", lone / "mPO1.wav")
+        only_po = TrainConfig(music=str(lone), store=str(tmp_path / "no-store"), validate_music=str(music_dir))
+        with pytest.raises(train.TrainError, match="none is left to train on"):
+            train.load_validation_library(only_po, client, train.load_library(only_po, client))
+    assert train.main([*args[:-4], "--validate-music", str(tmp_path / "missing"), "--total-steps", "256", "--out", str(tmp_path / "r2")]) == 1

@@ -80,3 +80,23 @@ def test_cli_help_and_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit) as exited:  # argparse's own usage error
         main(["--size", "abc"])
     assert exited.value.code == 2 and "size must be N or WxH" in capsys.readouterr().err
+
+
+def test_held_out_songs_are_new_music_ids_and_leave_the_corpus_plan_as_it_was(tiny_corpus, tiny_config, tmp_path, capsys):
+    out = tmp_path / "held-out"
+    args = ["--songs", str(tiny_config.songs), "--seconds", str(tiny_config.seconds), "--size", "96", "--seed", str(tiny_config.seed),
+            "--genres", *tiny_config.genres, "--held-out-songs", "2"]
+    assert main(["--out", str(out), *args]) == 0
+    assert "wrote 2 held-out songs" in capsys.readouterr().out
+    corpus_ids = {wav.stem for wav in (tiny_corpus / "music").glob("*.wav")}
+    held_out = sorted(out.glob("*.wav"))
+    assert len(held_out) == 2 and not corpus_ids & {wav.stem for wav in held_out}
+    assert not list(out.glob("videos")) and (out / "held_out_config.json").is_file()
+    for wav in held_out:  # real songs at their ids' AIST tempo, as long as the corpus's
+        assert abs(sf.info(wav).duration - tiny_config.seconds) < 0.01
+        assert json.loads(wav.with_suffix(".json").read_text())["config"]["bpm"] == _prior(wav.stem)
+    # The corpus is still what its own settings plan: asking for held-out songs moved none of it.
+    assert {p.song.music_id for p in plan_corpus(tiny_config)} == corpus_ids
+    # Every id of a genre used: refused with how many are left.
+    assert main(["--out", str(tmp_path / "x"), "--songs", "5", "--genres", "BR", "--held-out-songs", "2"]) == 1
+    assert "at most 1 held-out songs" in capsys.readouterr().err
