@@ -14,14 +14,15 @@ Stages, each a command a user could run by hand (they are printed as they run):
 9. ``clients.rl.evaluate``   beat metrics on held-out songs against a random policy (through the services)
 10. ``clients.rl.dance``     a dance video (with sound) + beat plot for a held-out song (through the services)
 
-A stage that finished is skipped on the next run as long as its command is unchanged, so a second
-``make demo`` only redoes what changed. The services it starts are stopped at the end, on failure
+A stage that finished is skipped on the next run as long as its command and the code it runs are
+unchanged (`code_version`), so a second ``make demo`` only redoes what changed. The services it starts are stopped at the end, on failure
 and on Ctrl-C.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shlex
@@ -76,6 +77,22 @@ class DemoError(RuntimeError):
     """A stage failed; the message says which and how to see why."""
 
 
+REPO = Path(__file__).resolve().parents[1]
+# The packages whose code a stage's output depends on, by the stage module's top package: the
+# core alone for dance.* (so a client change does not retrain the reward model), everything a
+# client reaches for clients.*.
+STAGE_CODE = {"dance": ("dance",), "clients": ("dance", "clients", "flowdance_client", "services")}
+
+
+def code_version(module: str, root: Path = REPO) -> str:
+    """sha256 of the Python sources (paths and bytes) of the packages stage ``module`` depends on."""
+    digest = hashlib.sha256()
+    for package in STAGE_CODE[module.split(".")[0]]:
+        for source in sorted((root / package).rglob("*.py")):
+            digest.update(source.relative_to(root).as_posix().encode() + b"\0" + source.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -114,13 +131,16 @@ class Pipeline:
         missing = [str(p) for p in outputs if not p.exists()]
         if missing:
             raise DemoError(f"stage '{name}' finished but did not write {', '.join(missing)}")
-        marker.write_text(json.dumps({"command": args, "seconds": round(time.monotonic() - started, 1)}))
+        marker.write_text(json.dumps({"command": args, "code": code_version(args[0]),
+                                      "seconds": round(time.monotonic() - started, 1)}))
 
     def done(self, name: str, args: list[str], outputs: list[Path]) -> bool:
-        """Whether stage ``name`` already ran ``args`` and its outputs are still there."""
+        """Whether stage ``name`` already ran ``args`` with today's code and its outputs are still there."""
         marker = self.stages_dir / f"{name}.json"
-        return (marker.exists() and all(p.exists() for p in outputs)
-                and json.loads(marker.read_text()).get("command") == args)
+        if not (marker.exists() and all(p.exists() for p in outputs)):
+            return False
+        ran = json.loads(marker.read_text())
+        return ran.get("command") == args and ran.get("code") == code_version(args[0])
 
     def continue_training(self, name: str, args: list[str], run: Path) -> tuple[str, ...]:
         """Extra arguments for training stage ``name`` into ``run``: train refuses to start over an

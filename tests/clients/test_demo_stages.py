@@ -1,8 +1,9 @@
-"""How the demo reruns a training stage that stopped part-way (no subprocesses: the decision only)."""
+"""How the demo decides which stages to redo: a training stage that stopped part-way, and a stage
+whose code changed (no subprocesses: the decision only)."""
 
 import json
 
-from clients.demo import DemoConfig, Pipeline
+from clients.demo import DemoConfig, Pipeline, code_version
 
 ARGS = ["clients.rl.train", "cartpole", "--total-steps", "100"]
 
@@ -37,9 +38,39 @@ def test_a_finished_stage_is_left_alone(tmp_path):
     run = tmp_path / "demo" / "cartpole"
     run.mkdir(parents=True)
     (run / "model.zip").write_bytes(b"zip")
-    (pipeline.stages_dir / "rl-train.json").write_text(json.dumps({"command": ARGS}))
+    (pipeline.stages_dir / "rl-train.json").write_text(json.dumps({"command": ARGS, "code": code_version(ARGS[0])}))
     assert pipeline.continue_training("rl-train", ARGS, run) == ()
     assert (run / "model.zip").exists()
     # The same folder with other arguments is a stage to redo: no checkpoint, so it starts afresh.
     assert pipeline.continue_training("rl-train", [*ARGS, "--seed", "1"], run) == ()
     assert not run.exists()
+
+
+def _tree(root, files):
+    for name, text in files.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_text(text)
+
+
+def test_a_stage_is_redone_when_the_code_it_runs_changed(tmp_path):
+    _tree(tmp_path, {"dance/a.py": "x = 1\n", "dance/sub/b.py": "", "clients/c.py": "", "flowdance_client/d.py": "",
+                     "services/e.py": "", "dance/notes.txt": "not code"})
+    dance, clients = code_version("dance.reward.train", tmp_path), code_version("clients.rl.train", tmp_path)
+    (tmp_path / "clients" / "c.py").write_text("y = 2\n")  # a client change: the reward model stays
+    assert code_version("dance.reward.train", tmp_path) == dance
+    assert code_version("clients.rl.train", tmp_path) != clients
+    (tmp_path / "dance" / "notes.txt").write_text("edited")  # not Python: nothing to redo
+    assert code_version("dance.reward.train", tmp_path) == dance
+    (tmp_path / "dance" / "sub" / "b.py").rename(tmp_path / "dance" / "b.py")  # a moved module is a change
+    assert code_version("dance.reward.train", tmp_path) != dance
+
+    pipeline = _pipeline(tmp_path)
+    args, output = ["dance.reward.export", "--out", "m"], tmp_path / "m.onnx"
+    output.write_bytes(b"onnx")
+    marker = pipeline.stages_dir / "reward-export.json"
+    marker.write_text(json.dumps({"command": args, "code": code_version(args[0])}))
+    assert pipeline.done("reward-export", args, [output])
+    marker.write_text(json.dumps({"command": args, "code": "0" * 64}))  # written by other code
+    assert not pipeline.done("reward-export", args, [output])
+    marker.write_text(json.dumps({"command": args}))  # a marker from before code versions were kept
+    assert not pipeline.done("reward-export", args, [output])
