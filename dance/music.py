@@ -246,6 +246,21 @@ def _compute_features(y: np.ndarray, start_bpm: float | None) -> MusicFeatures:
                          tempo_varies=tempo_varies)
 
 
+def warm_up() -> None:
+    """Run every path of `music_features` once on 3 s of clicks, caching nothing.
+
+    librosa's numba functions compile on first use (~10-20 s on 2 cores with no numba cache, as
+    in a fresh container), so a service calls this before it says it is ready: otherwise its
+    first track upload takes that long and a client's request times out.
+    """
+    rate = 44100  # not SR: the resampler compiles too
+    t = np.arange(3 * rate) / rate
+    clicks = (np.sin(2 * np.pi * 880 * t) * ((t % 0.5) < 0.02)).astype(np.float32)
+    y = _resampled(clicks, rate, "warm-up clicks")
+    _compute_features(y, None)
+    _compute_features(y, 120.0)
+
+
 def _fit_length(frames: np.ndarray, n: int) -> np.ndarray:
     """(C, n): cut or edge-pad (C, T') to n frames; CQT-based chroma can differ by a frame."""
     if frames.shape[1] >= n:

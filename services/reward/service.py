@@ -12,6 +12,7 @@ import numpy as np
 
 from dance.flow import FlowError
 from dance.music import N_FEATURES, MusicError, MusicFeatures, music_features, tempo_prior
+from dance.music import warm_up as warm_up_music
 from dance.reward.preprocess import needs_resize, prepare_flow
 from dance.reward.runtime import OnnxEncoders, ScoreError, Track, similarity, track_id, track_rows
 from dance.reward.windows import track_windows
@@ -165,12 +166,14 @@ class RewardService:
         self.flow.stop()
 
     def warm_up(self) -> None:
-        """A full batch through each encoder and one pair through the flow source (blocking)."""
+        """A full batch through each encoder, one pair through the flow source and the music
+        features' compiled code (`dance.music.warm_up`), blocking."""
         info = self.encoders.info
         size, batch = info.input_size, self.settings.max_batch
         self.flow_encoder.run_sync(np.zeros((batch, 2, size, size), np.float32))
         self.music_encoder.run_sync(np.zeros((batch, 2 * info.window + 1, N_FEATURES), np.float32))
         self.flow.warm_up()
+        warm_up_music()
         # Here, on a worker thread, not in start(): a shared store answers over the network.
         if self.store is not None:
             self._count_store()

@@ -379,3 +379,16 @@ def test_bad_bpm():
 def test_music_error_is_a_value_error():
     assert issubclass(MusicError, ValueError)
     assert FEATURE_VERSION == "aist35-v1"
+
+
+def test_warm_up_runs_both_beat_paths_and_the_resampler_and_caches_nothing(tmp_path, monkeypatch):
+    import dance.music as music
+
+    monkeypatch.setenv("FLOWDANCE_CACHE_DIR", str(tmp_path / "cache"))
+    calls = []
+    for owner, name in ((music.librosa.beat, "beat_track"), (music.beat_tracking, "track_beats_mel"), (music, "_resampled")):
+        real = getattr(owner, name)
+        monkeypatch.setattr(owner, name, lambda *a, _real=real, _name=name, **k: calls.append(_name) or _real(*a, **k))
+    music.warm_up()
+    assert sorted(calls) == ["_resampled", "beat_track", "track_beats_mel"]
+    assert not (tmp_path / "cache").exists()
