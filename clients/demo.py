@@ -122,7 +122,7 @@ class Pipeline:
             print(f"[demo] {name}: done before, skipped", flush=True)
             return
         print(f"[demo] {name}: {shlex.join(['python', '-m', *args, *service_args])}", flush=True)
-        started = time.monotonic()
+        started, code = time.monotonic(), code_version(args[0])  # the code that runs, not what it is when done
         # Progress bars go straight to the terminal; the exit code decides.
         result = subprocess.run(command)
         if result.returncode != 0:
@@ -131,8 +131,7 @@ class Pipeline:
         missing = [str(p) for p in outputs if not p.exists()]
         if missing:
             raise DemoError(f"stage '{name}' finished but did not write {', '.join(missing)}")
-        marker.write_text(json.dumps({"command": args, "code": code_version(args[0]),
-                                      "seconds": round(time.monotonic() - started, 1)}))
+        marker.write_text(json.dumps({"command": args, "code": code, "seconds": round(time.monotonic() - started, 1)}))
 
     def done(self, name: str, args: list[str], outputs: list[Path]) -> bool:
         """Whether stage ``name`` already ran ``args`` with today's code and its outputs are still there."""
