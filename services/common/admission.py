@@ -1,6 +1,13 @@
 """Admission control at the door: a request's rows are counted when it arrives, and it is refused
 (503 + Retry-After) before any flow or model work when the rows already admitted would keep it
-waiting longer than a bound."""
+waiting longer than a bound.
+
+The door sees only the headers, so it estimates a request's rows from its Content-Length and the
+most bytes per row an admitted request has had: never more rows than a request like the earlier
+ones holds, and, under overload, the requests that will not fit are refused there rather than
+after their body is read and decoded (which, for bodies decoded on a worker thread that yields
+to the event loop, took 60 ms at the p99 at 4x overload on 2 cores).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +16,7 @@ import re
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 
 from starlette.requests import Request
 from starlette.responses import Response
@@ -20,6 +28,9 @@ from services.common.metrics import ServiceMetrics
 
 # Weight of the newest request in the running estimate of the seconds one row takes.
 EWMA_WEIGHT = 0.2
+# The Content-Length of the request the door let through, for `Admission.admit` to learn bytes per
+# row from (the endpoint runs in the door's task or a task it started, so it sees the door's value).
+_BODY_BYTES: ContextVar[int | None] = ContextVar("body_bytes", default=None)
 
 
 class Admission:
@@ -37,16 +48,26 @@ class Admission:
         self.max_delay_s = max_delay_s
         self.in_flight = 0
         self.row_seconds = 0.0
+        self.bytes_per_row = 0.0  # the most of any admitted request that came through the door
         self._rejected, self._admitted = metrics.rejected.labels(name), metrics.admitted.labels(name)
 
     def predicted_s(self, rows: int) -> float:
         return (self.in_flight + rows) * self.row_seconds
 
-    def check_door(self) -> None:
-        """QueueFull when even a one-row request would be refused: called before the body is read
-        and decoded, so that under overload a 503 costs the service almost nothing and reaches
-        the client at once, not after the decoding that `admit` needs to count the rows."""
-        self._refuse_beyond_room(1)
+    def door_rows(self, body_bytes: int | None) -> int:
+        """Rows a body of ``body_bytes`` holds at least, if it is like the admitted ones: 1 until
+        one has been admitted, or without a length."""
+        if not body_bytes or not self.bytes_per_row:
+            return 1
+        return max(1, int(body_bytes // self.bytes_per_row))
+
+    def check_door(self, body_bytes: int | None = None) -> None:
+        """QueueFull when a request of ``body_bytes`` (its Content-Length) would be refused: called
+        before the body is read and decoded, so that under overload a 503 costs the service almost
+        nothing and reaches the client at once, not after the decoding that `admit` needs to count
+        the rows. Remembers ``body_bytes`` for `admit`."""
+        _BODY_BYTES.set(body_bytes)
+        self._refuse_beyond_room(self.door_rows(body_bytes))
 
     def _refuse_beyond_room(self, rows: int) -> None:
         """QueueFull unless ``rows`` more fit: an idle door admits any size."""
@@ -62,6 +83,9 @@ class Admission:
     def admit(self, rows: int) -> Iterator[None]:
         """Holds ``rows`` for the block; QueueFull (answered 503 + Retry-After) when there is no room."""
         self._refuse_beyond_room(rows)
+        body_bytes = _BODY_BYTES.get()
+        if body_bytes and rows:
+            self.bytes_per_row = max(self.bytes_per_row, body_bytes / rows)
         ahead = self.in_flight + rows
         self.in_flight += rows
         self._admitted.set(self.in_flight)
@@ -85,8 +109,9 @@ def busy_response(request: Request, exc: QueueFull, retry_after_s: int) -> Respo
 
 class Door:
     """Plain ASGI middleware that refuses a POST to a guarded path with 503 + Retry-After when its
-    admission has no room even for one row, before routing, dependencies or reading the body: under
-    overload a refusal then costs the service about what an HTTP parse does.
+    admission has no room for the rows its Content-Length suggests (`Admission.door_rows`), before
+    routing, dependencies or reading the body: under overload a refusal then costs the service
+    about what an HTTP parse does.
 
     ``doors`` (path -> Admission) is read on every request, so an app can fill it in its lifespan.
     A path may be a template whose ``{name}`` parts match one path segment each, as in a route
@@ -102,10 +127,20 @@ class Door:
         admission = door_for(self.doors, scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
         if admission is not None:
             try:
-                admission.check_door()
+                admission.check_door(_content_length(scope))
             except QueueFull as exc:
                 return await busy_response(Request(scope), exc, self._retry_after_s)(scope, receive, send)
         await self.app(scope, receive, send)
+
+
+def _content_length(scope: Scope) -> int | None:
+    for name, value in scope["headers"]:
+        if name == b"content-length":
+            try:
+                return int(value)
+            except ValueError:  # the app answers a malformed length; the door only estimates
+                return None
+    return None
 
 
 @functools.lru_cache(maxsize=64)

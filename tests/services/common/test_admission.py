@@ -85,3 +85,50 @@ def test_door_paths_match_exactly_or_by_template_one_segment_per_part():
     assert admission_module.door_for(doors, "/v2/models/flow_encoder/infer") is templated
     for path in ("/reward/x", "/v2/models/infer", "/v2/models/a/b/infer", "/v2/models/a/infer/", "/v2/models/a/inferx", "/x/v2/models/a/infer"):
         assert admission_module.door_for(doors, path) is None, path
+
+
+def test_the_door_counts_a_body_as_the_rows_its_bytes_held_in_admitted_requests(clock):
+    door = _door()
+    assert door.door_rows(4000) == 1  # nothing learnt yet: a body is one row at least
+    door.check_door(4000)  # the door lets a 4,000-byte body through ...
+    with door.admit(4):  # ... and it held 4 rows: 1,000 bytes a row
+        clock[0] += 0.2  # 0.05 s a row
+    assert door.bytes_per_row == 1000
+    assert [door.door_rows(n) for n in (None, 0, 500, 1000, 4999, 8000)] == [1, 1, 1, 1, 4, 8]
+    door.check_door(2000)
+    with door.admit(1):  # 2,000 bytes for 1 row: the estimate keeps the larger rows, 2,000 a row
+        pass
+    assert door.bytes_per_row == 2000 and door.door_rows(8000) == 4
+    door.check_door(None)
+    with door.admit(17):
+        # 17 in flight at 0.05 s a row (the 1-row request took no time: 0.8 x 0.05): a 2,000-byte
+        # body, 1 row, finishes at (17 + 1) x 0.04 = 0.72 s; a 12,000-byte one, 6 rows, at 0.92 s;
+        # a 14,000-byte one, 7 rows, at 0.96 s; an 18,000-byte one, 9 rows, at 1.04 s: refused.
+        assert door.row_seconds == pytest.approx(0.04)
+        for body in (2000, 12000, 14000):
+            door.check_door(body)
+        with pytest.raises(QueueFull, match="ahead of 9 more"):
+            door.check_door(18000)
+
+
+def test_the_door_middleware_reads_content_length_and_admit_learns_from_it(clock):
+    import asyncio
+
+    from services.common.admission import Door
+
+    door, seen = _door(), []
+
+    async def endpoint(scope, receive, send):
+        with door.admit(scope["rows"]):
+            seen.append(door.bytes_per_row)
+
+    app = Door(endpoint, {"/reward": door}, retry_after_s=1)
+
+    async def post(length, rows):
+        headers = [(b"content-type", b"application/x-protobuf")] + ([(b"content-length", length)] if length is not None else [])
+        await app({"type": "http", "method": "POST", "path": "/reward", "headers": headers, "rows": rows}, None, None)
+
+    asyncio.run(post(b"3000", 3))
+    asyncio.run(post(b"not a number", 2))  # an unparsable length teaches nothing
+    asyncio.run(post(None, 2))
+    assert seen == [1000, 1000, 1000]
