@@ -40,7 +40,7 @@ import httpx
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of every stage; the defaults took 21.6 min on 2 idle CPU cores (README, "What `make demo` does")."""
+    """Sizes of every stage; the defaults took 21.3 min on 2 idle CPU cores after the install (README, "What `make demo` does")."""
 
     out: Path = Path("demo-out")
     songs: int = 24
@@ -53,7 +53,8 @@ class DemoConfig:
     # swings from one update to the next (held-out F1@1/16 0.437, 0.430, 0.318 at 150k, 250k and
     # 400k of one run; 0.355 after the update at 262k), so the demo keeps the checkpoint that danced
     # best (validation every rl_validate_every steps) on validate_songs songs that are neither in the
-    # corpus nor among the test songs evaluate scores, 1.25M steps danced better still (0.474) at 5x the time.
+    # corpus nor among the test songs evaluate scores: its 200k checkpoint, F1@1/16 0.448 against the
+    # random policy's 0.351 (README). 1.25M steps danced better still (0.474) at 5x the time.
     rl_steps: int = 250_000
     rl_validate_every: int = 50_000
     validate_songs: int = 5
