@@ -71,9 +71,20 @@ def serve(app, settings: ServiceSettings) -> None:
     # A full collection walks the ~230k objects that torch, onnxruntime and librosa create on import:
     # ~180 ms during which the event loop answers nothing (the /healthz stalls under load). Frozen,
     # they are never walked again; only objects made while serving are.
+    freeze_heap()
+    # Warm-up makes ~160k more that live as long (numba compiling librosa's code, onnxruntime's
+    # first runs): unfrozen, each full collection walked them for 50-90 ms, 8 times in 10 s at 4x
+    # overload, and 503s and /healthz waited behind them. So they are frozen too, before ready.
+    readiness = getattr(getattr(app, "state", None), "readiness", None)
+    if readiness is not None:
+        readiness.before_ready(freeze_heap)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level)
+
+
+def freeze_heap() -> None:
+    """Collect, then move every object left out of the collector's reach: it never walks them again."""
     gc.collect()
     gc.freeze()
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level)
 
 
 def fail(prog: str, message: str) -> typing.NoReturn:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse, Response
 
@@ -20,8 +22,15 @@ class Readiness:
         self._status = "warming up"
         self._detail = ""
         self._outages: dict[str, str] = {}
+        self._before_ready: list[Callable[[], None]] = []
+
+    def before_ready(self, hook: Callable[[], None]) -> None:
+        """Run ``hook`` when warm-up has finished, before the service says it is ready."""
+        self._before_ready.append(hook)
 
     def set_ready(self, detail: str) -> None:
+        for hook in self._before_ready:
+            hook()
         self.serving, self._status, self._detail = True, "ready", detail
 
     def set_failed(self, detail: str) -> None:

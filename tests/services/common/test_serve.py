@@ -19,3 +19,24 @@ def test_serve_sets_the_service_processes_torch_threads(monkeypatch):
     finally:
         gc.unfreeze()
         torch.set_num_threads(before)
+
+
+def test_serve_freezes_what_warm_up_made_before_the_service_says_it_is_ready(monkeypatch):
+    from types import SimpleNamespace
+
+    from services.common.health import Readiness
+
+    monkeypatch.setattr(cli.uvicorn, "run", lambda app, **kw: None)
+    app = SimpleNamespace(state=SimpleNamespace(readiness=Readiness()))
+    try:
+        cli.serve(app, ServiceSettings())
+        frozen = gc.get_freeze_count()
+        warm_up_objects = [[i] for i in range(50_000)]  # long-lived objects made during warm-up
+        seen = []
+        app.state.readiness.before_ready(lambda: seen.append(app.state.readiness.serving))
+        app.state.readiness.set_ready("warmed up")
+        assert gc.get_freeze_count() >= frozen + 50_000 and seen == [False]  # frozen, then ready
+        assert app.state.readiness.serving
+        del warm_up_objects
+    finally:
+        gc.unfreeze()
