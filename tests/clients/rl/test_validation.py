@@ -9,8 +9,8 @@ from stable_baselines3 import PPO
 
 from clients.rl import train
 from clients.rl.config import ConfigError, TrainConfig
-from clients.rl.music_library import LibraryTrack, MusicLibrary
 from clients.rl.local_reward import LocalRewardModel
+from clients.rl.music_library import LibraryTrack, MusicLibrary
 from clients.rl.validation import BEST_MODEL, LOG, ValidationRound, validation_tracks
 from dance.data.synth_music import synth_track
 from flowdance_client import TrackInfo
