@@ -11,12 +11,12 @@ Stages, each a command a user could run by hand (they are printed as they run):
 7. ``clients.rl.train``      a CartPole dancer, the reward model in-process (``--reward-model``),
                             keeping the checkpoint that dances best to the held-out songs
 8. services                 ``services.flow`` and ``services.reward`` on loopback
-9. ``clients.rl.evaluate``   beat metrics on held-out songs against a random policy (through the services)
-10. ``clients.rl.dance``     a dance video (with sound) + beat plot for a held-out song (through the services)
+9. ``clients.rl.evaluate``   beat metrics on the store's test songs against a random policy (through the services)
+10. ``clients.rl.dance``     a dance video (with sound) + beat plot for a test song (through the services)
 
 A stage that finished is skipped on the next run as long as its command and the code it runs are
-unchanged (`code_version`), so a second ``make demo`` only redoes what changed. The services it starts are stopped at the end, on failure
-and on Ctrl-C.
+unchanged (`code_version`), so a second ``make demo`` only redoes what changed. The services it
+starts are stopped at the end, on failure and on Ctrl-C.
 """
 
 from __future__ import annotations
