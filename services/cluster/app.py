@@ -62,7 +62,7 @@ class ClusterArgs(BaseModel):
     max_ongoing_requests: int = Field(64, ge=1, description="Requests one reward replica takes at once (the rest wait at the proxy); the micro-batcher needs several to form batches.")
     upscale_delay_s: float = Field(10.0, ge=0, description="How long load must stay above the target before a replica is added.")
     downscale_delay_s: float = Field(120.0, ge=0, description="How long load must stay below the target before a replica is removed.")
-    look_back_period_s: float = Field(10.0, gt=0, description="Window over which ongoing requests are averaged for autoscaling.")
+    look_back_period_s: float = Field(15.0, gt=0, description="Window over which ongoing requests are averaged for autoscaling; Serve warns below its metrics_interval_s (10 s), and says a later Ray will refuse it.")
     gpus_per_replica: float | Literal["auto"] = Field("auto", description="GPUs of one reward replica; auto: 1 when the cluster has GPUs, else 0 (CPU replicas).")
     cpus_per_replica: float = Field(1.0, ge=0, description="CPUs Ray reserves for one reward replica.")
     flow_replicas: int = Field(1, ge=1, description="Flow replicas (frame pairs -> flow is CPU work).")

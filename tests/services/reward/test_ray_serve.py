@@ -200,3 +200,19 @@ def test_autoscaling_adds_a_replica_under_load_and_removes_it_after(cluster, mod
     assert load.failures == [], load.failures[:5]
     wait_for_replicas("RewardDeployment", lambda s: s == {"RUNNING": 1}, SCALE_TIMEOUT_S)
     assert replica_states("RewardDeployment") == {"RUNNING": 1}
+
+
+def test_the_default_autoscaling_window_is_one_serve_accepts_without_a_deprecation_warning():
+    import warnings
+
+    from ray.serve.config import AutoscalingConfig
+
+    from services.cluster.app import ClusterArgs
+
+    defaults = ClusterArgs()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # Serve's FutureWarning says a later Ray refuses a window <= 10 s
+        AutoscalingConfig(min_replicas=defaults.min_replicas, max_replicas=defaults.max_replicas,
+                          target_ongoing_requests=defaults.target_ongoing_requests, look_back_period_s=defaults.look_back_period_s)
+    with pytest.warns(FutureWarning, match="look_back_period_s"):  # the old default, 10 s
+        AutoscalingConfig(look_back_period_s=10.0)
