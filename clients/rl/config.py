@@ -92,7 +92,7 @@ class TrainConfig:
     sac_gradient_steps: int = field(default=1, metadata=_help("SAC: gradient steps per update"))
     validate_every: int = field(default=0, metadata=_help("env steps between validation rounds, 0 for none: the policy dances --validate-songs songs (of --validate-music, else training songs) and the best checkpoint (highest BeatAlign within --validate-penalty-limit) is kept as best_model.zip, each round logged in validation.jsonl"))
     validate_songs: int = field(default=5, metadata=_help("songs each validation round dances (spread over the songs sorted by name)"))
-    validate_music: str | None = field(default=None, metadata=_help("folder of held-out songs for the validation rounds, never trained on (songs also in --music are left out of training); default: --validate-songs of the training songs"))
+    validate_music: str | None = field(default=None, metadata=_help("folder of held-out songs for the validation rounds (with --validate-every), never trained on (songs also in --music are left out of training); default: --validate-songs of the training songs"))
     validate_seconds: float = field(default=20.0, metadata=_help("seconds of each validation song danced, from its start"))
     validate_penalty_limit: float = field(default=0.05, metadata=_help("largest fraction of penalised steps (UR5e: a link below the base) a best_model.zip may have"))
     recovery_starts: float = field(default=0.0, metadata=_help(f"UR5e: fraction of training episodes that start with a link below the base, so that the policy learns to climb out of the penalty (default {UR5E_RECOVERY_STARTS} for the UR5e, 0 for other agents; validation, evaluate and dance always start standing)"))

@@ -85,6 +85,9 @@ def load_validation_library(config: TrainConfig, client: RewardScorer, library: 
     """
     if not config.validate_music:
         return library, library
+    if not config.validate_every or config.reward == "l1-flow":
+        tqdm.write("note: --validate-music has no effect: this run has no validation rounds")
+        return library, library
     try:
         held_out = MusicLibrary.register(client, audio_files(config.validate_music))
     except MusicLibraryError as exc:
