@@ -3,8 +3,8 @@
 waiting longer than a bound.
 
 The door sees only the headers, so it estimates a request's rows from its Content-Length and the
-most bytes per row an admitted request has had: never more rows than a request like the earlier
-ones holds, and, under overload, the requests that will not fit are refused there rather than
+most bytes per row an admitted request of the same Content-Type has had (JSON rows are many times
+protobuf's): never more rows than a request like the earlier ones holds, and, under overload, the requests that will not fit are refused there rather than
 after their body is read and decoded (which, for bodies decoded on a worker thread that yields
 to the event loop, took 60 ms at the p99 at 4x overload on 2 cores).
 """
@@ -28,9 +28,10 @@ from services.common.metrics import ServiceMetrics
 
 # Weight of the newest request in the running estimate of the seconds one row takes.
 EWMA_WEIGHT = 0.2
-# The Content-Length of the request the door let through, for `Admission.admit` to learn bytes per
-# row from (the endpoint runs in the door's task or a task it started, so it sees the door's value).
-_BODY_BYTES: ContextVar[int | None] = ContextVar("body_bytes", default=None)
+# The Content-Type and Content-Length of the request the door let through, for `Admission.admit` to
+# learn bytes per row from (the endpoint runs in the door's task or a task it started, so it sees
+# the door's value).
+_BODY: ContextVar[tuple[bytes | None, int | None]] = ContextVar("body", default=(None, None))
 
 
 class Admission:
@@ -48,26 +49,28 @@ class Admission:
         self.max_delay_s = max_delay_s
         self.in_flight = 0
         self.row_seconds = 0.0
-        self.bytes_per_row = 0.0  # the most of any admitted request that came through the door
+        # Per Content-Type, the most of any admitted request that came through the door.
+        self.bytes_per_row: dict[bytes | None, float] = {}
         self._rejected, self._admitted = metrics.rejected.labels(name), metrics.admitted.labels(name)
 
     def predicted_s(self, rows: int) -> float:
         return (self.in_flight + rows) * self.row_seconds
 
-    def door_rows(self, body_bytes: int | None) -> int:
-        """Rows a body of ``body_bytes`` holds at least, if it is like the admitted ones: 1 until
-        one has been admitted, or without a length."""
-        if not body_bytes or not self.bytes_per_row:
+    def door_rows(self, body_bytes: int | None, media: bytes | None = None) -> int:
+        """Rows a body of ``body_bytes`` and Content-Type ``media`` holds at least, if it is like the
+        admitted ones: 1 until one of that type has been admitted, or without a length."""
+        per_row = self.bytes_per_row.get(media)
+        if not body_bytes or not per_row:
             return 1
-        return max(1, int(body_bytes // self.bytes_per_row))
+        return max(1, int(body_bytes // per_row))
 
-    def check_door(self, body_bytes: int | None = None) -> None:
-        """QueueFull when a request of ``body_bytes`` (its Content-Length) would be refused: called
-        before the body is read and decoded, so that under overload a 503 costs the service almost
-        nothing and reaches the client at once, not after the decoding that `admit` needs to count
-        the rows. Remembers ``body_bytes`` for `admit`."""
-        _BODY_BYTES.set(body_bytes)
-        self._refuse_beyond_room(self.door_rows(body_bytes))
+    def check_door(self, body_bytes: int | None = None, media: bytes | None = None) -> None:
+        """QueueFull when a request of ``body_bytes`` (its Content-Length) and Content-Type ``media``
+        would be refused: called before the body is read and decoded, so that under overload a 503
+        costs the service almost nothing and reaches the client at once, not after the decoding
+        that `admit` needs to count the rows. Remembers both for `admit`."""
+        _BODY.set((media, body_bytes))
+        self._refuse_beyond_room(self.door_rows(body_bytes, media))
 
     def _refuse_beyond_room(self, rows: int) -> None:
         """QueueFull unless ``rows`` more fit: an idle door admits any size."""
@@ -83,9 +86,9 @@ class Admission:
     def admit(self, rows: int) -> Iterator[None]:
         """Holds ``rows`` for the block; QueueFull (answered 503 + Retry-After) when there is no room."""
         self._refuse_beyond_room(rows)
-        body_bytes = _BODY_BYTES.get()
+        media, body_bytes = _BODY.get()
         if body_bytes and rows:
-            self.bytes_per_row = max(self.bytes_per_row, body_bytes / rows)
+            self.bytes_per_row[media] = max(self.bytes_per_row.get(media, 0.0), body_bytes / rows)
         ahead = self.in_flight + rows
         self.in_flight += rows
         self._admitted.set(self.in_flight)
@@ -127,20 +130,25 @@ class Door:
         admission = door_for(self.doors, scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
         if admission is not None:
             try:
-                admission.check_door(_content_length(scope))
+                admission.check_door(*_body_headers(scope))
             except QueueFull as exc:
                 return await busy_response(Request(scope), exc, self._retry_after_s)(scope, receive, send)
         await self.app(scope, receive, send)
 
 
-def _content_length(scope: Scope) -> int | None:
+def _body_headers(scope: Scope) -> tuple[int | None, bytes | None]:
+    """Content-Length (None when absent or malformed: the app answers that; the door only estimates)
+    and the Content-Type's media type, lower-cased without parameters."""
+    length, media = None, None
     for name, value in scope["headers"]:
         if name == b"content-length":
             try:
-                return int(value)
-            except ValueError:  # the app answers a malformed length; the door only estimates
-                return None
-    return None
+                length = int(value)
+            except ValueError:
+                length = None
+        elif name == b"content-type":
+            media = value.split(b";", 1)[0].strip().lower()
+    return length, media
 
 
 @functools.lru_cache(maxsize=64)

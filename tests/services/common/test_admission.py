@@ -93,12 +93,13 @@ def test_the_door_counts_a_body_as_the_rows_its_bytes_held_in_admitted_requests(
     door.check_door(4000)  # the door lets a 4,000-byte body through ...
     with door.admit(4):  # ... and it held 4 rows: 1,000 bytes a row
         clock[0] += 0.2  # 0.05 s a row
-    assert door.bytes_per_row == 1000
+    assert door.bytes_per_row == {None: 1000}
     assert [door.door_rows(n) for n in (None, 0, 500, 1000, 4999, 8000)] == [1, 1, 1, 1, 4, 8]
+    assert door.door_rows(8000, b"application/json") == 1  # nothing learnt of JSON bodies yet
     door.check_door(2000)
     with door.admit(1):  # 2,000 bytes for 1 row: the estimate keeps the larger rows, 2,000 a row
         pass
-    assert door.bytes_per_row == 2000 and door.door_rows(8000) == 4
+    assert door.bytes_per_row == {None: 2000} and door.door_rows(8000) == 4
     door.check_door(None)
     with door.admit(17):
         # 17 in flight at 0.05 s a row (the 1-row request took no time: 0.8 x 0.05): a 2,000-byte
@@ -120,15 +121,17 @@ def test_the_door_middleware_reads_content_length_and_admit_learns_from_it(clock
 
     async def endpoint(scope, receive, send):
         with door.admit(scope["rows"]):
-            seen.append(door.bytes_per_row)
+            seen.append(dict(door.bytes_per_row))
 
     app = Door(endpoint, {"/reward": door}, retry_after_s=1)
 
-    async def post(length, rows):
-        headers = [(b"content-type", b"application/x-protobuf")] + ([(b"content-length", length)] if length is not None else [])
+    async def post(length, rows, media=b"application/x-protobuf"):
+        headers = [(b"content-type", media)] + ([(b"content-length", length)] if length is not None else [])
         await app({"type": "http", "method": "POST", "path": "/reward", "headers": headers, "rows": rows}, None, None)
 
     asyncio.run(post(b"3000", 3))
     asyncio.run(post(b"not a number", 2))  # an unparsable length teaches nothing
     asyncio.run(post(None, 2))
-    assert seen == [1000, 1000, 1000]
+    asyncio.run(post(b"30000", 3, b"Application/JSON; charset=utf-8"))  # JSON rows are learnt apart
+    protobuf = {b"application/x-protobuf": 1000}
+    assert seen == [protobuf, protobuf, protobuf, {**protobuf, b"application/json": 10000}]
