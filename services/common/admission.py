@@ -4,9 +4,10 @@ waiting longer than a bound.
 
 The door sees only the headers, so it estimates a request's rows from its Content-Length and the
 most bytes per row an admitted request of the same Content-Type has had (JSON rows are many times
-protobuf's): never more rows than a request like the earlier ones holds, and, under overload, the requests that will not fit are refused there rather than
-after their body is read and decoded (which, for bodies decoded on a worker thread that yields
-to the event loop, took 60 ms at the p99 at 4x overload on 2 cores).
+protobuf's): never more rows than a request like the earlier ones holds, and, under overload,
+the requests that will not fit are refused there rather than after their body is read and
+decoded (which, for bodies decoded on a worker thread that yields to the event loop, took 60 ms
+at the p99 at 4x overload on 2 cores).
 """
 
 from __future__ import annotations
