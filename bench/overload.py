@@ -7,7 +7,7 @@ First `--capacity` clients (closed loop: send, wait, send again; no retries) for
 the unloaded p99 at capacity. Then 4x as many for `--overload-s`. Each client sends the same
 request a trainer with `--items` envs sends (frame pairs of `--frame-size` px, track references),
 so the flow backend and both encoders do their real work. A client answered 503 waits what the
-answer's `Retry-After` asks, spread as `flowdance_client` spreads it (the clients users run), or,
+answer's `Retry-After-Ms` (else `Retry-After`) asks, spread as `flowdance_client` spreads it (the clients users run), or,
 with `--backoff-ms`, a fixed pause: clients that come back sooner than they were told. A probe on its own connection GETs
 /healthz every 100 ms throughout. The clients are coroutines on one event loop speaking raw
 HTTP/1.1, so the generator costs the shared cores little. Reports: how fast 503s arrive, the admitted requests' p99 against the unloaded
@@ -38,7 +38,7 @@ from bench.common import (
     write_song,
 )
 from flowdance_client import RewardClient, codec
-from flowdance_client.clients import spread_retry_after
+from flowdance_client.clients import retry_after_seconds, spread_retry_after
 from flowdance_client.proto import reward_pb2
 
 PROG = "python -m bench.overload"
@@ -65,22 +65,19 @@ def _body(track_id: str, frames: int, config: OverloadConfig) -> bytes:
 
 
 async def _post(stream: tuple[asyncio.StreamReader, asyncio.StreamWriter], head: bytes, body: bytes) -> tuple[int, float | None]:
-    """One keep-alive HTTP/1.1 POST: the status and the Retry-After seconds (the body is read and dropped)."""
+    """One keep-alive HTTP/1.1 POST: the status and the pause its headers ask for, read as
+    `flowdance_client` reads them (the body is read and dropped)."""
     reader, writer = stream
     writer.write(head + body)
     status_line = await reader.readline()
     if not status_line:
         raise ConnectionError("the service closed the connection")
-    length, retry_after = 0, None
+    headers = {}
     while (line := await reader.readline()) not in (b"\r\n", b""):
         name, _, value = line.partition(b":")
-        name = name.strip().lower()
-        if name == b"content-length":
-            length = int(value)
-        elif name == b"retry-after":
-            retry_after = float(value)
-    await reader.readexactly(length)
-    return int(status_line.split()[1]), retry_after
+        headers[name.strip().lower().decode("latin-1")] = value.strip().decode("latin-1")
+    await reader.readexactly(int(headers.get("content-length", 0)))
+    return int(status_line.split()[1]), retry_after_seconds(headers)
 
 
 async def _client(port: int, head: bytes, body: bytes, until: float, backoff_s: float | None, records: list[tuple[int, float]]) -> None:
@@ -189,7 +186,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[OverloadConfig, Path | None]
     parser.add_argument("--overload-s", type=float, default=defaults.overload_s, help="seconds of overload (default %(default)s)")
     parser.add_argument("--items", type=int, default=defaults.items, help="frame pairs per request (default %(default)s)")
     parser.add_argument("--frame-size", type=int, default=defaults.frame_size, help="frame side in px (default %(default)s)")
-    parser.add_argument("--backoff-ms", type=float, default=defaults.backoff_ms, help="a fixed pause after a 503 instead of the answer's Retry-After (default: Retry-After, spread as flowdance_client does)")
+    parser.add_argument("--backoff-ms", type=float, default=defaults.backoff_ms, help="a fixed pause after a 503 instead of the pause the answer asks for (default: Retry-After-Ms, else Retry-After, spread as flowdance_client does)")
     parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission bound (default: the service's own default)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
     parser.add_argument("--quick", action="store_true", help="4 clients at capacity for 3 s, 4x for 5 s")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import random
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,20 @@ BACKOFF_MAX_S = 5.0
 # Longer than a service takes to restart (10-15 s with a model to load), so a restart is ridden out.
 RETRY_DEADLINE_S = 60.0
 READY_POLL_S = 0.25
+
+
+def retry_after_seconds(headers: Mapping[str, str]) -> float | None:
+    """The pause a refusal's headers ask for (names lower-cased): ``Retry-After-Ms`` when present (a
+    busy service's estimate of when its queue drains, finer than whole seconds), else
+    ``Retry-After`` in seconds; at most BACKOFF_MAX_S; None when neither is a number."""
+    for name, scale in (("retry-after-ms", 1e-3), ("retry-after", 1.0)):
+        try:
+            seconds = float(headers[name]) * scale
+        except (KeyError, ValueError):
+            continue
+        if seconds == seconds:  # not NaN
+            return min(max(seconds, 0.0), BACKOFF_MAX_S)
+    return None
 
 
 def spread_retry_after(seconds: float) -> float:
@@ -157,10 +172,7 @@ class _ServiceClient:
 
     @staticmethod
     def _retry_after(response: httpx.Response) -> float | None:
-        try:
-            return min(max(float(response.headers.get("retry-after", "")), 0.0), BACKOFF_MAX_S)
-        except ValueError:
-            return None
+        return retry_after_seconds(response.headers)
 
     def _post(self, path: str, values: dict[str, Any], request_cls: type[Message], reply_cls: type[Message]) -> dict[str, Any]:
         response = self._call("POST", path, content=codec.encode(values, request_cls, self.media), content_type=self.media)

@@ -2,12 +2,19 @@
 (503 + Retry-After) before any flow or model work when the rows already admitted would keep it
 waiting longer than a bound.
 
+A refusal also says, in ``Retry-After-Ms`` (the header OpenAI's and Azure's APIs send for the same
+purpose), how long the work ahead should take to drain. ``Retry-After`` counts whole seconds, and
+a client told to wait 1 s for a queue that drains in 100 ms loses ten times what the bound saves
+it; with the finer hint a tight bound costs a refused client little, so the default bound can be
+one that keeps the admitted latency near the unloaded one.
+
 The door sees only the headers, so it estimates a request's rows from its Content-Length and the
 most bytes per row an admitted request of the same Content-Type has had (JSON rows are many times
 protobuf's): never more rows than a request like the earlier ones holds, and, under overload,
 the requests that will not fit are refused there rather than after their body is read and
 decoded (which, for bodies decoded on a worker thread that yields to the event loop, took 60 ms
-at the p99 at 4x overload on 2 cores).
+at the p99 at 4x overload on 2 cores). Those estimated rows are held from the door until the
+request is admitted with its real rows, so the requests still being decoded count too.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
+from dataclasses import dataclass
 
 from starlette.requests import Request
 from starlette.responses import Response
@@ -29,10 +37,25 @@ from services.common.metrics import ServiceMetrics
 
 # Weight of the newest request in the running estimate of the seconds one row takes.
 EWMA_WEIGHT = 0.2
-# The Content-Type and Content-Length of the request the door let through, for `Admission.admit` to
-# learn bytes per row from (the endpoint runs in the door's task or a task it started, so it sees
-# the door's value).
-_BODY: ContextVar[tuple[bytes | None, int | None]] = ContextVar("body", default=(None, None))
+# Bounds of the Retry-After-Ms hint: no sooner than this (a retry costs the loop a parse and an
+# answer), and never later than the whole seconds of Retry-After.
+MIN_RETRY_S = 0.02
+
+
+@dataclass
+class Passage:
+    """A request the door let through: its Content-Type and Content-Length, for `Admission.admit` to
+    learn bytes per row from, and the rows held for it from the door until `admit` counts its real
+    ones (or it ends without reaching `admit`)."""
+
+    admission: Admission
+    media: bytes | None
+    body_bytes: int | None
+    rows: int = 0
+
+
+# The endpoint runs in the door's task or a task it started, so it sees the door's passage.
+_PASSAGE: ContextVar[Passage | None] = ContextVar("passage", default=None)
 
 
 class Admission:
@@ -40,22 +63,30 @@ class Admission:
     a row takes to drain (a finished request took ``elapsed`` for the rows ahead of it plus its own).
 
     A request is admitted when nothing is in flight (so every size that passes validation can be
-    served), or when its rows fit under ``max_rows`` and the estimated time to drain everything
-    admitted, itself included, stays within ``max_delay_s``. Used from the event loop only.
+    served), or when its rows fit under ``max_rows`` and either the estimated time to drain
+    everything admitted, itself included, stays within ``max_delay_s``, or all of it fits in
+    ``batching_rows``. Those are the rows a batcher needs to keep the model busy (one batch running,
+    one forming): a model slower than the bound still gets full batches, not one request at a time.
+    Used from the event loop only.
     """
 
-    def __init__(self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics) -> None:
+    def __init__(self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batching_rows: int = 0) -> None:
         self.name = name
         self.max_rows = max_rows
         self.max_delay_s = max_delay_s
+        self.batching_rows = batching_rows
         self.in_flight = 0
+        # Rows of requests let through the door whose bodies are still being read and decoded: without
+        # them a burst of arrivals would all pass the door before the first one was counted.
+        self.at_door = 0
         self.row_seconds = 0.0
         # Per Content-Type, the most of any admitted request that came through the door.
         self.bytes_per_row: dict[bytes | None, float] = {}
         self._rejected, self._admitted = metrics.rejected.labels(name), metrics.admitted.labels(name)
 
     def predicted_s(self, rows: int) -> float:
-        return (self.in_flight + rows) * self.row_seconds
+        """Seconds until everything admitted or let through the door drains, and ``rows`` more."""
+        return (self.in_flight + self.at_door + rows) * self.row_seconds
 
     def door_rows(self, body_bytes: int | None, media: bytes | None = None) -> int:
         """Rows a body of ``body_bytes`` and Content-Type ``media`` holds at least, if it is like the
@@ -70,26 +101,48 @@ class Admission:
         would be refused: called before the body is read and decoded, so that under overload a 503
         costs the service almost nothing and reaches the client at once, not after the decoding
         that `admit` needs to count the rows. Remembers both for `admit`."""
-        _BODY.set((media, body_bytes))
+        _PASSAGE.set(Passage(self, media, body_bytes))
         self._refuse_beyond_room(self.door_rows(body_bytes, media))
 
+    def hold_at_door(self, body_bytes: int | None = None, media: bytes | None = None) -> Passage:
+        """`check_door`, then holds the rows the door estimated until `admit` counts the real ones or
+        `release` is called (the door's middleware calls it when the request ends)."""
+        self.check_door(body_bytes, media)
+        passage = _PASSAGE.get()
+        passage.rows = self.door_rows(body_bytes, media)
+        self.at_door += passage.rows
+        return passage
+
+    def release(self, passage: Passage) -> None:
+        """Gives back the rows still held for ``passage`` at the door (none after `admit`)."""
+        self.at_door -= passage.rows
+        passage.rows = 0
+
     def _refuse_beyond_room(self, rows: int) -> None:
-        """QueueFull unless ``rows`` more fit: an idle door admits any size."""
-        if not self.in_flight or (self.in_flight + rows <= self.max_rows and self.predicted_s(rows) <= self.max_delay_s):
+        """QueueFull unless ``rows`` more fit: an idle door admits any size. The refusal carries the
+        estimated time for the work admitted now to drain, the client's cue to come back (none
+        before a request has finished, as there is no estimate yet)."""
+        ahead = self.in_flight + self.at_door
+        total = ahead + rows
+        if not ahead or (total <= self.max_rows and (total <= self.batching_rows or self.predicted_s(rows) <= self.max_delay_s)):
             return
         self._rejected.inc()
+        reading = f" and ~{self.at_door} being read" if self.at_door else ""
         raise QueueFull(
-            f"{self.name} queue is full ({self.in_flight} rows admitted, limit {self.max_rows}; "
-            f"~{self.predicted_s(rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms)"
+            f"{self.name} queue is full ({self.in_flight} rows admitted{reading}, limit {self.max_rows}; "
+            f"~{self.predicted_s(rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms)",
+            retry_after_s=self.predicted_s(0) if self.row_seconds else None,
         )
 
     @contextmanager
     def admit(self, rows: int) -> Iterator[None]:
         """Holds ``rows`` for the block; QueueFull (answered 503 + Retry-After) when there is no room."""
+        passage = _PASSAGE.get()
+        if passage is not None and passage.admission is self:
+            self.release(passage)  # its own estimate is not ahead of it
         self._refuse_beyond_room(rows)
-        media, body_bytes = _BODY.get()
-        if body_bytes and rows:
-            self.bytes_per_row[media] = max(self.bytes_per_row.get(media, 0.0), body_bytes / rows)
+        if passage is not None and passage.admission is self and passage.body_bytes and rows:
+            self.bytes_per_row[passage.media] = max(self.bytes_per_row.get(passage.media, 0.0), passage.body_bytes / rows)
         ahead = self.in_flight + rows
         self.in_flight += rows
         self._admitted.set(self.in_flight)
@@ -107,8 +160,19 @@ class Admission:
 
 
 def busy_response(request: Request, exc: QueueFull, retry_after_s: int) -> Response:
-    """The 503 of a full queue, with Retry-After: from the door and from any QueueFull raised later."""
-    return error_response(request, 503, f"busy, retry later: {exc}", {"Retry-After": str(retry_after_s)})
+    """The 503 of a full queue, from the door and from any QueueFull raised later: ``Retry-After:
+    retry_after_s`` (whole seconds, for clients that read only that), and ``Retry-After-Ms`` when
+    the refusal knows when the work ahead drains (see `retry_after_ms`)."""
+    headers = {"Retry-After": str(retry_after_s)}
+    if exc.retry_after_s is not None:
+        headers["Retry-After-Ms"] = str(retry_after_ms(exc.retry_after_s, retry_after_s))
+    return error_response(request, 503, f"busy, retry later: {exc}", headers)
+
+
+def retry_after_ms(drain_s: float, retry_after_s: int) -> int:
+    """The Retry-After-Ms of a refusal whose work ahead drains in ``drain_s``: at least MIN_RETRY_S,
+    at most the whole seconds of Retry-After (a hint sooner than those, never later)."""
+    return round(1000 * min(max(drain_s, MIN_RETRY_S), max(retry_after_s, MIN_RETRY_S)))
 
 
 class Door:
@@ -129,12 +193,16 @@ class Door:
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         admission = door_for(self.doors, scope["path"]) if scope["type"] == "http" and scope["method"] == "POST" else None
-        if admission is not None:
-            try:
-                admission.check_door(*_body_headers(scope))
-            except QueueFull as exc:
-                return await busy_response(Request(scope), exc, self._retry_after_s)(scope, receive, send)
-        await self.app(scope, receive, send)
+        if admission is None:
+            return await self.app(scope, receive, send)
+        try:
+            passage = admission.hold_at_door(*_body_headers(scope))
+        except QueueFull as exc:
+            return await busy_response(Request(scope), exc, self._retry_after_s)(scope, receive, send)
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            admission.release(passage)
 
 
 def _body_headers(scope: Scope) -> tuple[int | None, bytes | None]:

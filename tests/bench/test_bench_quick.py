@@ -258,13 +258,17 @@ def test_train_steps_quick(model_dir, tmp_path):
 
 
 def test_overload_client_reads_the_status_and_retry_after_of_a_real_answer():
-    """bench.overload's raw HTTP/1.1 client against a loopback server answering by hand: two
-    answers on one keep-alive connection, the second with a body it must read past."""
+    """bench.overload's raw HTTP/1.1 client against a loopback server answering by hand: three
+    answers on one keep-alive connection, each with a body it must read past."""
     import asyncio
 
     from bench.overload import _post
 
-    answers = [b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 2\r\nContent-Length: 4\r\n\r\nbusy", b"HTTP/1.1 200 OK\r\ncontent-length: 3\r\n\r\nok!"]
+    answers = [
+        b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 2\r\nContent-Length: 4\r\n\r\nbusy",
+        b"HTTP/1.1 200 OK\r\ncontent-length: 3\r\n\r\nok!",
+        b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 1\r\nretry-after-ms: 150\r\nContent-Length: 4\r\n\r\nbusy",
+    ]
 
     async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         for answer in answers:
@@ -278,9 +282,10 @@ def test_overload_client_reads_the_status_and_retry_after_of_a_real_answer():
         port = server.sockets[0].getsockname()[1]
         stream = await asyncio.open_connection("127.0.0.1", port)
         head = b"POST /reward HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\n"
-        got = [await _post(stream, head, b"xy"), await _post(stream, head, b"xy")]
+        got = [await _post(stream, head, b"xy") for _ in answers]
         stream[1].close()
         server.close()
         return got
 
-    assert asyncio.run(main()) == [(503, 2.0), (200, None)]
+    # The third's finer hint wins over its whole second, as flowdance_client reads it.
+    assert asyncio.run(main()) == [(503, 2.0), (200, None), (503, 0.15)]

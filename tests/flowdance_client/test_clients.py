@@ -112,6 +112,20 @@ def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
     assert elapsed[1] >= 2.0, elapsed
 
 
+def test_the_pause_a_refusal_asks_for_prefers_retry_after_ms_and_is_bounded():
+    from flowdance_client.clients import BACKOFF_MAX_S, retry_after_seconds
+
+    assert retry_after_seconds(httpx.Headers({"Retry-After": "2"})) == 2.0
+    assert retry_after_seconds(httpx.Headers({"Retry-After": "1", "Retry-After-Ms": "150"})) == 0.15
+    # A malformed finer hint falls back to the seconds; neither readable: None (the client's backoff).
+    assert retry_after_seconds(httpx.Headers({"Retry-After": "1", "Retry-After-Ms": "soon"})) == 1.0
+    assert retry_after_seconds(httpx.Headers({"Retry-After": "Wed, 21 Oct 2026 07:28:00 GMT"})) is None
+    assert retry_after_seconds(httpx.Headers({"Retry-After-Ms": "nan"})) is None
+    assert retry_after_seconds(httpx.Headers({})) is None
+    assert retry_after_seconds(httpx.Headers({"Retry-After": "-3"})) == 0.0
+    assert retry_after_seconds(httpx.Headers({"Retry-After": "3600"})) == BACKOFF_MAX_S
+
+
 def test_client_retries_until_a_server_that_is_still_starting_answers(model_dir):
     server = ServerThread(create_app(RewardSettings(model_dir=model_dir, log_level="warning")))
     try:

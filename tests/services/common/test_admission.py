@@ -61,6 +61,46 @@ def test_the_row_bound_and_a_failed_request_leave_the_estimate_alone(clock):
     assert door.row_seconds == pytest.approx(0.8 * 0.1 + 0.2 * (50.0 / 6))
 
 
+def test_rows_that_fill_two_batches_are_admitted_whatever_the_delay_bound(clock):
+    door = _door(max_delay_s=0.1, batching_rows=8)
+    with door.admit(2):
+        clock[0] += 0.2  # 0.1 s a row: a slower model than the 0.1 s bound allows two rows of
+    with door.admit(2):
+        # (2 + 6) x 0.1 = 0.8 s, 8 times the bound, but 8 rows are what two batches need ...
+        with door.admit(6):
+            # ... and one row more is not.
+            with pytest.raises(QueueFull, match="~900 ms of work ahead of 1 more"):
+                door.check_door()
+    with door.admit(1):
+        with pytest.raises(QueueFull):  # over the batching rows and the bound: (1 + 8) x 0.1 s
+            with door.admit(8):
+                pass
+
+
+def test_a_refusal_says_when_the_work_ahead_drains_in_retry_after_ms(clock):
+    from starlette.requests import Request
+
+    from services.common.admission import busy_response, retry_after_ms
+
+    door = _door(max_delay_s=0.1)
+    with door.admit(4):
+        clock[0] += 0.1  # 0.025 s a row
+    with door.admit(6):
+        with pytest.raises(QueueFull) as refused:
+            door.check_door(None)  # (6 + 1) x 0.025 = 0.175 s
+    # What is admitted (6 rows) drains in 6 x 0.025 = 0.15 s: the hint, not the refused one's own.
+    assert refused.value.retry_after_s == pytest.approx(0.15)
+    request = Request({"type": "http", "method": "POST", "path": "/reward", "headers": [], "query_string": b""})
+    response = busy_response(request, refused.value, retry_after_s=1)
+    assert response.status_code == 503
+    assert (response.headers["retry-after"], response.headers["retry-after-ms"]) == ("1", "150")
+    # Never sooner than 20 ms, never later than Retry-After's whole seconds.
+    assert [retry_after_ms(s, 1) for s in (0.0, 0.004, 0.15, 0.9994, 3.0)] == [20, 20, 150, 999, 1000]
+    assert retry_after_ms(3.0, 2) == 2000
+    # A refusal that knows no drain time (the batcher's own) has only Retry-After.
+    assert "retry-after-ms" not in busy_response(request, QueueFull("shutting down"), retry_after_s=1).headers
+
+
 def test_the_door_check_refuses_before_the_rows_are_known_only_when_one_row_would_be(clock):
     door = _door(max_delay_s=1.02)
     door.check_door()  # idle: open
@@ -112,6 +152,36 @@ def test_the_door_counts_a_body_as_the_rows_its_bytes_held_in_admitted_requests(
             door.check_door(18000)
 
 
+def test_rows_let_through_the_door_count_until_admitted_or_released(clock):
+    import contextvars
+
+    door = _door(max_delay_s=0.5)
+    door.check_door(4000)
+    with door.admit(4):  # 1,000 bytes a row
+        clock[0] += 0.2  # 0.05 s a row
+    # Each request in its own context, as each ASGI request runs in its own task.
+    requests = [contextvars.copy_context() for _ in range(3)]
+    first = requests[0].run(door.hold_at_door, 4000)  # 4 rows held while its body is read
+    second = requests[1].run(door.hold_at_door, 4000)  # (4 + 4) x 0.05 = 0.4 s: fits
+    assert (door.at_door, door.in_flight) == (8, 0)
+    with pytest.raises(QueueFull, match=r"0 rows admitted and ~8 being read.*~600 ms of work ahead of 4 more"):
+        requests[2].run(door.hold_at_door, 4000)  # (8 + 4) x 0.05 = 0.6 s, though none is admitted yet
+    door.release(first)  # the first ended without reaching admit (say its body was malformed)
+    door.release(first)  # releasing twice gives back nothing more
+    assert door.at_door == 4
+
+    def admitted_with_real_rows() -> tuple[int, int]:
+        with door.admit(5):
+            return door.at_door, door.in_flight
+
+    # The second is admitted with its real rows (5, not the 4 the door guessed): its own held rows
+    # are not ahead of it, and they are not held twice.
+    assert requests[1].run(admitted_with_real_rows) == (0, 5)
+    door.release(second)
+    assert (door.at_door, door.in_flight) == (0, 0)
+    assert door.bytes_per_row == {None: 1000}  # 4,000 bytes for 5 rows: 800 a row, less than 1,000
+
+
 def test_the_door_middleware_reads_content_length_and_admit_learns_from_it(clock):
     import asyncio
 
@@ -135,3 +205,12 @@ def test_the_door_middleware_reads_content_length_and_admit_learns_from_it(clock
     asyncio.run(post(b"30000", 3, b"Application/JSON; charset=utf-8"))  # JSON rows are learnt apart
     protobuf = {b"application/x-protobuf": 1000}
     assert seen == [protobuf, protobuf, protobuf, {**protobuf, b"application/json": 10000}]
+    assert door.at_door == 0
+
+    async def failing(scope, receive, send):
+        assert door.at_door == 4  # 4,000 bytes held as 4 rows while the body is read ...
+        raise ValueError("malformed body")
+
+    with pytest.raises(ValueError):
+        asyncio.run(Door(failing, {"/reward": door}, retry_after_s=1)({"type": "http", "method": "POST", "path": "/reward", "headers": [(b"content-type", b"application/x-protobuf"), (b"content-length", b"4000")]}, None, None))
+    assert door.at_door == 0  # ... and given back when the request ended without being admitted

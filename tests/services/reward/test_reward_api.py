@@ -321,6 +321,8 @@ def test_requests_beyond_the_admitted_rows_get_503_with_retry_after_at_the_door_
     with ServerThread(create_app(settings, encoders)) as running:
         with RewardClient(running.url) as client:
             client.wait_ready(30)
+        # One request served first, so the door knows how long a row takes.
+        assert httpx.post(f"{running.url}/reward", json=_good(), timeout=30).status_code == 200
         encoders.hold.clear()
         first: dict[str, int] = {}
         blocker = threading.Thread(target=lambda: first.update(status=httpx.post(f"{running.url}/reward", json=_good(), timeout=30).status_code))
@@ -331,6 +333,9 @@ def test_requests_beyond_the_admitted_rows_get_503_with_retry_after_at_the_door_
         refused.append(httpx.post(f"{running.url}/reward", content=b"\xff not protobuf", headers={"Content-Type": codec.PROTOBUF}, timeout=30))
         for response in refused:
             assert response.status_code == 503 and response.headers["retry-after"] == "2"
+            # The finer hint: when the 2 admitted rows drain, at the rate the first request had,
+            # at least 20 ms and never later than Retry-After.
+            assert 20 <= int(response.headers["retry-after-ms"]) <= 2000
             media = codec.media_type(response.headers["content-type"])
             assert "reward queue is full (2 rows admitted, limit 2" in codec.decode(response.content, common_pb2.Error, media)["message"]
         # Refused before any work: nothing but the first request's rows reached an encoder.
