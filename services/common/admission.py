@@ -65,16 +65,16 @@ class Admission:
     A request is admitted when nothing is in flight (so every size that passes validation can be
     served), or when its rows fit under ``max_rows`` and either the estimated time to drain
     everything admitted, itself included, stays within ``max_delay_s``, or all of it fits in
-    ``batching_rows``. Those are the rows a batcher needs to keep the model busy (one batch running,
-    one forming): a model slower than the bound still gets full batches, not one request at a time.
+    ``batch_rows`` (the rows of one model batch, which run together whatever their number): a model
+    slower than the bound still runs full batches instead of one request at a time.
     Used from the event loop only.
     """
 
-    def __init__(self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batching_rows: int = 0) -> None:
+    def __init__(self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batch_rows: int = 0) -> None:
         self.name = name
         self.max_rows = max_rows
         self.max_delay_s = max_delay_s
-        self.batching_rows = batching_rows
+        self.batch_rows = batch_rows
         self.in_flight = 0
         # Rows of requests let through the door whose bodies are still being read and decoded: without
         # them a burst of arrivals would all pass the door before the first one was counted.
@@ -124,7 +124,7 @@ class Admission:
         before a request has finished, as there is no estimate yet)."""
         ahead = self.in_flight + self.at_door
         total = ahead + rows
-        if not ahead or (total <= self.max_rows and (total <= self.batching_rows or self.predicted_s(rows) <= self.max_delay_s)):
+        if not ahead or (total <= self.max_rows and (total <= self.batch_rows or self.predicted_s(rows) <= self.max_delay_s)):
             return
         self._rejected.inc()
         reading = f" and ~{self.at_door} being read" if self.at_door else ""

@@ -27,7 +27,7 @@ class ServiceSettings(BaseSettings):
     # req/s with 0 against 651 with 5 ms, 8-row clients the same either way (bench/README.md).
     max_wait_ms: float = Field(0.0, ge=0, description="Longest wait for more rows after the first one of a batch arrives (0: run with what is queued; the rows that come meanwhile form the next batch).")
     queue_size: int = Field(1024, ge=1, description="Most rows admitted (being served) at once; a request that would exceed it gets 503 with Retry-After before any work. Also the most items of one request.")
-    max_delay_ms: float = Field(100.0, gt=0, description="Admission bound: a request whose rows would wait longer than this behind the rows already admitted (estimated from recent requests) gets 503 at once, with Retry-After-Ms saying when the work ahead should have drained. Rows that fill two batches (2 x max_batch) are always admitted, so a model slower than the bound still batches.")
+    max_delay_ms: float = Field(100.0, gt=0, description="Admission bound: a request whose rows would wait longer than this behind the rows already admitted (estimated from recent requests) gets 503 at once, with Retry-After-Ms saying when the work ahead should have drained. The rows one batch holds (max_batch) are always admitted, so a model slower than the bound still runs full batches.")
     max_body_bytes: int = Field(64 * 2**20, ge=1024, description="Largest request body; larger ones get 413.")
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds sent with 503 answers; a busy 503 also sends Retry-After-Ms, the time the work ahead should take to drain, never more than this.")
     flow_backend: str = Field("dis", description="dance.flow backend for in-process flow: dis or raft.")

@@ -61,18 +61,18 @@ def test_the_row_bound_and_a_failed_request_leave_the_estimate_alone(clock):
     assert door.row_seconds == pytest.approx(0.8 * 0.1 + 0.2 * (50.0 / 6))
 
 
-def test_rows_that_fill_two_batches_are_admitted_whatever_the_delay_bound(clock):
-    door = _door(max_delay_s=0.1, batching_rows=8)
+def test_the_rows_of_one_batch_are_admitted_whatever_the_delay_bound(clock):
+    door = _door(max_delay_s=0.1, batch_rows=8)
     with door.admit(2):
         clock[0] += 0.2  # 0.1 s a row: a slower model than the 0.1 s bound allows two rows of
     with door.admit(2):
-        # (2 + 6) x 0.1 = 0.8 s, 8 times the bound, but 8 rows are what two batches need ...
+        # (2 + 6) x 0.1 = 0.8 s, 8 times the bound, but 8 rows are what one batch holds ...
         with door.admit(6):
             # ... and one row more is not.
             with pytest.raises(QueueFull, match="~900 ms of work ahead of 1 more"):
                 door.check_door()
     with door.admit(1):
-        with pytest.raises(QueueFull):  # over the batching rows and the bound: (1 + 8) x 0.1 s
+        with pytest.raises(QueueFull):  # over a batch and the bound: (1 + 8) x 0.1 s
             with door.admit(8):
                 pass
 
