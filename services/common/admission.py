@@ -35,8 +35,15 @@ from services.common.batcher import QueueFull
 from services.common.errors import error_response
 from services.common.metrics import ServiceMetrics
 
-# Weight of the newest request in the running estimate of the seconds one row takes.
+# Weight of the newest request in the running estimate of the seconds one row takes, and in that
+# of its mean deviation (RFC 6298's RTTVAR weight, 1/4).
 EWMA_WEIGHT = 0.2
+DEVIATION_WEIGHT = 0.25
+# A request is admitted when it would finish within the bound even with rows this many mean
+# deviations slower than the mean, as TCP's retransmission timeout is the mean round trip plus 4
+# deviations: the bound then holds for most admitted requests, not for the typical one. With the
+# mean alone, admitted requests took 1.35x the bound at the p99 (bench.overload, 4x, 2 cores).
+DEVIATIONS = 2.0
 # Bounds of the Retry-After-Ms hint: no sooner than this (a retry costs the loop a parse and an
 # answer), and never later than the whole seconds of Retry-After.
 MIN_RETRY_S = 0.02
@@ -59,8 +66,9 @@ _PASSAGE: ContextVar[Passage | None] = ContextVar("passage", default=None)
 
 
 class Admission:
-    """Rows admitted and not yet answered, at most ``max_rows``, and a running estimate of how long
-    a row takes to drain (a finished request took ``elapsed`` for the rows ahead of it plus its own).
+    """Rows admitted and not yet answered, at most ``max_rows``, and running estimates of how long
+    a row takes to drain and of that time's mean deviation (a finished request took ``elapsed`` for
+    the rows ahead of it plus its own).
 
     A request is admitted when nothing is in flight (so every size that passes validation can be
     served), or when its rows fit under ``max_rows`` and either the estimated time to drain
@@ -80,13 +88,15 @@ class Admission:
         # them a burst of arrivals would all pass the door before the first one was counted.
         self.at_door = 0
         self.row_seconds = 0.0
+        self.row_deviation = 0.0
         # Per Content-Type, the most of any admitted request that came through the door.
         self.bytes_per_row: dict[bytes | None, float] = {}
         self._rejected, self._admitted = metrics.rejected.labels(name), metrics.admitted.labels(name)
 
     def predicted_s(self, rows: int) -> float:
-        """Seconds until everything admitted or let through the door drains, and ``rows`` more."""
-        return (self.in_flight + self.at_door + rows) * self.row_seconds
+        """Seconds until everything admitted or let through the door drains, and ``rows`` more, if
+        rows run DEVIATIONS mean deviations slower than the mean."""
+        return (self.in_flight + self.at_door + rows) * (self.row_seconds + DEVIATIONS * self.row_deviation)
 
     def door_rows(self, body_bytes: int | None, media: bytes | None = None) -> int:
         """Rows a body of ``body_bytes`` and Content-Type ``media`` holds at least, if it is like the
@@ -156,7 +166,11 @@ class Admission:
             self._admitted.set(self.in_flight)
             if completed:
                 sample = (time.monotonic() - started) / ahead
-                self.row_seconds = sample if self.row_seconds == 0.0 else (1 - EWMA_WEIGHT) * self.row_seconds + EWMA_WEIGHT * sample
+                if self.row_seconds == 0.0:
+                    self.row_seconds = sample
+                else:
+                    self.row_deviation = (1 - DEVIATION_WEIGHT) * self.row_deviation + DEVIATION_WEIGHT * abs(sample - self.row_seconds)
+                    self.row_seconds = (1 - EWMA_WEIGHT) * self.row_seconds + EWMA_WEIGHT * sample
 
 
 def busy_response(request: Request, exc: QueueFull, retry_after_s: int) -> Response:

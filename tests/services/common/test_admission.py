@@ -43,6 +43,9 @@ def test_the_delay_bound_refuses_what_would_wait_too_long(clock):
     # The second request: 0.4 s for the 4 rows ahead of it and its own = 0.1 s a row, weighted 0.2
     # into the estimate (the inner 15-row request took no time on this clock: 0 s a row).
     assert door.row_seconds == pytest.approx(0.8 * (0.8 * 0.05 + 0.2 * 0.0) + 0.2 * 0.1)
+    # Its mean deviation (RFC 6298's, weight 1/4), each sample against the mean before it: 0.0125
+    # after the 0 s sample, then 0.75 x 0.0125 + 0.25 x |0.1 - 0.04|.
+    assert door.row_deviation == pytest.approx(0.75 * 0.0125 + 0.25 * 0.06)
 
 
 def test_the_row_bound_and_a_failed_request_leave_the_estimate_alone(clock):
@@ -141,11 +144,13 @@ def test_the_door_counts_a_body_as_the_rows_its_bytes_held_in_admitted_requests(
         pass
     assert door.bytes_per_row == {None: 2000} and door.door_rows(8000) == 4
     door.check_door(None)
-    with door.admit(17):
-        # 17 in flight at 0.05 s a row (the 1-row request took no time: 0.8 x 0.05): a 2,000-byte
-        # body, 1 row, finishes at (17 + 1) x 0.04 = 0.72 s; a 12,000-byte one, 6 rows, at 0.92 s;
-        # a 14,000-byte one, 7 rows, at 0.96 s; an 18,000-byte one, 9 rows, at 1.04 s: refused.
-        assert door.row_seconds == pytest.approx(0.04)
+    with door.admit(8):
+        # The 1-row request took no time: 0.8 x 0.05 = 0.04 s a row, with a mean deviation of
+        # 0.25 x |0 - 0.05| = 0.0125, so a row is counted as 0.04 + 2 x 0.0125 = 0.065 s. With 8
+        # in flight a 2,000-byte body, 1 row, finishes at (8 + 1) x 0.065 = 0.585 s; a 12,000-byte
+        # one, 6 rows, at 0.91 s; a 14,000-byte one, 7 rows, at 0.975 s; an 18,000-byte one, 9
+        # rows, at 1.105 s: refused.
+        assert (door.row_seconds, door.row_deviation) == pytest.approx((0.04, 0.0125))
         for body in (2000, 12000, 14000):
             door.check_door(body)
         with pytest.raises(QueueFull, match="ahead of 9 more"):
