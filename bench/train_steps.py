@@ -1,6 +1,7 @@
 """CartPole PPO training speed in-process with `make demo`'s flags, and what threads buy.
 
     python -m bench.train_steps --out bench/results/train_steps.md
+    python -m bench.train_steps --services --variants 1x1 --out bench/results/train_steps_services.md
     python -m bench.train_steps --quick
 
 Each variant trains the demo's CartPole (8 envs in this process, rollouts of 2048 steps per env,
@@ -10,6 +11,8 @@ the last one with the PPO update after it: env steps per second of training as t
 counts them. Variants differ only in ``--torch-threads`` (the PPO learner) and
 ``--reward-threads`` (the reward model's ONNX runs and DIS pairs); they run one after another in
 this process, so their ratios compare like with like on a machine shared with other work.
+With ``--services`` the same training also runs through a reward service started on loopback
+(`RewardClient`, each frame sent once over POST /streams, as `train --reward-url` does).
 
 The report also gives the flow encoder's own in-process rate at batch 8 on one thread: machines
 of one kind differ by up to 3x, and that figure says which one a report came from.
@@ -28,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import (
+    ServiceProcess,
     WindowTiming,
     bench_main,
     ensure_model,
@@ -41,6 +45,7 @@ from bench.common import (
 )
 
 PROG = "python -m bench.train_steps"
+SERVICE = "the reward service (/streams)"
 REFERENCE_BATCH = 8
 
 
@@ -56,6 +61,7 @@ class TrainStepsConfig:
     rollouts: int = 2
     model_dir: str | None = None
     quick: bool = False
+    services: bool = False
 
 
 def flow_encoder_reference(model: Path) -> float:
@@ -73,8 +79,9 @@ def flow_encoder_reference(model: Path) -> float:
     return in_process_rate(work, WindowTiming()).rate
 
 
-def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int) -> float:
-    """Env steps/s of the last rollout plus its PPO update, for one variant."""
+def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int, reward_url: str | None = None) -> float:
+    """Env steps/s of the last rollout plus its PPO update, for one variant: the reward model in
+    this process, or, with ``reward_url``, the reward service there (frames sent over /streams)."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -83,7 +90,8 @@ def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path
 
     steps = config.n_envs * config.n_steps
     train_config = TrainConfig(
-        env="cartpole", music=str(music), store=str(out / "no-store"), reward_model=str(model), out=str(out), n_envs=config.n_envs,
+        env="cartpole", music=str(music), store=str(out / "no-store"), out=str(out), n_envs=config.n_envs,
+        **({"reward_url": reward_url} if reward_url else {"reward_model": str(model)}),
         vec_env="dummy", total_steps=steps * config.rollouts, ppo_n_steps=config.n_steps, batch_size=config.batch_size,
         frame_size=config.frame_size, seed=0, torch_threads=torch_threads, reward_threads=reward_threads,
     )
@@ -127,6 +135,11 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
         for torch_threads, reward_threads in config.variants:
             print(f"[train_steps] torch threads {torch_threads}, reward threads {reward_threads} ...", file=sys.stderr, flush=True)
             rates[(torch_threads, reward_threads)] = timed_training(config, music, model, folder / f"run-{torch_threads}-{reward_threads}", torch_threads, reward_threads)
+        if config.services:
+            print("[train_steps] torch threads 1, the reward service ...", file=sys.stderr, flush=True)
+            # The service as `make demo` starts it (its default threads) on the same cores.
+            with ServiceProcess("services.reward", {"model_dir": str(model)}, folder / "reward.log") as url:
+                rates[(1, SERVICE)] = timed_training(config, music, model, folder / "run-service", 1, 1, reward_url=url)
     torch.set_num_threads(threads_before)
     base = rates[config.variants[0]]
     rows = [(t, r, fmt(rate), fmt(rate / base, 2)) for (t, r), rate in rates.items()]
@@ -152,12 +165,13 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainStepsConfig, Path | Non
                         help="comma-separated TORCHxREWARD thread counts; the first is the baseline of the ratios (default 1x1,1x2,2x1,2x2)")
     parser.add_argument("--rollouts", type=int, default=defaults.rollouts, help="rollouts per variant; the last one is timed (default %(default)s)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
+    parser.add_argument("--services", action="store_true", help="also train through a reward service started on loopback (RewardClient, frames over POST /streams), torch threads 1")
     parser.add_argument("--quick", action="store_true", help="2 envs, rollouts of 64 steps: checks the bench runs, not a figure")
     parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")
     args = parser.parse_args(argv)
     if args.rollouts < 2:
         parser.error("--rollouts must be >= 2: the first one warms up")
-    config = TrainStepsConfig(variants=args.variants, rollouts=args.rollouts, model_dir=args.model_dir)
+    config = TrainStepsConfig(variants=args.variants, rollouts=args.rollouts, model_dir=args.model_dir, services=args.services)
     if args.quick:
         config = replace(config, n_envs=2, n_steps=64, batch_size=64, frame_size=32, quick=True)
     return config, args.out

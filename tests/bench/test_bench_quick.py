@@ -170,8 +170,8 @@ def model_dir(tmp_path_factory) -> Path:
     return out
 
 
-def _quick(module: str, model_dir: Path | None, out: Path) -> tuple[list[list[dict[str, str]]], dict]:
-    args = ["--quick", "--out", str(out)] + (["--model-dir", str(model_dir)] if model_dir else [])
+def _quick(module: str, model_dir: Path | None, out: Path, *extra: str) -> tuple[list[list[dict[str, str]]], dict]:
+    args = ["--quick", "--out", str(out), *extra] + (["--model-dir", str(model_dir)] if model_dir else [])
     done = _run(module, *args)
     assert done.returncode == 0, done.stderr[-3000:]
     text = out.read_text()
@@ -249,8 +249,8 @@ def test_env_steps_quick(model_dir, tmp_path):
 @pytest.mark.slow
 @pytest.mark.e2e
 def test_train_steps_quick(model_dir, tmp_path):
-    (rows,), record = _quick("bench.train_steps", model_dir, tmp_path / "train_steps.md")
-    assert [(r["torch threads"], r["reward threads"]) for r in rows] == [("1", "1"), ("1", "2"), ("2", "1"), ("2", "2")]
+    (rows,), record = _quick("bench.train_steps", model_dir, tmp_path / "train_steps.md", "--services")
+    assert [(r["torch threads"], r["reward threads"]) for r in rows] == [("1", "1"), ("1", "2"), ("2", "1"), ("2", "2"), ("1", "the reward service (/streams)")]
     base = _positive(rows[0]["env steps/s"])
     for row in rows:
         assert float(row["vs torch 1 / reward 1"]) == pytest.approx(_positive(row["env steps/s"]) / base, abs=0.01)
