@@ -23,6 +23,7 @@ spec:
           reward:
             model_dir: /models
             ort_intra_op_threads: 1
+            max_delay_ms: 1000
           flow:
             flow_backend: dis
           min_replicas: 1

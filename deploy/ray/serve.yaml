@@ -20,6 +20,10 @@ applications:
         model_dir: /models
         # One onnxruntime thread per operator: replicas share a machine's cores.
         ort_intra_op_threads: 1
+        # Load is Serve's autoscaler's to answer (more replicas); a replica refuses only past 1 s
+        # of queued work. The plain service's 100 ms sheds much of the traffic of the longer Ray
+        # path (proxy, handle) at its usual latency on small machines (bench.ray_serve).
+        max_delay_ms: 1000
       flow:
         flow_backend: dis
       # Autoscaling on requests in flight per reward replica, between these bounds. With GPUs each
