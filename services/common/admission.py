@@ -91,7 +91,7 @@ class Admission:
         self.row_deviation = 0.0
         # Per Content-Type, the most of any admitted request that came through the door.
         self.bytes_per_row: dict[bytes | None, float] = {}
-        self._rejected, self._admitted = metrics.rejected.labels(name), metrics.admitted.labels(name)
+        self._rejected, self._admitted, self._wait = metrics.rejected.labels(name), metrics.admitted.labels(name), metrics.admission_wait.labels(name)
 
     def predicted_s(self, rows: int) -> float:
         """Seconds until everything admitted or let through the door drains, and ``rows`` more, if
@@ -156,6 +156,7 @@ class Admission:
         ahead = self.in_flight + rows
         self.in_flight += rows
         self._admitted.set(self.in_flight)
+        self._wait.set(self.predicted_s(0))
         started = time.monotonic()
         completed = False
         try:
@@ -171,6 +172,7 @@ class Admission:
                 else:
                     self.row_deviation = (1 - DEVIATION_WEIGHT) * self.row_deviation + DEVIATION_WEIGHT * abs(sample - self.row_seconds)
                     self.row_seconds = (1 - EWMA_WEIGHT) * self.row_seconds + EWMA_WEIGHT * sample
+            self._wait.set(self.predicted_s(0))
 
 
 def busy_response(request: Request, exc: QueueFull, retry_after_s: int) -> Response:

@@ -33,6 +33,11 @@ class ServiceMetrics:
         self.pending = Gauge("flowdance_pending_items", "Items waiting in the batcher's queue.", ["model"], registry=r)
         self.rejected = Counter("flowdance_queue_rejections", "Jobs refused with 503 because the queue was full (model: a batcher, or an endpoint's admission).", ["model"], registry=r)
         self.admitted = Gauge("flowdance_admitted_items", "Rows admitted at the door and not yet answered.", ["model"], registry=r)
+        self.admission_wait = Gauge(
+            "flowdance_admission_wait_seconds",
+            "Estimated seconds for the rows admitted now to drain, at the mean row time plus 2 deviations: what the door compares with max_delay_ms, and the Retry-After-Ms of a refusal.",
+            ["model"], registry=r,
+        )
         self.cache_entries = Gauge("flowdance_cache_entries", "Entries held by a cache.", ["cache"], registry=r)
         self.cache_bytes = Gauge("flowdance_cache_bytes", "Bytes held by a cache (memory: array bytes; disk: file sizes).", ["cache"], registry=r)
         # process_cpu_seconds_total, resident memory, open files: what a request costs the machine.

@@ -85,14 +85,22 @@ def test_a_refusal_says_when_the_work_ahead_drains_in_retry_after_ms(clock):
 
     from services.common.admission import busy_response, retry_after_ms
 
-    door = _door(max_delay_s=0.1)
+    metrics = ServiceMetrics()
+    door = Admission("reward", max_rows=64, max_delay_s=0.1, metrics=metrics)
+
+    def shown() -> float | None:
+        return metrics.registry.get_sample_value("flowdance_admission_wait_seconds", {"model": "reward"})
+
     with door.admit(4):
         clock[0] += 0.1  # 0.025 s a row
     with door.admit(6):
         with pytest.raises(QueueFull) as refused:
             door.check_door(None)  # (6 + 1) x 0.025 = 0.175 s
-    # What is admitted (6 rows) drains in 6 x 0.025 = 0.15 s: the hint, not the refused one's own.
-    assert refused.value.retry_after_s == pytest.approx(0.15)
+        # What is admitted (6 rows) drains in 6 x 0.025 = 0.15 s: the hint, not the refused one's
+        # own, and what /metrics shows.
+        assert refused.value.retry_after_s == pytest.approx(0.15)
+        assert shown() == pytest.approx(0.15)
+    assert shown() == 0.0  # drained
     request = Request({"type": "http", "method": "POST", "path": "/reward", "headers": [], "query_string": b""})
     response = busy_response(request, refused.value, retry_after_s=1)
     assert response.status_code == 503
