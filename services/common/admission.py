@@ -34,6 +34,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from services.common.batcher import QueueFull
 from services.common.errors import error_response
 from services.common.metrics import ServiceMetrics
+from services.common.settings import ServiceSettings
 
 # Weight of the newest request in the running estimate of the seconds one row takes, and in that
 # of its mean deviation (RFC 6298's RTTVAR weight, 1/4).
@@ -78,6 +79,11 @@ class Admission:
     Used from the event loop only.
     """
 
+    @classmethod
+    def for_service(cls, name: str, settings: ServiceSettings, metrics: ServiceMetrics) -> Admission:
+        """The door of a service: ``queue_size`` rows, the ``max_delay_ms`` bound, ``max_batch`` rows always."""
+        return cls(name, max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics, batch_rows=settings.max_batch)
+
     def __init__(self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batch_rows: int = 0) -> None:
         self.name = name
         self.max_rows = max_rows
@@ -106,19 +112,20 @@ class Admission:
             return 1
         return max(1, int(body_bytes // per_row))
 
-    def check_door(self, body_bytes: int | None = None, media: bytes | None = None) -> None:
+    def check_door(self, body_bytes: int | None = None, media: bytes | None = None) -> Passage:
         """QueueFull when a request of ``body_bytes`` (its Content-Length) and Content-Type ``media``
         would be refused: called before the body is read and decoded, so that under overload a 503
         costs the service almost nothing and reaches the client at once, not after the decoding
-        that `admit` needs to count the rows. Remembers both for `admit`."""
-        _PASSAGE.set(Passage(self, media, body_bytes))
+        that `admit` needs to count the rows. Remembers both for `admit`, and returns the passage."""
+        passage = Passage(self, media, body_bytes)
+        _PASSAGE.set(passage)
         self._refuse_beyond_room(self.door_rows(body_bytes, media))
+        return passage
 
     def hold_at_door(self, body_bytes: int | None = None, media: bytes | None = None) -> Passage:
         """`check_door`, then holds the rows the door estimated until `admit` counts the real ones or
         `release` is called (the door's middleware calls it when the request ends)."""
-        self.check_door(body_bytes, media)
-        passage = _PASSAGE.get()
+        passage = self.check_door(body_bytes, media)
         passage.rows = self.door_rows(body_bytes, media)
         self.at_door += passage.rows
         return passage
@@ -148,11 +155,12 @@ class Admission:
     def admit(self, rows: int) -> Iterator[None]:
         """Holds ``rows`` for the block; QueueFull (answered 503 + Retry-After) when there is no room."""
         passage = _PASSAGE.get()
-        if passage is not None and passage.admission is self:
-            self.release(passage)  # its own estimate is not ahead of it
+        own = passage if passage is not None and passage.admission is self else None
+        if own is not None:
+            self.release(own)  # its own estimate is not ahead of it
         self._refuse_beyond_room(rows)
-        if passage is not None and passage.admission is self and passage.body_bytes and rows:
-            self.bytes_per_row[passage.media] = max(self.bytes_per_row.get(passage.media, 0.0), passage.body_bytes / rows)
+        if own is not None and own.body_bytes and rows:
+            self.bytes_per_row[own.media] = max(self.bytes_per_row.get(own.media, 0.0), own.body_bytes / rows)
         ahead = self.in_flight + rows
         self.in_flight += rows
         self._admitted.set(self.in_flight)

@@ -40,7 +40,7 @@ def create_app(settings: FlowSettings | None = None, estimator: FlowEstimator | 
         lifespan=lifespan,
         messages=[flow_pb2.FlowRequest, flow_pb2.FlowResponse],
     )
-    app.state.admission = Admission("flow", max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=app.state.metrics, batch_rows=settings.max_batch)
+    app.state.admission = Admission.for_service("flow", settings, app.state.metrics)
     app.state.doors["/flow"] = app.state.admission
     app.include_router(flow_router.router)
     return app

@@ -127,7 +127,7 @@ class RewardService:
         track_store), for a service whose flow and tracks live elsewhere (services.cluster)."""
         self.encoders = encoders
         self.settings = settings
-        self.admission = Admission("reward", max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics, batch_rows=settings.max_batch)
+        self.admission = Admission.for_service("reward", settings, metrics)
         # A batch waits for more rows only while other admitted requests could bring them.
         batching = {"max_batch": settings.max_batch, "max_wait_ms": settings.max_wait_ms, "queue_size": settings.queue_size, "upstream": self._admitted_rows}
         self.flow_encoder = MicroBatcher("flow_encoder", encoders.encode_flow, metrics=metrics, **batching)
