@@ -132,8 +132,11 @@ def server_env(case: Case) -> dict[str, str]:
 
 
 def server_settings(config: RewardLoadConfig, model_dir: Path, case: Case) -> dict[str, object]:
-    """Batching off: one request per execution (max_batch = its items, no waiting)."""
-    common = {"model_dir": str(model_dir), "flow_backend": "dis", "flow_options": {"preset": config.flow_preset}}
+    """Batching off: one request per execution (max_batch = its items, no waiting). Admission never
+    refuses here: this bench's clients do not retry, so a 503 would be an error in a figure of the
+    model path, and shedding is `bench.overload`'s to measure (at the services' 100 ms default the
+    batching-off variant at 16 clients was refused hundreds of times)."""
+    common = {"model_dir": str(model_dir), "flow_backend": "dis", "flow_options": {"preset": config.flow_preset}, "max_delay_ms": 600_000.0}
     if case.batching:
         return {**common, "max_batch": config.max_batch, "max_wait_ms": config.max_wait_ms}
     return {**common, "max_batch": case.items, "max_wait_ms": 0}
