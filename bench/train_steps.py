@@ -8,11 +8,13 @@ Each variant trains the demo's CartPole (8 envs in this process, rollouts of 204
 batches of 2048, 64 px frames, the reward model scored here: `clients.rl.train` with
 ``--vec-env dummy --reward-model``) from the same seed for ``--rollouts`` rollouts, and times
 the last one with the PPO update after it: env steps per second of training as the progress bar
-counts them. Variants differ only in ``--torch-threads`` (the PPO learner) and
-``--reward-threads`` (the reward model's ONNX runs and DIS pairs); they run one after another in
-this process, so their ratios compare like with like on a machine shared with other work.
+counts them. Variants differ only in ``--torch-threads`` (the PPO learner),
+``--reward-threads`` (the reward model's ONNX runs and DIS pairs) and ``--overlap-reward``
+(a step scored on a thread while the next one is made, or waited for); they run one after another
+in this process, so their ratios compare like with like on a machine shared with other work.
 With ``--services`` the same training also runs through a reward service started on loopback
-(`RewardClient`, each frame sent once over POST /streams, as `train --reward-url` does).
+(`RewardClient`, each frame sent once over POST /streams, as `train --reward-url` does), waiting
+for each reward and overlapped.
 
 The report also gives the flow encoder's own in-process rate at batch 8 on one thread: machines
 of one kind differ by up to 3x, and that figure says which one a report came from.
@@ -53,7 +55,7 @@ REFERENCE_BATCH = 8
 class TrainStepsConfig:
     """Everything that shapes a train_steps run; saved as <out>.json next to the report."""
 
-    variants: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (2, 1), (2, 2))
+    variants: tuple[tuple[int, int, bool], ...] = ((1, 1, False), (1, 1, True), (1, 2, False), (1, 2, True), (2, 2, True))
     n_envs: int = 8
     n_steps: int = 2048
     batch_size: int = 2048
@@ -79,7 +81,8 @@ def flow_encoder_reference(model: Path) -> float:
     return in_process_rate(work, WindowTiming()).rate
 
 
-def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int, reward_url: str | None = None) -> float:
+def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int, overlap: bool,
+                   reward_url: str | None = None) -> float:
     """Env steps/s of the last rollout plus its PPO update, for one variant: the reward model in
     this process, or, with ``reward_url``, the reward service there (frames sent over /streams)."""
     import torch
@@ -93,7 +96,7 @@ def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path
         env="cartpole", music=str(music), store=str(out / "no-store"), out=str(out), n_envs=config.n_envs,
         **({"reward_url": reward_url} if reward_url else {"reward_model": str(model)}),
         vec_env="dummy", total_steps=steps * config.rollouts, ppo_n_steps=config.n_steps, batch_size=config.batch_size,
-        frame_size=config.frame_size, seed=0, torch_threads=torch_threads, reward_threads=reward_threads,
+        frame_size=config.frame_size, seed=0, torch_threads=torch_threads, reward_threads=reward_threads, overlap_reward=overlap,
     )
     starts: list[float] = []
 
@@ -132,40 +135,52 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
         write_song(music, seconds=20.0)
         reference = flow_encoder_reference(model)
         rates = {}
-        for torch_threads, reward_threads in config.variants:
-            print(f"[train_steps] torch threads {torch_threads}, reward threads {reward_threads} ...", file=sys.stderr, flush=True)
-            rates[(torch_threads, reward_threads)] = timed_training(config, music, model, folder / f"run-{torch_threads}-{reward_threads}", torch_threads, reward_threads)
+        for torch_threads, reward_threads, overlap in config.variants:
+            print(f"[train_steps] torch threads {torch_threads}, reward threads {reward_threads}, overlap {overlap} ...", file=sys.stderr, flush=True)
+            run_dir = folder / f"run-{torch_threads}-{reward_threads}-{overlap}"
+            rates[(torch_threads, reward_threads, overlap)] = timed_training(config, music, model, run_dir, torch_threads, reward_threads, overlap)
         if config.services:
-            print("[train_steps] torch threads 1, the reward service ...", file=sys.stderr, flush=True)
             # The service as `make demo` starts it (its default threads) on the same cores.
             with ServiceProcess("services.reward", {"model_dir": str(model)}, folder / "reward.log") as url:
-                rates[(1, SERVICE)] = timed_training(config, music, model, folder / "run-service", 1, 1, reward_url=url)
+                for overlap in (False, True):
+                    print(f"[train_steps] torch threads 1, the reward service, overlap {overlap} ...", file=sys.stderr, flush=True)
+                    rates[(1, SERVICE, overlap)] = timed_training(config, music, model, folder / f"run-service-{overlap}", 1, 1, overlap, reward_url=url)
     torch.set_num_threads(threads_before)
     base = rates[config.variants[0]]
-    rows = [(t, r, fmt(rate), fmt(rate / base, 2)) for (t, r), rate in rates.items()]
-    table = markdown_table(["torch threads", "reward threads", "env steps/s", f"vs torch {config.variants[0][0]} / reward {config.variants[0][1]}"], rows)
+    rows = [(t, r, "overlapped" if o else "waited for", fmt(rate), fmt(rate / base, 2)) for (t, r, o), rate in rates.items()]
+    first = config.variants[0]
+    table = markdown_table(["torch threads", "reward threads", "each step's reward", "env steps/s",
+                            f"vs torch {first[0]} / reward {first[1]} / {'overlapped' if first[2] else 'waited for'}"], rows)
     reference_line = f"Flow encoder in this process, batch {REFERENCE_BATCH}, one thread: {reference:.0f} flows/s (the machine's reference figure).\n"
     write_report("\n".join([report_header("CartPole PPO training speed, in-process reward, the demo's flags", command, config, machine), reference_line, table]), out, config, machine, command)
 
 
-def _variants(text: str) -> tuple[tuple[int, int], ...]:
-    try:
-        pairs = tuple(tuple(int(x) for x in part.split("x")) for part in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected TORCHxREWARD pairs such as 1x1,2x2, got {text!r}") from None
-    if not pairs or any(len(p) != 2 or min(p) < 1 for p in pairs):
-        raise argparse.ArgumentTypeError(f"expected TORCHxREWARD pairs of positive thread counts such as 1x1,2x2, got {text!r}")
-    return pairs  # type: ignore[return-value]
+def _variants(text: str) -> tuple[tuple[int, int, bool], ...]:
+    """``TORCHxREWARD`` (each reward waited for) or ``TORCHxREWARDo`` (overlapped), comma-separated."""
+    usage = f"expected TORCHxREWARD thread counts, each >= 1, with an o after those whose rewards overlap the next step, such as 1x1,1x1o,2x2o; got {text!r}"
+    variants = []
+    for part in text.split(","):
+        part = part.strip()
+        overlap = part.endswith("o")
+        try:
+            counts = tuple(int(x) for x in part.removesuffix("o").split("x"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(usage) from None
+        if len(counts) != 2 or min(counts) < 1:
+            raise argparse.ArgumentTypeError(usage)
+        variants.append((*counts, overlap))
+    return tuple(variants)
 
 
 def parse_args(argv: Sequence[str] | None) -> tuple[TrainStepsConfig, Path | None]:
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     defaults = TrainStepsConfig()
     parser.add_argument("--variants", type=_variants, default=defaults.variants,
-                        help="comma-separated TORCHxREWARD thread counts; the first is the baseline of the ratios (default 1x1,1x2,2x1,2x2)")
+                        help="comma-separated TORCHxREWARD thread counts, with an o after those whose rewards are scored while the next step is made "
+                             "(--overlap-reward true); the first is the baseline of the ratios (default 1x1,1x1o,1x2,1x2o,2x2o)")
     parser.add_argument("--rollouts", type=int, default=defaults.rollouts, help="rollouts per variant; the last one is timed (default %(default)s)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
-    parser.add_argument("--services", action="store_true", help="also train through a reward service started on loopback (RewardClient, frames over POST /streams), torch threads 1")
+    parser.add_argument("--services", action="store_true", help="also train through a reward service started on loopback (RewardClient, frames over POST /streams), torch threads 1, each reward waited for and overlapped")
     parser.add_argument("--quick", action="store_true", help="2 envs, rollouts of 64 steps: checks the bench runs, not a figure")
     parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")
     args = parser.parse_args(argv)

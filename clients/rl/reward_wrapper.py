@@ -19,12 +19,14 @@ centre and ending the episode would pay whenever the similarities are negative.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
+from clients.rl.deferred_rewards import DeferredRewards
 from clients.rl.music_library import MusicLibrary
 from flowdance_client import FlowClient, FrameStreams, RewardClient, RewardScorer
 
@@ -79,16 +81,23 @@ class DanceRewardVecEnv(DancerVecEnv):
     float32. Each step's info gains ``dance``: ``{"similarity", "penalty", "reward_scale"}``.
     """
 
-    def __init__(self, venv: VecEnv, client: RewardScorer, library: MusicLibrary, flow_client: FlowClient | None = None, streams: bool = True):
+    def __init__(self, venv: VecEnv, client: RewardScorer, library: MusicLibrary, flow_client: FlowClient | None = None, streams: bool = True,
+                 overlap: bool = False):
         """``streams``: with a `RewardClient` (and no flow client), send each frame once over
-        POST /streams instead of frame pairs over POST /reward (half the bytes per step)."""
+        POST /streams instead of frame pairs over POST /reward (half the bytes per step).
+        ``overlap``: score each step on a worker thread while the next one is made, and answer it
+        with zero rewards (`clients.rl.deferred_rewards`: for PPO with `use_deferred_rewards`,
+        and instead of `VecMonitor`, whose episode returns would be the zeros)."""
         super().__init__(venv, library.embedding_dim)
         self.client = client
         self.flow_client = flow_client
         self.library = library
         self.streams = FrameStreams(client, venv.num_envs) if streams and isinstance(client, RewardClient) and flow_client is None else None
+        self.deferred = DeferredRewards(venv.num_envs, dance_reward) if overlap else None
 
     def reset(self) -> np.ndarray:
+        if self.deferred is not None:
+            self.deferred.wait()  # the streams' last frames change below
         states = self.venv.reset()
         infos = list(self.venv.reset_infos)
         self._remember_frames(infos)
@@ -99,17 +108,11 @@ class DanceRewardVecEnv(DancerVecEnv):
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         states, dones, infos, previous, frames = self._step_frame_pairs()
         track_ids, music_frames = [info["track_id"] for info in infos], [info["music_frame"] for info in infos]
-        if self.streams is not None:
-            similarity = np.asarray(self.streams.reward(frames, track_ids=track_ids, track_frames=music_frames).similarity, dtype=np.float64)
-        else:
-            similarity = self.similarity(np.stack([previous, frames], axis=1), track_ids, music_frames)
         scale = np.array([info["reward_scale"] for info in infos], dtype=np.float64)
         penalty = np.array([info["penalty"] for info in infos], dtype=np.float64)
-        rewards = dance_reward(similarity, scale, penalty)
 
         next_infos = list(infos)
         for i, done in enumerate(dones):
-            infos[i]["dance"] = {"similarity": float(similarity[i]), "penalty": float(penalty[i]), "reward_scale": float(scale[i])}
             if done:
                 # The VecEnv already reset env i: its next frame and music position are the new episode's.
                 next_infos[i] = self.venv.reset_infos[i]
@@ -117,10 +120,35 @@ class DanceRewardVecEnv(DancerVecEnv):
                     terminal_state = infos[i]["terminal_observation"][None]
                     infos[i]["terminal_observation"] = self._observe(terminal_state, [infos[i]])[0]
         self._remember_frames(next_infos)
-        if self.streams is not None and dones.any():
-            restarted = np.flatnonzero(dones)
-            self.streams.start(restarted, self._previous_frames[restarted])
+        restarted = np.flatnonzero(dones)
+        score = functools.partial(self._score, previous, frames, track_ids, music_frames, restarted, self._previous_frames[restarted])
+        if self.deferred is not None:
+            rewards = self.deferred.submit(score, scale, penalty, dones, infos)
+        else:
+            similarity = score()
+            rewards = dance_reward(similarity, scale, penalty)
+            for i, info in enumerate(infos):
+                info["dance"] = {"similarity": float(similarity[i]), "penalty": float(penalty[i]), "reward_scale": float(scale[i])}
         return self._observe(states, next_infos), rewards, dones, infos
+
+    def _score(self, previous: np.ndarray, frames: np.ndarray, track_ids: list[str], music_frames: list[int], restarted: np.ndarray,
+               restart_frames: np.ndarray) -> np.ndarray:
+        """The similarities ``(N,)`` of a step's frame pairs (previous, current), then, with frame
+        streams, the restarted envs' streams begun at their new episodes' first frames
+        ``restart_frames``: in that order, as the service must see them."""
+        if self.streams is None:
+            return self.similarity(np.stack([previous, frames], axis=1), track_ids, music_frames)
+        similarity = np.asarray(self.streams.reward(frames, track_ids=track_ids, track_frames=music_frames).similarity, dtype=np.float64)
+        if len(restarted):
+            self.streams.start(restarted, restart_frames)
+        return similarity
+
+    def close(self) -> None:
+        try:
+            if self.deferred is not None:
+                self.deferred.close()
+        finally:
+            super().close()
 
     def similarity(self, frame_pairs: np.ndarray, track_ids: list[str], music_frames: list[int]) -> np.ndarray:
         """One reward request: ``frame_pairs`` uint8 ``(N, 2, H, W, 3)`` → cosine similarity ``(N,)``."""

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from clients.rl.algorithms import ALGORITHM_CLASSES, algorithm_for
 from clients.rl.config import CONFIG_FILE, PRESETS, UR5E_RECOVERY_STARTS, ConfigError, TrainConfig, load_yaml, resolve_preset, service_api_key
+from clients.rl.deferred_rewards import use_deferred_rewards
 from clients.rl.envs import SHORT_NAMES, UR5E_ID, make_dance_env, resolve_env_id
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
 from clients.rl.local_reward import reward_scorer
@@ -108,9 +109,11 @@ def make_vec_env(config: TrainConfig, library: MusicLibrary, client: RewardScore
         env_options={"recovery_starts": config.recovery_starts} if config.recovery_starts else None,
     )
     try:
-        make().close()  # fail here, with a clear message, rather than inside a worker
+        probe = make()  # fail here, with a clear message, rather than inside a worker
     except (gym.error.Error, ValueError) as exc:
         raise TrainError(f"cannot make env {config.env!r}: {exc}") from exc
+    overlap = config.overlap_reward and algorithm_for(config, probe.action_space) == "ppo"
+    probe.close()
     vec_cls = SubprocVecEnv if config.vec_env == "subproc" and config.n_envs > 1 else DummyVecEnv
     venv = vec_cls([make] * config.n_envs)
     venv.seed(config.seed)
@@ -120,7 +123,18 @@ def make_vec_env(config: TrainConfig, library: MusicLibrary, client: RewardScore
         except (StoreError, ValueError) as exc:
             venv.close()
             raise TrainError(f"--reward l1-flow: {exc}") from exc
+    if overlap:  # the wrapper books the episode returns when they are scored (VecMonitor would see the placeholders)
+        return DanceRewardVecEnv(venv, client, library, flow_client=flow, overlap=True)
     return VecMonitor(DanceRewardVecEnv(venv, client, library, flow_client=flow))
+
+
+def take_deferred_rewards(model: BaseAlgorithm, venv: VecEnv) -> BaseAlgorithm:
+    """``model``, whose rollout buffer takes its rewards from ``venv``'s worker when the venv
+    scores them there (``overlap_reward``); unchanged otherwise."""
+    deferred = getattr(venv, "deferred", None)
+    if deferred is not None:
+        use_deferred_rewards(model, deferred)
+    return model
 
 
 def make_model(config: TrainConfig, venv: VecEnv, algo: str) -> BaseAlgorithm:
@@ -144,9 +158,10 @@ def make_model(config: TrainConfig, venv: VecEnv, algo: str) -> BaseAlgorithm:
                              train_freq=config.sac_train_freq, gradient_steps=config.sac_gradient_steps)
     arguments = {**common, **own, **config.hyperparams}
     try:
-        return cls(**arguments)
+        model = cls(**arguments)
     except TypeError as exc:
         raise ConfigError(f"--hyperparams: {cls.__name__} does not take them as given ({exc})") from exc
+    return take_deferred_rewards(model, venv)
 
 
 def latest_checkpoint(out: Path) -> Path | None:
@@ -166,7 +181,8 @@ class DanceProgress(BaseCallback):
     def __init__(self, total_steps: int):
         super().__init__()
         self.total_steps = total_steps
-        self.recent = {key: deque(maxlen=RECENT) for key in ("similarity", "penalty", "reward_scale", "distance")}
+        # The info dicts themselves: with overlap_reward a step's ``dance`` is filled in a step later.
+        self.recent: deque[dict[str, float]] = deque(maxlen=RECENT)
         self._bar: tqdm | None = None
         self._start = 0.0
 
@@ -175,19 +191,21 @@ class DanceProgress(BaseCallback):
         self._start = time.monotonic()
 
     def _on_step(self) -> bool:
-        for info in self.locals["infos"]:
-            for key, value in info.get("dance", info.get("l1_flow", {})).items():
-                if key in self.recent:
-                    self.recent[key].append(value)
+        self.recent.extend(info.get("dance", info.get("l1_flow", {})) for info in self.locals["infos"])
         self._bar.update(self.training_env.num_envs)
-        if self.n_calls % 50 == 0 and self.recent["similarity"]:
-            self._bar.set_postfix(similarity=f"{np.mean(self.recent['similarity']):.3f}", refresh=False)
+        if self.n_calls % 50 == 0 and (similarity := self.mean("similarity")) is not None:
+            self._bar.set_postfix(similarity=f"{similarity:.3f}", refresh=False)
         return True
 
+    def mean(self, key: str) -> float | None:
+        """Mean of ``key`` over the recent steps that have it (None if none has)."""
+        values = [parts[key] for parts in self.recent if key in parts]
+        return float(np.mean(values)) if values else None
+
     def _on_rollout_end(self) -> None:
-        for key, values in self.recent.items():
-            if values:
-                self.logger.record(f"dance/{key}", float(np.mean(values)))
+        for key in ("similarity", "penalty", "reward_scale", "distance"):
+            if (value := self.mean(key)) is not None:
+                self.logger.record(f"dance/{key}", value)
 
     def _on_training_end(self) -> None:
         self._bar.close()
@@ -255,7 +273,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         venv = make_vec_env(config, library, client, flow)
         algo = algorithm_for(config, venv.action_space)
         if checkpoint is not None:
-            model = ALGORITHM_CLASSES[algo].load(checkpoint, env=venv, device=config.device, tensorboard_log=str(out / "tb"))
+            model = take_deferred_rewards(ALGORITHM_CLASSES[algo].load(checkpoint, env=venv, device=config.device, tensorboard_log=str(out / "tb")), venv)
             buffer = checkpoint.with_name(checkpoint.name.replace("model_", "model_replay_buffer_").replace(".zip", ".pkl"))
             if algo == "sac" and buffer.is_file():
                 model.load_replay_buffer(buffer)
