@@ -134,20 +134,20 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
         music.mkdir()
         write_song(music, seconds=20.0)
         reference = flow_encoder_reference(model)
-        rates = {}
+        rates: list[tuple[tuple[int, int | str, bool], float]] = []  # a list: a variant given twice is run and shown twice
         for torch_threads, reward_threads, overlap in config.variants:
             print(f"[train_steps] torch threads {torch_threads}, reward threads {reward_threads}, overlap {overlap} ...", file=sys.stderr, flush=True)
-            run_dir = folder / f"run-{torch_threads}-{reward_threads}-{overlap}"
-            rates[(torch_threads, reward_threads, overlap)] = timed_training(config, music, model, run_dir, torch_threads, reward_threads, overlap)
+            run_dir = folder / f"run-{len(rates)}"
+            rates.append(((torch_threads, reward_threads, overlap), timed_training(config, music, model, run_dir, torch_threads, reward_threads, overlap)))
         if config.services:
             # The service as `make demo` starts it (its default threads) on the same cores.
             with ServiceProcess("services.reward", {"model_dir": str(model)}, folder / "reward.log") as url:
                 for overlap in (False, True):
                     print(f"[train_steps] torch threads 1, the reward service, overlap {overlap} ...", file=sys.stderr, flush=True)
-                    rates[(1, SERVICE, overlap)] = timed_training(config, music, model, folder / f"run-service-{overlap}", 1, 1, overlap, reward_url=url)
+                    rates.append(((1, SERVICE, overlap), timed_training(config, music, model, folder / f"run-service-{overlap}", 1, 1, overlap, reward_url=url)))
     torch.set_num_threads(threads_before)
-    base = rates[config.variants[0]]
-    rows = [(t, r, "overlapped" if o else "waited for", fmt(rate), fmt(rate / base, 2)) for (t, r, o), rate in rates.items()]
+    base = rates[0][1]
+    rows = [(t, r, "overlapped" if o else "waited for", fmt(rate), fmt(rate / base, 2)) for (t, r, o), rate in rates]
     first = config.variants[0]
     table = markdown_table(["torch threads", "reward threads", "each step's reward", "env steps/s",
                             f"vs torch {first[0]} / reward {first[1]} / {'overlapped' if first[2] else 'waited for'}"], rows)

@@ -101,7 +101,7 @@ class TrainConfig:
     torch_threads: int = field(default=1, metadata=_help("torch CPU threads of the learner"))
     reward_threads: int = field(default=1, metadata=_help("with --reward-model: threads of its ONNX runs and of the DIS flow of a step's frame pairs (with --vec-env dummy on an otherwise idle machine, its number of cores)"))
     device: str = field(default="auto", metadata=_help("torch device of the learner: auto, cpu or cuda"))
-    overlap_reward: bool = field(default=True, metadata=_help("PPO: score each step's frames on a thread while the policy and the simulators make the next step (PPO needs the rewards only when a rollout ends; the same rewards, the same training); false waits for each step's reward. SAC always waits: it learns from each step as it comes"))
+    overlap_reward: bool = field(default=True, metadata=_help("PPO: score each step's frames on a thread while the policy and the simulators make the next step (PPO needs the rewards only when a rollout ends: the same rewards, the same training, bit for bit); false waits for each step's reward. SAC always waits: it learns from each step as it comes"))
 
     def __post_init__(self) -> None:
         self.validate()
