@@ -60,10 +60,12 @@ class GatedScorer(LocalRewardModel):
     def __init__(self, model_dir):
         super().__init__(model_dir)
         self.gate = threading.Event()
+        self.entered = threading.Event()
         self.threads: list[str] = []
 
     def reward(self, **kwargs):
         self.threads.append(threading.current_thread().name)
+        self.entered.set()
         assert self.gate.wait(timeout=60)
         return super().reward(**kwargs)
 
@@ -93,7 +95,7 @@ def test_a_step_returns_before_its_reward_is_scored_and_the_rewards_match_waitin
     obs, rewards, dones, infos = overlapped.step(actions[0])
     # Step 0 is back while its scoring waits at the gate, on the worker thread.
     assert np.array_equal(rewards, np.zeros(N_ENVS, dtype=np.float32)) and infos[0]["dance"] == {}
-    assert scorer.threads == ["dance-reward_0"]
+    assert scorer.entered.wait(timeout=60) and scorer.threads == ["dance-reward_0"]
     np.testing.assert_array_equal(obs, expected[0][0])
     scorer.gate.set()
     got = [(obs, rewards, dones, infos)] + [overlapped.step(a) for a in actions[1:]]

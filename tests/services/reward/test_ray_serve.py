@@ -31,7 +31,8 @@ SERVE_CONFIG = Path(__file__).resolve().parents[3] / "deploy" / "ray" / "serve.y
 # Serve's autoscaler hears of ongoing requests every 10 s by default; 1 s keeps the test short.
 FAST_METRICS = {"RAY_SERVE_HANDLE_AUTOSCALING_METRIC_PUSH_INTERVAL_S": "1", "RAY_SERVE_REPLICA_AUTOSCALING_METRIC_PUSH_INTERVAL_S": "1"}
 CLIENTS = 16
-SCALE_TIMEOUT_S = 90.0
+# A replica that starts while 8 clients load both cores took over 90 s on a machine 3x slower than usual.
+SCALE_TIMEOUT_S = 240.0
 
 pytestmark = pytest.mark.timeout(600)
 
