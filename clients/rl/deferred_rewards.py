@@ -105,10 +105,11 @@ class DeferredRewards:
         self.collect()
 
     def close(self) -> None:
-        try:
-            self.wait()
-        finally:
-            self._worker.shutdown(wait=True)
+        """Stops the worker without waiting for a step still being scored: once the envs close its
+        reward is not needed, and a request retrying against a service that is down must not hold
+        up Ctrl-C for its whole retry deadline."""
+        self._scoring = None
+        self._worker.shutdown(wait=False, cancel_futures=True)
 
 
 class DeferredRewardRolloutBuffer(RolloutBuffer):

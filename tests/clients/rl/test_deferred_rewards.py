@@ -89,6 +89,7 @@ def test_a_step_returns_before_its_reward_is_scored_and_the_rewards_match_waitin
     waiting.close()
 
     scorer.gate.clear()
+    scorer.entered.clear()  # the waiting run entered it too
     scorer.threads.clear()
     overlapped = DanceRewardVecEnv(make_venv(library), scorer, library, overlap=True)
     overlapped.reset()
@@ -152,3 +153,16 @@ def test_the_buffer_adds_the_scored_rewards_and_refuses_a_rollout_they_do_not_fi
     rewards.close()
     with pytest.raises(ValueError, match="SAC learns from each step"):
         use_deferred_rewards(SAC("MlpPolicy", "Pendulum-v1", buffer_size=10, seed=0), DeferredRewards(1, dance_reward))
+
+
+def test_closing_does_not_wait_for_a_step_still_being_scored(model_dir, music_dir):
+    # As when Ctrl-C stops a run whose reward request is retrying against a service that is down.
+    scorer = GatedScorer(model_dir)
+    library = MusicLibrary.register(scorer, audio_files(music_dir), progress=False)
+    venv = DanceRewardVecEnv(make_venv(library), scorer, library, overlap=True)
+    venv.reset()
+    venv.step(np.array([0, 1]))
+    assert scorer.entered.wait(timeout=60)
+    venv.close()  # returns with the scoring still held at the gate
+    assert not scorer.gate.is_set()
+    scorer.gate.set()
