@@ -26,6 +26,7 @@ from flowdance_client.clients import RETRY_DEADLINE_S
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.settings import RewardSettings
+from tests.services.reward.support import metric
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -73,11 +74,6 @@ def _wait_until_admitted(url: str, rows: int, timeout: float = 30.0) -> None:
     raise AssertionError(f"{rows} rows were never admitted")
 
 
-def _refusals(url: str) -> float:
-    match = re.search(r'^flowdance_queue_rejections_total\{model="reward"\} (\S+)$', httpx.get(f"{url}/metrics").text, flags=re.M)
-    return float(match.group(1)) if match else 0.0
-
-
 def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
     encoders = HeldEncoders(model_dir, intra_op_threads=1)
     settings = RewardSettings(model_dir=model_dir, max_batch=1, queue_size=1, max_wait_ms=0.0, retry_after_s=2, log_level="warning")
@@ -106,11 +102,14 @@ def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
                 results[1] = client.reward(flows=inputs(1)[0], windows=inputs(1)[1]).similarity
                 elapsed[1] = time.monotonic() - started
 
-        refused = _refusals(server.url)
+        def refusals() -> float:
+            return metric(server.url, "flowdance_queue_rejections_total", model="reward")
+
+        refused = refusals()
         waiter = threading.Thread(target=patient)
         waiter.start()
         deadline = time.monotonic() + 30
-        while _refusals(server.url) == refused and time.monotonic() < deadline:  # its first try was refused (not a fixed sleep: slow machines)
+        while refusals() == refused and time.monotonic() < deadline:  # its first try was refused (not a fixed sleep: slow machines)
             time.sleep(0.02)
         encoders.hold.set()
         waiter.join()

@@ -1,9 +1,12 @@
-"""What the reward service's API tests share: settings for an app under test, and the app served."""
+"""What the reward service's API tests share: settings for an app under test, the app served, and its /metrics read."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from contextlib import contextmanager
+
+import httpx
 
 from flowdance_client import RewardClient
 from services.common.server import ServerThread
@@ -27,3 +30,12 @@ def ready_server(settings: RewardSettings) -> Iterator[ServerThread]:
         with RewardClient(running.url) as client:
             client.wait_ready(60)
         yield running
+
+
+def metric(url: str, name: str, **labels: str) -> float:
+    """The value of the Prometheus sample ``name{labels}`` in ``url``'s /metrics, 0 when absent."""
+    text = httpx.get(f"{url}/metrics").text
+    selector = ",".join(f'{k}="{v}"' for k, v in labels.items())
+    pattern = rf"^{re.escape(name)}\{{{re.escape(selector)}\}} ([0-9.e+-]+)$" if labels else rf"^{re.escape(name)} ([0-9.e+-]+)$"
+    match = re.search(pattern, text, re.MULTILINE)
+    return float(match.group(1)) if match else 0.0

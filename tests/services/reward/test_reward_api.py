@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 import threading
 import time
 
@@ -20,7 +19,7 @@ from flowdance_client import RewardClient, ServiceError, codec
 from flowdance_client.proto import common_pb2, reward_pb2
 from services.common.server import ServerThread
 from services.reward.app import create_app
-from tests.services.reward.support import BODY_LIMIT, ready_server, settings_for
+from tests.services.reward.support import BODY_LIMIT, metric, ready_server, settings_for
 
 TOLERANCE = 1e-5
 
@@ -35,14 +34,6 @@ def server(model_dir):
 def track(server, wav):
     with RewardClient(server.url) as client:
         return client.register_track(wav)
-
-
-def metric(url: str, name: str, **labels: str) -> float:
-    text = httpx.get(f"{url}/metrics").text
-    selector = ",".join(f'{k}="{v}"' for k, v in labels.items())
-    pattern = rf"^{re.escape(name)}\{{{re.escape(selector)}\}} ([0-9.e+-]+)$" if labels else rf"^{re.escape(name)} ([0-9.e+-]+)$"
-    match = re.search(pattern, text, re.MULTILINE)
-    return float(match.group(1)) if match else 0.0
 
 
 def expected_from_frames(reference, frames: np.ndarray, windows: np.ndarray) -> np.ndarray:
