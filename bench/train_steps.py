@@ -8,9 +8,10 @@ Each variant trains the demo's CartPole (8 envs in this process, rollouts of 204
 batches of 2048, 64 px frames, the reward model scored here: `clients.rl.train` with
 ``--vec-env dummy --reward-model``) from the same seed for ``--rollouts`` rollouts, and times
 the last one with the PPO update after it: env steps per second of training as the progress bar
-counts them. Variants differ only in ``--torch-threads`` (the PPO learner),
-``--reward-threads`` (the reward model's ONNX runs and DIS pairs) and ``--overlap-reward``
-(a step scored on a thread while the next one is made, or waited for); they run one after another
+counts them. Variants differ only in ``--torch-threads`` (the PPO learner while it collects a
+rollout), ``--update-threads`` (its update after the rollout; 0: every core), ``--reward-threads``
+(the reward model's ONNX runs and DIS pairs) and ``--overlap-reward`` (a step scored on threads
+while the next one is made, or waited for); they run one after another
 in this process, so their ratios compare like with like on a machine shared with other work.
 With ``--services`` the same training also runs through a reward service started on loopback
 (`RewardClient`, each frame sent once over POST /streams, as `train --reward-url` does), waiting
@@ -55,7 +56,8 @@ REFERENCE_BATCH = 8
 class TrainStepsConfig:
     """Everything that shapes a train_steps run; saved as <out>.json next to the report."""
 
-    variants: tuple[tuple[int, int, bool], ...] = ((1, 1, False), (1, 1, True), (1, 2, False), (1, 2, True), (2, 2, True))
+    # (torch threads, reward threads, overlap, update threads; 0: every core)
+    variants: tuple[tuple[int, int, bool, int], ...] = ((1, 1, False, 1), (1, 1, True, 1), (1, 1, False, 0), (1, 1, True, 0), (1, 2, True, 0))
     n_envs: int = 8
     n_steps: int = 2048
     batch_size: int = 2048
@@ -82,14 +84,14 @@ def flow_encoder_reference(model: Path) -> float:
 
 
 def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int, overlap: bool,
-                   reward_url: str | None = None) -> float:
+                   update: int = 0, reward_url: str | None = None) -> float:
     """Env steps/s of the last rollout plus its PPO update, for one variant: the reward model in
     this process, or, with ``reward_url``, the reward service there (frames sent over /streams)."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
     from clients.rl.config import TrainConfig
-    from clients.rl.train import connect, load_library, make_model, make_vec_env
+    from clients.rl.train import UpdateThreads, connect, load_library, make_model, make_vec_env, update_threads
 
     steps = config.n_envs * config.n_steps
     train_config = TrainConfig(
@@ -97,6 +99,7 @@ def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path
         **({"reward_url": reward_url} if reward_url else {"reward_model": str(model)}),
         vec_env="dummy", total_steps=steps * config.rollouts, ppo_n_steps=config.n_steps, batch_size=config.batch_size,
         frame_size=config.frame_size, seed=0, torch_threads=torch_threads, reward_threads=reward_threads, overlap_reward=overlap,
+        update_threads=update,
     )
     starts: list[float] = []
 
@@ -114,7 +117,7 @@ def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path
         venv = make_vec_env(train_config, library, client, None)
         try:
             learner = make_model(train_config, venv, "ppo")
-            learner.learn(total_timesteps=train_config.total_steps, callback=RolloutClock())
+            learner.learn(total_timesteps=train_config.total_steps, callback=[RolloutClock(), UpdateThreads(torch_threads, update_threads(train_config))])
             return steps / (time.perf_counter() - starts[-1])
         finally:
             venv.close()
@@ -125,6 +128,8 @@ def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path
 def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
     import torch
 
+    from clients.rl.train import usable_cores
+
     machine = machine_info()
     threads_before = torch.get_num_threads()
     with tempfile.TemporaryDirectory(prefix="flowdance-train-steps-") as work:
@@ -134,41 +139,51 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
         music.mkdir()
         write_song(music, seconds=20.0)
         reference = flow_encoder_reference(model)
-        rates: list[tuple[tuple[int, int | str, bool], float]] = []  # a list: a variant given twice is run and shown twice
-        for torch_threads, reward_threads, overlap in config.variants:
-            print(f"[train_steps] torch threads {torch_threads}, reward threads {reward_threads}, overlap {overlap} ...", file=sys.stderr, flush=True)
+        rates: list[tuple[tuple[int, int | str, bool, int], float]] = []  # a list: a variant given twice is run and shown twice
+        for torch_threads, reward_threads, overlap, update in config.variants:
+            print(f"[train_steps] torch threads {torch_threads}, update threads {update or 'all'}, reward threads {reward_threads}, overlap {overlap} ...",
+                  file=sys.stderr, flush=True)
             run_dir = folder / f"run-{len(rates)}"
-            rates.append(((torch_threads, reward_threads, overlap), timed_training(config, music, model, run_dir, torch_threads, reward_threads, overlap)))
+            rates.append(((torch_threads, reward_threads, overlap, update), timed_training(config, music, model, run_dir, torch_threads, reward_threads, overlap, update)))
         if config.services:
             # The service as `make demo` starts it (its default threads) on the same cores.
             with ServiceProcess("services.reward", {"model_dir": str(model)}, folder / "reward.log") as url:
                 for overlap in (False, True):
                     print(f"[train_steps] torch threads 1, the reward service, overlap {overlap} ...", file=sys.stderr, flush=True)
-                    rates.append(((1, SERVICE, overlap), timed_training(config, music, model, folder / f"run-service-{overlap}", 1, 1, overlap, reward_url=url)))
+                    rates.append(((1, SERVICE, overlap, 0), timed_training(config, music, model, folder / f"run-service-{overlap}", 1, 1, overlap, reward_url=url)))
     torch.set_num_threads(threads_before)
     base = rates[0][1]
-    rows = [(t, r, "overlapped" if o else "waited for", fmt(rate), fmt(rate / base, 2)) for (t, r, o), rate in rates]
+    cores = usable_cores()
+    rows = [(t, u or f"{cores} (all)", r, "overlapped" if o else "waited for", fmt(rate), fmt(rate / base, 2)) for (t, r, o, u), rate in rates]
     first = config.variants[0]
-    table = markdown_table(["torch threads", "reward threads", "each step's reward", "env steps/s",
-                            f"vs torch {first[0]} / reward {first[1]} / {'overlapped' if first[2] else 'waited for'}"], rows)
+    table = markdown_table(["torch threads", "update threads", "reward threads", "each step's reward", "env steps/s",
+                            f"vs {_variant_name(first)}"], rows)
     reference_line = f"Flow encoder in this process, batch {REFERENCE_BATCH}, one thread: {reference:.0f} flows/s (the machine's reference figure).\n"
     write_report("\n".join([report_header("CartPole PPO training speed, in-process reward, the demo's flags", command, config, machine), reference_line, table]), out, config, machine, command)
 
 
-def _variants(text: str) -> tuple[tuple[int, int, bool], ...]:
-    """``TORCHxREWARD`` (each reward waited for) or ``TORCHxREWARDo`` (overlapped), comma-separated."""
-    usage = f"expected TORCHxREWARD thread counts, each >= 1, with an o after those whose rewards overlap the next step, such as 1x1,1x1o,2x2o; got {text!r}"
+def _variant_name(variant: tuple[int, int, bool, int]) -> str:
+    torch_threads, reward_threads, overlap, update = variant
+    return f"torch {torch_threads} / update {update or 'all'} / reward {reward_threads} / {'overlapped' if overlap else 'waited for'}"
+
+
+def _variants(text: str) -> tuple[tuple[int, int, bool, int], ...]:
+    """``TORCHxREWARD`` (each reward waited for) or ``TORCHxREWARDo`` (overlapped), each with an
+    optional ``/UPDATE`` (the update's torch threads; none: every core), comma-separated."""
+    usage = ("expected TORCHxREWARD thread counts, each >= 1, with an o after those whose rewards overlap the next step "
+             f"and an optional /UPDATE thread count, such as 1x1/1,1x1o,2x2o/2; got {text!r}")
     variants = []
     for part in text.split(","):
-        part = part.strip()
+        part, _, update = part.strip().partition("/")
         overlap = part.endswith("o")
         try:
             counts = tuple(int(x) for x in part.removesuffix("o").split("x"))
+            update_count = int(update) if update else 0
         except ValueError:
             raise argparse.ArgumentTypeError(usage) from None
-        if len(counts) != 2 or min(counts) < 1:
+        if len(counts) != 2 or min(counts) < 1 or (update and update_count < 1):
             raise argparse.ArgumentTypeError(usage)
-        variants.append((*counts, overlap))
+        variants.append((*counts, overlap, update_count))
     return tuple(variants)
 
 
@@ -177,7 +192,8 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainStepsConfig, Path | Non
     defaults = TrainStepsConfig()
     parser.add_argument("--variants", type=_variants, default=defaults.variants,
                         help="comma-separated TORCHxREWARD thread counts, with an o after those whose rewards are scored while the next step is made "
-                             "(--overlap-reward true); the first is the baseline of the ratios (default 1x1,1x1o,1x2,1x2o,2x2o)")
+                             "(--overlap-reward true) and an optional /UPDATE, the torch threads of PPO's update (--update-threads; none: every core); "
+                             "the first is the baseline of the ratios (default 1x1/1,1x1o/1,1x1,1x1o,1x2o)")
     parser.add_argument("--rollouts", type=int, default=defaults.rollouts, help="rollouts per variant; the last one is timed (default %(default)s)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
     parser.add_argument("--services", action="store_true", help="also train through a reward service started on loopback (RewardClient, frames over POST /streams), torch threads 1, each reward waited for and overlapped")

@@ -98,7 +98,8 @@ class TrainConfig:
     recovery_starts: float = field(default=0.0, metadata=_help(f"UR5e: fraction of training episodes that start with a link below the base, so that the policy learns to climb out of the penalty (default {UR5E_RECOVERY_STARTS} for the UR5e, 0 for other agents; validation, evaluate and dance always start standing)"))
     save_replay_buffer: bool = field(default=False, metadata=_help("SAC: save the replay buffer with the checkpoints (only the newest is kept; the whole buffer's size, 1.3 GB at 300k, 13 GB at 3M) so that --resume continues exactly; without it a resumed run refills the buffer"))
     hyperparams: dict[str, Any] = field(default_factory=dict, metadata=_help("other arguments of the SB3 algorithm, as RL Zoo takes them: --hyperparams ent_coef:0.01 gae_lambda:0.9 (values read as YAML); they win over the fields above"))
-    torch_threads: int = field(default=1, metadata=_help("torch CPU threads of the learner"))
+    torch_threads: int = field(default=1, metadata=_help("torch CPU threads of the learner (PPO: while it collects a rollout, beside the simulators and the reward)"))
+    update_threads: int = field(default=0, metadata=_help("PPO: torch CPU threads of the update after each rollout, when nothing else runs (0: every core this process may use)"))
     reward_threads: int = field(default=1, metadata=_help("with --reward-model: threads of its ONNX runs and of the DIS flow of a step's frame pairs (with --vec-env dummy on an otherwise idle machine, its number of cores)"))
     device: str = field(default="auto", metadata=_help("torch device of the learner: auto, cpu or cuda"))
     overlap_reward: bool = field(default=True, metadata=_help("PPO: score each step's frames on a thread while the policy and the simulators make the next step (PPO needs the rewards only when a rollout ends: the same rewards, the same training, bit for bit); false waits for each step's reward. SAC always waits: it learns from each step as it comes"))
@@ -127,6 +128,8 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.update_threads < 0:
+            raise ConfigError(f"update_threads must be >= 0 (0: every core), got {self.update_threads}")
         if self.validate_every < 0 or self.validate_songs < 1 or not self.validate_seconds > 0:
             raise ConfigError("validate_every must be >= 0, validate_songs >= 1 and validate_seconds > 0, got "
                               f"{self.validate_every}, {self.validate_songs} and {self.validate_seconds}")

@@ -6,8 +6,12 @@ step's scoring (DIS flow and the encoders in this process, or the request to the
 to one worker thread, answers the step with zero rewards, and `DeferredRewardRolloutBuffer` adds
 the scored rewards to its own before computing returns. The flow, ONNX and HTTP work release the
 GIL, so on two cores the scoring of step t runs beside the policy's forward pass and the
-simulators of step t+1. At most one step is scored ahead: the next step waits for it, so frames
-never pile up and a scoring error surfaces one step late, not a rollout late.
+simulators of step t+1.
+
+A scoring may come in stages (the frames' flow, then the reward of the flows), each on its own
+worker thread, so that the flow of step t+1 runs beside the encoders of step t: one step in each
+stage, no more. The next step waits for a free stage, so frames never pile up, and a scoring error
+surfaces as many steps late as there are stages (one or two), not a rollout late.
 
 Everything PPO does with a step's reward at step time is additive, so adding the scored reward
 later gives the buffer PPO would have had: the timeout bootstrap (``reward += gamma * V(terminal
@@ -22,7 +26,8 @@ Off-policy learners (SAC) learn from each transition as it is stored, so they al
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -47,43 +52,62 @@ class _Step:
 
 
 class DeferredRewards:
-    """The steps of ``n_envs`` envs whose rewards are being scored on one worker thread, in step order.
+    """The steps of ``n_envs`` envs whose rewards are being scored on worker threads, in step order.
 
-    `submit` hands a step's scoring to the worker (after the previous step's is done) and returns
-    its placeholder rewards; `collect` returns every step's rewards since the last `collect` or
-    `discard`, ``(steps, n_envs)`` float32, in the order the steps were submitted.
+    `submit` hands a step's scoring to the workers and returns its placeholder rewards; `collect`
+    returns every step's rewards since the last `collect` or `discard`, ``(steps, n_envs)``
+    float32, in the order the steps were submitted.
     """
 
     def __init__(self, n_envs: int, reward: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> None:
         """``reward(similarity, reward_scale, penalty)`` → rewards ``(n_envs,)`` (`dance_reward`)."""
         self.n_envs = n_envs
         self._reward = reward
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dance-reward")
-        self._scoring: _Step | None = None
+        self._workers: list[ThreadPoolExecutor] = []  # one per stage, each running one step at a time
+        self._scoring: deque[_Step] = deque()
         self._scored: list[np.ndarray] = []
         self._returns = np.zeros(n_envs, dtype=np.float32)  # VecMonitor's sums, to the bit
         self._lengths = np.zeros(n_envs, dtype=np.int64)
         self._start = time.monotonic()
 
-    def submit(self, score: Callable[[], np.ndarray], reward_scale: np.ndarray, penalty: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
-        """Scores a step on the worker: ``score()`` → its similarities ``(n_envs,)``. Gives each
-        info an empty ``dance`` dict and each finished episode's info its ``episode`` (``r`` NaN
-        until scored), and returns zero rewards ``(n_envs,)`` float32 for PPO to store."""
-        self.wait()
+    def submit(self, score: Callable[[], np.ndarray] | Sequence[Callable[..., Any]], reward_scale: np.ndarray, penalty: np.ndarray,
+               dones: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
+        """Scores a step on the workers: ``score()`` → its similarities ``(n_envs,)``, or stages
+        ``(first, *rest)`` whose ``rest[-1](...(rest[0](first())))`` is, each on its own worker, so
+        that as many steps as stages are scored at once. Waits while that many are. Gives
+        each info an empty ``dance`` dict and each finished episode's info its ``episode`` (``r``
+        NaN until scored), and returns zero rewards ``(n_envs,)`` float32 for PPO to store."""
+        stages = (score,) if callable(score) else tuple(score)
+        while len(self._scoring) >= len(stages):
+            self._book(self._scoring.popleft())
         self._lengths += 1
         episodes: list[dict[str, float] | None] = [None] * self.n_envs
         for i in np.flatnonzero(dones):
             episodes[i] = infos[i]["episode"] = {"r": float("nan"), "l": int(self._lengths[i]), "t": round(time.monotonic() - self._start, 6)}
             self._lengths[i] = 0
         dance_infos = [info.setdefault("dance", {}) for info in infos]
-        self._scoring = _Step(self._worker.submit(score), np.asarray(reward_scale), np.asarray(penalty), np.asarray(dones, dtype=bool), dance_infos, episodes)
+        self._scoring.append(_Step(self._run(stages), np.asarray(reward_scale), np.asarray(penalty), np.asarray(dones, dtype=bool), dance_infos, episodes))
         return np.zeros(self.n_envs, dtype=np.float32)
 
+    def _run(self, stages: tuple[Callable[..., Any], ...]) -> Future[np.ndarray]:
+        """The future of the last stage. Stage k's task waits on the worker of stage k for the same
+        step's stage k - 1: each worker takes the steps in order, so what it waits for is the
+        next thing it would do anyway, and no worker waits for a later stage."""
+        while len(self._workers) < len(stages):
+            name = "dance-reward" if not self._workers else f"dance-reward-stage{len(self._workers) + 1}"
+            self._workers.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix=name))
+        future = self._workers[0].submit(stages[0])
+        for worker, stage in zip(self._workers[1:], stages[1:]):
+            future = worker.submit(lambda stage=stage, previous=future: stage(previous.result()))
+        return future
+
     def wait(self) -> None:
-        """Waits for the step being scored and books its rewards (re-raising its scoring error)."""
-        step, self._scoring = self._scoring, None
-        if step is None:
-            return
+        """Waits for every step being scored and books its rewards (re-raising a scoring error)."""
+        while self._scoring:
+            self._book(self._scoring.popleft())
+
+    def _book(self, step: _Step) -> None:
+        """Waits for ``step``'s scoring and books its rewards, infos and finished episodes."""
         similarity = np.asarray(step.similarity.result(), dtype=np.float64)
         rewards = self._reward(similarity, step.reward_scale, step.penalty)
         for i, dance in enumerate(step.dance_infos):
@@ -108,8 +132,9 @@ class DeferredRewards:
         """Stops the worker without waiting for a step still being scored: once the envs close its
         reward is not needed, and a request retrying against a service that is down must not hold
         up Ctrl-C for its whole retry deadline."""
-        self._scoring = None
-        self._worker.shutdown(wait=False, cancel_futures=True)
+        self._scoring.clear()
+        for worker in self._workers:
+            worker.shutdown(wait=False, cancel_futures=True)
 
 
 class DeferredRewardRolloutBuffer(RolloutBuffer):

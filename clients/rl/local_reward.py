@@ -41,7 +41,7 @@ class LocalRewardModel:
             self.encoders = OnnxEncoders(model_dir, intra_op_threads=threads, device=device)
         except ModelError as exc:
             raise ServiceError(f"cannot load the reward model: {exc}") from None
-        self.flow = get_backend(flow_backend, **({"threads": threads} if flow_backend == "dis" else {}))
+        self.flow_backend = get_backend(flow_backend, **({"threads": threads} if flow_backend == "dis" else {}))
         self.url = str(model_dir)
         self._tracks: dict[str, Track] = {}
 
@@ -95,6 +95,14 @@ class LocalRewardModel:
         """(T, D) float32 h^m of every frame of a registered track."""
         return self._track(track_id).h
 
+    def flow(self, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
+        """`FlowClient.flow` here: uint8 (N, H, W, 3) RGB pairs -> float32 (N, 2, H, W) flow in
+        pixels per frame, from the flow backend that ``reward(frames=...)`` uses."""
+        try:
+            return self.flow_backend.estimate(np.asarray(frames_a), np.asarray(frames_b))
+        except FlowError as exc:
+            raise ServiceError(f"flow backend refused the frames: {exc}", status=422) from None
+
     def reward(
         self,
         *,
@@ -113,10 +121,7 @@ class LocalRewardModel:
             frames = np.asarray(frames)
             if frames.ndim != 5 or frames.shape[1] != 2:
                 raise ValueError(f"frames must be (N, 2, H, W, 3), got shape {frames.shape}")
-            try:
-                flows = self.flow.estimate(frames[:, 0], frames[:, 1])
-            except FlowError as exc:
-                raise ServiceError(f"flow backend refused the frames: {exc}", status=422) from None
+            flows = self.flow(frames[:, 0], frames[:, 1])
         h_flow, z_flow = self.encoders.encode_flow(prepare_flow(np.asarray(flows, dtype=np.float32), self.encoders.info.input_size))
         try:
             if windows is not None:

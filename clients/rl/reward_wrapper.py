@@ -6,8 +6,10 @@ music_frame)`` and its ``penalty`` / ``reward_scale`` in ``info``; this wrapper
 
 - sends the current frames of all envs with their track references in **one** ``/streams``
   request (the service keeps each env's previous frame; `flowdance_client.FrameStreams`), or the
-  frame pairs (previous, current) in one ``/reward`` request (the in-process model, or
-  ``streams=False``), or, with a flow client, their flows computed by the flow service,
+  frame pairs (previous, current) in one ``/reward`` request (``streams=False``), or their flows,
+  computed by the flow service (with a flow client) or by the in-process model's DIS, in one
+  reward request: with ``overlap`` the flow of a step is then computed beside the encoders of the
+  step before,
 - turns the cosine similarity ``s`` into the reward ``reward_scale * (s + 1) / 2 + penalty``,
 - and builds the observations ``[h^m_t ; s_t]``.
 
@@ -20,6 +22,7 @@ centre and ending the episode would pay whenever the similarities are negative.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -27,6 +30,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from clients.rl.deferred_rewards import DeferredRewards
+from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import MusicLibrary
 from flowdance_client import FlowClient, FrameStreams, RewardClient, RewardScorer
 
@@ -121,27 +125,50 @@ class DanceRewardVecEnv(DancerVecEnv):
                     infos[i]["terminal_observation"] = self._observe(terminal_state, [infos[i]])[0]
         self._remember_frames(next_infos)
         restarted = np.flatnonzero(dones)
-        score = functools.partial(self._score, previous, frames, track_ids, music_frames, restarted, self._previous_frames[restarted])
+        stages = self._scoring(previous, frames, track_ids, music_frames, restarted, self._previous_frames[restarted])
         if self.deferred is not None:
-            rewards = self.deferred.submit(score, scale, penalty, dones, infos)
+            rewards = self.deferred.submit(stages, scale, penalty, dones, infos)
         else:
-            similarity = score()
+            similarity = stages[0]()
+            for stage in stages[1:]:
+                similarity = stage(similarity)
             rewards = dance_reward(similarity, scale, penalty)
             for i, info in enumerate(infos):
                 info["dance"] = {"similarity": float(similarity[i]), "penalty": float(penalty[i]), "reward_scale": float(scale[i])}
         return self._observe(states, next_infos), rewards, dones, infos
 
-    def _score(self, previous: np.ndarray, frames: np.ndarray, track_ids: list[str], music_frames: list[int], restarted: np.ndarray,
-               restart_frames: np.ndarray) -> np.ndarray:
-        """The similarities ``(N,)`` of a step's frame pairs (previous, current), then, with frame
-        streams, the restarted envs' streams begun at their new episodes' first frames
-        ``restart_frames``: in that order, as the service must see them."""
-        if self.streams is None:
-            return self.similarity(np.stack([previous, frames], axis=1), track_ids, music_frames)
+    def _scoring(self, previous: np.ndarray, frames: np.ndarray, track_ids: list[str], music_frames: list[int], restarted: np.ndarray,
+                 restart_frames: np.ndarray) -> tuple[Callable[..., np.ndarray], ...]:
+        """A step's scoring as stages, the first called with nothing, each next one with what the
+        one before returned, the last returning the similarities ``(N,)`` of the frame pairs
+        (previous, current): the flow, then the reward of the flows, where the flow is computed
+        apart (a flow client, or DIS in this process), so that with ``overlap`` the flow of one step
+        runs beside the encoders of the step before; else one stage, the request."""
+        if self.streams is not None:
+            return (functools.partial(self._streamed_similarity, frames, track_ids, music_frames, restarted, restart_frames),)
+        flow = self.flow_client.flow if self.flow_client is not None else self.client.flow if isinstance(self.client, LocalRewardModel) else None
+        if flow is None:
+            return (functools.partial(self._pairs_similarity, previous, frames, track_ids, music_frames),)
+        return functools.partial(flow, previous, frames), functools.partial(self._flow_similarity, track_ids, music_frames)
+
+    def _streamed_similarity(self, frames: np.ndarray, track_ids: list[str], music_frames: list[int], restarted: np.ndarray,
+                             restart_frames: np.ndarray) -> np.ndarray:
+        """The similarities ``(N,)`` of the streams' last frames and ``frames``, then the restarted
+        envs' streams begun at their new episodes' first frames ``restart_frames``: in that order,
+        as the service must see them."""
         similarity = np.asarray(self.streams.reward(frames, track_ids=track_ids, track_frames=music_frames).similarity, dtype=np.float64)
         if len(restarted):
             self.streams.start(restarted, restart_frames)
         return similarity
+
+    def _pairs_similarity(self, previous: np.ndarray, frames: np.ndarray, track_ids: list[str], music_frames: list[int]) -> np.ndarray:
+        """The similarities ``(N,)`` of the frame pairs (``previous``, ``frames``), both uint8 ``(N, H, W, 3)``: one request."""
+        result = self.client.reward(frames=np.stack([previous, frames], axis=1), track_ids=track_ids, track_frames=music_frames)
+        return np.asarray(result.similarity, dtype=np.float64)
+
+    def _flow_similarity(self, track_ids: list[str], music_frames: list[int], flows: np.ndarray) -> np.ndarray:
+        """The similarities ``(N,)`` of ``flows`` float32 ``(N, 2, H, W)``."""
+        return np.asarray(self.client.reward(flows=flows, track_ids=track_ids, track_frames=music_frames).similarity, dtype=np.float64)
 
     def close(self) -> None:
         try:
@@ -149,15 +176,6 @@ class DanceRewardVecEnv(DancerVecEnv):
                 self.deferred.close()
         finally:
             super().close()
-
-    def similarity(self, frame_pairs: np.ndarray, track_ids: list[str], music_frames: list[int]) -> np.ndarray:
-        """One reward request: ``frame_pairs`` uint8 ``(N, 2, H, W, 3)`` → cosine similarity ``(N,)``."""
-        if self.flow_client is not None:
-            flows = self.flow_client.flow(frame_pairs[:, 0], frame_pairs[:, 1])
-            result = self.client.reward(flows=flows, track_ids=track_ids, track_frames=music_frames)
-        else:
-            result = self.client.reward(frames=frame_pairs, track_ids=track_ids, track_frames=music_frames)
-        return np.asarray(result.similarity, dtype=np.float64)
 
     def _observe(self, states: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
         music = self.library.music_observation([info["track_id"] for info in infos], [info["music_frame"] for info in infos])

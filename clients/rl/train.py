@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import os
 import re
 import signal
 import sys
@@ -170,6 +171,39 @@ def latest_checkpoint(out: Path) -> Path | None:
     return max(found)[1] if found else None
 
 
+class UpdateThreads(BaseCallback):
+    """PPO's update on ``update`` torch threads, its rollouts on ``rollout``: while a rollout is
+    collected the policy's small forward passes share the cores with the simulators and the reward
+    (and more threads cost them more than they gain), but nothing else runs during the update,
+    whose minibatches are large enough to use every core (1.4-1.6x faster on 2 cores than on one)."""
+
+    def __init__(self, rollout: int, update: int) -> None:
+        super().__init__()
+        self.rollout, self.update = rollout, update
+
+    def _on_rollout_start(self) -> None:
+        torch.set_num_threads(self.rollout)
+
+    def _on_rollout_end(self) -> None:
+        torch.set_num_threads(self.update)
+
+    def _on_training_end(self) -> None:
+        torch.set_num_threads(self.rollout)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def update_threads(config: TrainConfig) -> int:
+    """The torch threads of PPO's updates: ``config.update_threads``, or every core this process may use."""
+    return config.update_threads or usable_cores()
+
+
 class DanceProgress(BaseCallback):
     """tqdm bar over env steps, and TensorBoard scalars of the dance reward's parts.
 
@@ -291,6 +325,8 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
                 save_replay_buffer=with_buffer,
             )
             callbacks = [checkpoints, DanceProgress(config.total_steps)]
+            if algo == "ppo":
+                callbacks.append(UpdateThreads(config.torch_threads, update_threads(config)))
             if config.validate_every and config.reward == "l1-flow":
                 tqdm.write("note: no validation rounds: a w/o RM policy hears raw music features, which they do not give it")
             elif config.validate_every:

@@ -9,6 +9,7 @@ are marked slow; the rest runs in seconds.
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -145,6 +146,7 @@ def test_help_documents_every_flag(module):
     ("bench.env_steps", ["--agents", "hopper"], "--agents"),
     ("bench.train_steps", ["--variants", "1x0"], "--variants"),
     ("bench.train_steps", ["--variants", "1x1x"], "--variants"),
+    ("bench.train_steps", ["--variants", "1x1o/0"], "--variants"),
     ("bench.train_steps", ["--rollouts", "1"], "--rollouts"),
     ("bench.ray_serve", ["--replicas", "0"], "--replicas"),
 ])
@@ -252,12 +254,13 @@ def test_env_steps_quick(model_dir, tmp_path):
 def test_train_steps_quick(model_dir, tmp_path):
     (rows,), record = _quick("bench.train_steps", model_dir, tmp_path / "train_steps.md", "--services")
     service, waited, overlapped = "the reward service (/streams)", "waited for", "overlapped"
-    assert [(r["torch threads"], r["reward threads"], r["each step's reward"]) for r in rows] == [
-        ("1", "1", waited), ("1", "1", overlapped), ("1", "2", waited), ("1", "2", overlapped), ("2", "2", overlapped),
-        ("1", service, waited), ("1", service, overlapped)]
+    cores = f"{len(os.sched_getaffinity(0))} (all)"
+    assert [(r["torch threads"], r["update threads"], r["reward threads"], r["each step's reward"]) for r in rows] == [
+        ("1", "1", "1", waited), ("1", "1", "1", overlapped), ("1", cores, "1", waited), ("1", cores, "1", overlapped), ("1", cores, "2", overlapped),
+        ("1", cores, service, waited), ("1", cores, service, overlapped)]
     base = _positive(rows[0]["env steps/s"])
     for row in rows:
-        assert float(row["vs torch 1 / reward 1 / waited for"]) == pytest.approx(_positive(row["env steps/s"]) / base, abs=0.01)
+        assert float(row["vs torch 1 / update 1 / reward 1 / waited for"]) == pytest.approx(_positive(row["env steps/s"]) / base, abs=0.01)
     assert "flows/s (the machine's reference figure)" in (tmp_path / "train_steps.md").read_text()
 
 

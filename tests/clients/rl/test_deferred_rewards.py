@@ -20,6 +20,8 @@ from flowdance_client import ServiceError
 
 FRAME = 32
 N_ENVS = 2
+# The in-process model scores in two stages, DIS and then the encoders: reward() runs on the second worker.
+REWARD_STAGE = "dance-reward-stage2_0"
 
 
 def scalars(folder, tag):
@@ -96,7 +98,7 @@ def test_a_step_returns_before_its_reward_is_scored_and_the_rewards_match_waitin
     obs, rewards, dones, infos = overlapped.step(actions[0])
     # Step 0 is back while its scoring waits at the gate, on the worker thread.
     assert np.array_equal(rewards, np.zeros(N_ENVS, dtype=np.float32)) and infos[0]["dance"] == {}
-    assert scorer.entered.wait(timeout=60) and scorer.threads == ["dance-reward_0"]
+    assert scorer.entered.wait(timeout=60) and scorer.threads == [REWARD_STAGE]
     np.testing.assert_array_equal(obs, expected[0][0])
     scorer.gate.set()
     got = [(obs, rewards, dones, infos)] + [overlapped.step(a) for a in actions[1:]]
@@ -113,20 +115,55 @@ def test_a_step_returns_before_its_reward_is_scored_and_the_rewards_match_waitin
         episode = got[2][3][i]["episode"]
         assert episode["l"] == 3 and episode["r"] == pytest.approx(float(scored[:3, i].sum()), abs=1e-5)
     assert overlapped.deferred.collect().shape == (0, N_ENVS)  # nothing twice
-    assert all(name == "dance-reward_0" for name in scorer.threads)
+    assert all(name == REWARD_STAGE for name in scorer.threads)
     overlapped.close()
 
 
-def test_a_scoring_error_surfaces_at_the_next_step(model_dir, music_dir):
+def test_a_scoring_error_surfaces_as_many_steps_late_as_the_scoring_has_stages(model_dir, music_dir):
     # The songs are registered with one model and scored by another, which does not know them:
-    # the service's own 404 "unknown track", raised on the worker.
+    # the service's own 404 "unknown track", raised on the second stage's worker (the encoders,
+    # after the flow on the first). Two steps are scored at once; the third waits for the first.
     library = MusicLibrary.register(LocalRewardModel(model_dir), audio_files(music_dir), progress=False)
     venv = DanceRewardVecEnv(make_venv(library), LocalRewardModel(model_dir), library, overlap=True)
     venv.reset()
     venv.step(np.array([0, 1]))
+    venv.step(np.array([1, 1]))
     with pytest.raises(ServiceError, match="unknown track"):
         venv.step(np.array([0, 1]))
     venv.close()
+
+
+def test_a_step_in_stages_has_its_first_stage_run_beside_the_second_of_the_step_before():
+    rewards = DeferredRewards(1, dance_reward)
+    second_flow_ran = threading.Event()
+    log = []
+
+    def flow(step):
+        def run():
+            log.append(("flow", step, threading.current_thread().name))
+            if step == 1:
+                second_flow_ran.set()
+            return np.array([step / 10])
+        return run
+
+    def encode(step):
+        def run(similarity):
+            # Step 1's flow must run while step 0 is still in its second stage: one worker for both
+            # stages would wait here for ever (30 s, then fail).
+            assert step != 0 or second_flow_ran.wait(timeout=30)
+            log.append(("encode", step, threading.current_thread().name))
+            return similarity
+        return run
+
+    for step in range(3):
+        rewards.submit((flow(step), encode(step)), np.array([1.0]), np.array([0.0]), np.array([False]), [{}])
+    # Rewards (s + 1) / 2 of each step's similarity, in step order.
+    np.testing.assert_allclose(rewards.collect()[:, 0], [0.5, 0.55, 0.6], rtol=1e-6)
+    assert {(stage, name) for stage, _, name in log} == {("flow", "dance-reward_0"), ("encode", REWARD_STAGE)}
+    assert [step for stage, step, _ in log if stage == "encode"] == [0, 1, 2]
+    # Two steps at once, no more: step 2 was handed over only once step 0 was scored.
+    assert log.index(("encode", 0, REWARD_STAGE)) < log.index(("flow", 2, "dance-reward_0"))
+    rewards.close()
 
 
 def test_the_buffer_adds_the_scored_rewards_and_refuses_a_rollout_they_do_not_fit():

@@ -1,4 +1,5 @@
 import dataclasses
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -6,6 +7,7 @@ import pytest
 import torch
 import yaml
 from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.callbacks import BaseCallback
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from clients.rl import train
@@ -116,6 +118,8 @@ def test_a_new_run_refuses_a_folder_that_holds_one(tmp_path, capsys):
 def test_bad_values_are_reported_without_a_traceback(capsys, tmp_path):
     assert train.main(["cartpole", "--n-envs", "0"]) == 2
     assert "n_envs must be >= 1" in capsys.readouterr().err
+    assert train.main(["cartpole", "--update-threads", "-1"]) == 2
+    assert "update_threads must be >= 0 (0: every core)" in capsys.readouterr().err
     assert train.main(["cartpole", "--resume", "--out", str(tmp_path / "nothing")]) == 2
     assert "nothing to resume" in capsys.readouterr().err
 
@@ -269,3 +273,31 @@ def test_hyperparams_reach_the_algorithm_and_the_saved_config(model_dir, music_d
     with pytest.raises(SystemExit):
         train.build_parser().parse_args(["cartpole", "--hyperparams", "ent_coef=0.01"])
     assert "NAME:VALUE" in capsys.readouterr().err
+
+
+def test_ppo_updates_on_the_update_threads_and_collects_rollouts_on_the_torch_threads():
+    seen = {"rollout": set(), "update": set()}
+
+    class Rollout(BaseCallback):
+        def _on_step(self):
+            seen["rollout"].add(torch.get_num_threads())
+            return True
+
+    model = PPO("MlpPolicy", "CartPole-v1", n_steps=32, batch_size=32, n_epochs=1, seed=0)
+    learn_update = model.train
+
+    def update():
+        seen["update"].add(torch.get_num_threads())
+        learn_update()
+
+    model.train = update
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(3)
+        model.learn(96, callback=[train.UpdateThreads(rollout=1, update=2), Rollout()])
+        assert seen == {"rollout": {1}, "update": {2}}
+        assert torch.get_num_threads() == 1  # back to the rollout's after the last update
+    finally:
+        torch.set_num_threads(before)
+    assert train.update_threads(TrainConfig(env="cartpole", update_threads=3)) == 3
+    assert train.update_threads(TrainConfig(env="cartpole")) == len(os.sched_getaffinity(0))
