@@ -154,7 +154,7 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
     torch.set_num_threads(threads_before)
     base = rates[0][1]
     cores = usable_cores()
-    rows = [(t, u or f"{cores} (all)", r, "overlapped" if o else "waited for", fmt(rate), fmt(rate / base, 2)) for (t, r, o, u), rate in rates]
+    rows = [(t, u or f"{cores} (default)", r, "overlapped" if o else "waited for", fmt(rate), fmt(rate / base, 2)) for (t, r, o, u), rate in rates]
     first = config.variants[0]
     table = markdown_table(["torch threads", "update threads", "reward threads", "each step's reward", "env steps/s",
                             f"vs {_variant_name(first)}"], rows)

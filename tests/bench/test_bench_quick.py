@@ -254,7 +254,9 @@ def test_env_steps_quick(model_dir, tmp_path):
 def test_train_steps_quick(model_dir, tmp_path):
     (rows,), record = _quick("bench.train_steps", model_dir, tmp_path / "train_steps.md", "--services")
     service, waited, overlapped = "the reward service (/streams)", "waited for", "overlapped"
-    cores = f"{len(os.sched_getaffinity(0))} (all)"
+    from clients.rl.train import usable_cores
+
+    cores = f"{usable_cores()} (default)"
     assert [(r["torch threads"], r["update threads"], r["reward threads"], r["each step's reward"]) for r in rows] == [
         ("1", "1", "1", waited), ("1", "1", "1", overlapped), ("1", cores, "1", waited), ("1", cores, "1", overlapped), ("1", cores, "2", overlapped),
         ("1", cores, service, waited), ("1", cores, service, overlapped)]

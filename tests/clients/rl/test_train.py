@@ -275,7 +275,7 @@ def test_hyperparams_reach_the_algorithm_and_the_saved_config(model_dir, music_d
     assert "NAME:VALUE" in capsys.readouterr().err
 
 
-def test_ppo_updates_on_the_update_threads_and_collects_rollouts_on_the_torch_threads():
+def test_ppo_updates_on_the_update_threads_and_collects_rollouts_on_the_torch_threads(monkeypatch):
     seen = {"rollout": set(), "update": set()}
 
     class Rollout(BaseCallback):
@@ -300,4 +300,7 @@ def test_ppo_updates_on_the_update_threads_and_collects_rollouts_on_the_torch_th
     finally:
         torch.set_num_threads(before)
     assert train.update_threads(TrainConfig(env="cartpole", update_threads=3)) == 3
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert train.update_threads(TrainConfig(env="cartpole")) == len(os.sched_getaffinity(0))
+    monkeypatch.setenv("OMP_NUM_THREADS", "5")  # as Ray sets it for a task with 5 CPUs
+    assert train.update_threads(TrainConfig(env="cartpole")) == 5
