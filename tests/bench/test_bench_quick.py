@@ -9,7 +9,6 @@ are marked slow; the rest runs in seconds.
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 import sys
