@@ -129,7 +129,7 @@ class DeferredRewards:
         self.collect()
 
     def close(self) -> None:
-        """Stops the worker without waiting for a step still being scored: once the envs close its
+        """Stops the workers without waiting for a step still being scored: once the envs close its
         reward is not needed, and a request retrying against a service that is down must not hold
         up Ctrl-C for its whole retry deadline."""
         self._scoring.clear()
