@@ -144,12 +144,14 @@ def test_a_track_registered_once_is_scored_on_every_replica(cluster, tmp_path):
     frames = _frames(3, 7)
     body = codec.encode({"frames_a": frames[:, 0], "frames_b": frames[:, 1], "track_ids": [track_id] * 3, "track_frames": np.array([0, 60, 120])},
                         reward_pb2.RewardRequest, codec.PROTOBUF)
+    def score(http: httpx.Client) -> tuple[str, np.ndarray]:
+        response = http.post("/reward", content=body, headers={"Content-Type": codec.PROTOBUF, "Accept": codec.PROTOBUF})
+        assert response.status_code == 200, response.text
+        return response.headers[REPLICA], codec.decode(response.content, reward_pb2.RewardResponse, codec.PROTOBUF)["similarity"]
+
     similarities: dict[str, list[np.ndarray]] = collections.defaultdict(list)
-    with httpx.Client(base_url=cluster, headers={"Content-Type": codec.PROTOBUF, "Accept": codec.PROTOBUF}, timeout=60) as http:
-        for _ in range(30):
-            response = http.post("/reward", content=body)
-            assert response.status_code == 200, response.text
-            similarities[response.headers[REPLICA]].append(codec.decode(response.content, reward_pb2.RewardResponse, codec.PROTOBUF)["similarity"])
+    for replica, similarity in _from_both_replicas(cluster, score):
+        similarities[replica].append(similarity)
     assert len(similarities) == 2, list(similarities)
     # The same embeddings on both: the replica that did not register the track read it off the board.
     first, second = (np.stack(v) for v in similarities.values())
@@ -161,15 +163,49 @@ def test_a_track_registered_once_is_scored_on_every_replica(cluster, tmp_path):
     assert sorted(_posted_tracks(cluster).values()) == [0.0, 1.0]
 
 
+def _from_both_replicas(url: str, send, clients: int = 4, timeout_s: float = 120.0) -> list[tuple[str, object]]:
+    """``send(http)`` → ``(replica, answer)``, from ``clients`` threads with a connection each, until
+    both replicas have answered. Concurrent, because Serve routes to the replica with fewer requests
+    in flight and, with one request at a time, both have none: 30 requests in a row once all went to
+    one replica."""
+    answers: list[tuple[str, object]] = []
+    lock, done = threading.Lock(), threading.Event()
+    failures: list[BaseException] = []
+
+    def client() -> None:
+        with httpx.Client(base_url=url, timeout=60) as http:
+            while not done.is_set():
+                try:
+                    answer = send(http)
+                except BaseException as exc:  # noqa: BLE001 - re-raised below, in the test's thread
+                    failures.append(exc)
+                    done.set()
+                    return
+                with lock:
+                    answers.append(answer)
+                    if len({replica for replica, _ in answers}) == 2:
+                        done.set()
+
+    threads = [threading.Thread(target=client, daemon=True) for _ in range(clients)]
+    for thread in threads:
+        thread.start()
+    done.wait(timeout_s)
+    done.set()
+    for thread in threads:
+        thread.join(timeout=60)
+    if failures:
+        raise failures[0]
+    return answers
+
+
 def _posted_tracks(url: str) -> dict[str, float]:
     """POST /tracks answered 200 by each replica (each counts its own in /metrics)."""
-    counts: dict[str, float] = {}
-    deadline = time.monotonic() + 30
-    while len(counts) < 2 and time.monotonic() < deadline:
-        response = httpx.get(f"{url}/metrics")
+    def metric(http: httpx.Client) -> tuple[str, float]:
+        response = http.get("/metrics")
         line = [x for x in response.text.splitlines() if x.startswith('flowdance_requests_total{endpoint="/tracks",method="POST",status="200"}')]
-        counts[response.headers[REPLICA]] = float(line[0].split()[-1]) if line else 0.0
-    return counts
+        return response.headers[REPLICA], float(line[0].split()[-1]) if line else 0.0
+
+    return dict(_from_both_replicas(url, metric))
 
 
 def test_a_replica_killed_under_load_is_replaced_and_no_request_fails(cluster):
