@@ -1,9 +1,9 @@
-"""Rewards scored on a thread while the policy and the simulators make the next step.
+"""Rewards scored on threads while the policy and the simulators make the next step.
 
 PPO needs a rollout's rewards only when the rollout ends (to compute returns and advantages), so a
 step's reward need not hold up the next one: `DanceRewardVecEnv` with ``overlap=True`` hands each
 step's scoring (DIS flow and the encoders in this process, or the request to the reward service)
-to one worker thread, answers the step with zero rewards, and `DeferredRewardRolloutBuffer` adds
+to worker threads, answers the step with zero rewards, and `DeferredRewardRolloutBuffer` adds
 the scored rewards to its own before computing returns. The flow, ONNX and HTTP work release the
 GIL, so on two cores the scoring of step t runs beside the policy's forward pass and the
 simulators of step t+1.

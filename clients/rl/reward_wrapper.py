@@ -89,7 +89,7 @@ class DanceRewardVecEnv(DancerVecEnv):
                  overlap: bool = False):
         """``streams``: with a `RewardClient` (and no flow client), send each frame once over
         POST /streams instead of frame pairs over POST /reward (half the bytes per step).
-        ``overlap``: score each step on a worker thread while the next one is made, and answer it
+        ``overlap``: score each step on worker threads while the next one is made, and answer it
         with zero rewards (`clients.rl.deferred_rewards`: for PPO with `use_deferred_rewards`,
         and instead of `VecMonitor`, whose episode returns would be the zeros)."""
         super().__init__(venv, library.embedding_dim)
@@ -98,6 +98,8 @@ class DanceRewardVecEnv(DancerVecEnv):
         self.library = library
         self.streams = FrameStreams(client, venv.num_envs) if streams and isinstance(client, RewardClient) and flow_client is None else None
         self.deferred = DeferredRewards(venv.num_envs, dance_reward) if overlap else None
+        # Where the frames' flow is computed apart from their reward, scoring takes two stages.
+        self._flow = flow_client.flow if flow_client is not None else client.flow if isinstance(client, LocalRewardModel) else None
 
     def reset(self) -> np.ndarray:
         if self.deferred is not None:
@@ -146,10 +148,9 @@ class DanceRewardVecEnv(DancerVecEnv):
         runs beside the encoders of the step before; else one stage, the request."""
         if self.streams is not None:
             return (functools.partial(self._streamed_similarity, frames, track_ids, music_frames, restarted, restart_frames),)
-        flow = self.flow_client.flow if self.flow_client is not None else self.client.flow if isinstance(self.client, LocalRewardModel) else None
-        if flow is None:
+        if self._flow is None:
             return (functools.partial(self._pairs_similarity, previous, frames, track_ids, music_frames),)
-        return functools.partial(flow, previous, frames), functools.partial(self._flow_similarity, track_ids, music_frames)
+        return functools.partial(self._flow, previous, frames), functools.partial(self._flow_similarity, track_ids, music_frames)
 
     def _streamed_similarity(self, frames: np.ndarray, track_ids: list[str], music_frames: list[int], restarted: np.ndarray,
                              restart_frames: np.ndarray) -> np.ndarray:
