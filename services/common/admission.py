@@ -15,13 +15,22 @@ the requests that will not fit are refused there rather than after their body is
 decoded (which, for bodies decoded on a worker thread that yields to the event loop, took 60 ms
 at the p99 at 4x overload on 2 cores). Those estimated rows are held from the door until the
 request is admitted with its real rows, so the requests still being decoded count too.
+
+The delay bound is absolute, and what it admits depends on the request: 64 one-row requests at
+~1.2 ms a row fit in 100 ms while the service answered no more of them than of 16 (the p99 went
+from 30 to 104 ms for nothing). So the door also keeps a limit it learns from the service's own
+throughput (`RowLimit`): no more rows in flight than a margin over the fewest with which the
+service reached nearly its best throughput, as BBR keeps a TCP sender's data in flight at a gain
+over the bandwidth-delay product it measured instead of filling the bottleneck's buffer.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 import re
 import time
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -49,6 +58,29 @@ DEVIATIONS = 2.0
 # answer), and never later than the whole seconds of Retry-After.
 MIN_RETRY_S = 0.02
 
+# RowLimit: the throughput of a window of at least WINDOW_S and WINDOW_REQUESTS answered requests
+# (shorter windows on 2 cores swing by more than the tolerance) in which the door was empty less
+# than MOST_IDLE of the time is filed under the mean rows in flight during it, in buckets a factor 2^(1/BUCKETS_PER_DOUBLING) apart. The knee is the fewest rows whose throughput came
+# within LIMIT_TOLERANCE of the best, and the limit is LIMIT_GAIN times the knee: a margin for
+# batches to form while others run, and few enough rows that the admitted latency stays within
+# about LIMIT_GAIN of the latency at the knee. A limit that raises the throughput by more than the
+# tolerance becomes the knee, so the limit climbs while more rows pay (a larger batch on a GPU).
+# Buckets do not expire: with ones that did (30 s, and probing windows below the knee to see it
+# again), each probe compared the knee only with the throughput at the limit, the buckets above
+# went stale, and the knee walked down a step at a time; at 4x overload with one-row requests it
+# ended at ~7 rows and 21 % less throughput than no limit (bench.overload --items 1). A window in
+# which the door stood empty measured its clients, not the service: light load gives the same
+# throughput at any rows in flight, and such windows set a knee below one row. (It empties for
+# moments at full load too, when a batch's answers go out before the next requests come in.)
+MOST_IDLE = 0.05
+WINDOW_S = 0.5
+WINDOW_REQUESTS = 20
+BUCKETS_PER_DOUBLING = 2
+LIMIT_TOLERANCE = 0.1
+LIMIT_GAIN = 1.5
+# Weight of a new window in its bucket's running figures.
+BUCKET_WEIGHT = 0.3
+
 
 @dataclass
 class Passage:
@@ -66,6 +98,68 @@ class Passage:
 _PASSAGE: ContextVar[Passage | None] = ContextVar("passage", default=None)
 
 
+class RowLimit:
+    """The most rows in flight worth admitting, learnt from throughput (rows answered per second)
+    against rows in flight, window by window; None until a window has been measured.
+
+    `changed` is told the rows in flight (admitted and at the door) whenever they change, and
+    `answered` each answered request's rows; both close the window once it is long enough.
+    """
+
+    def __init__(self) -> None:
+        # floor(BUCKETS_PER_DOUBLING x log2(rows)) -> running (rows in flight, rows answered per second)
+        self.buckets: dict[int, tuple[float, float]] = {}
+        self._start: float | None = None
+        self._last = 0.0
+        self._rows_now = 0
+        self._area = 0.0  # rows in flight x seconds, over the window
+        self._rows_answered = 0
+        self._requests = 0
+        self._idle = 0.0  # seconds of the window with no rows in flight
+
+    def limit(self) -> float | None:
+        """The rows in flight to admit at most, LIMIT_GAIN x the knee; None before any window."""
+        knee = self.knee()
+        return None if knee is None else knee * LIMIT_GAIN
+
+    def knee(self) -> float | None:
+        """Rows in flight of the fewest-rows bucket whose throughput is within LIMIT_TOLERANCE of the
+        best bucket's; None before any window."""
+        if not self.buckets:
+            return None
+        best = max(throughput for _, throughput in self.buckets.values())
+        return next(rows for _, (rows, throughput) in sorted(self.buckets.items()) if throughput >= (1 - LIMIT_TOLERANCE) * best)
+
+    def changed(self, rows_in_flight: int, now: float) -> None:
+        """Rows in flight are ``rows_in_flight`` from ``now`` on."""
+        if self._start is None:
+            self._start = now
+        else:
+            self._area += self._rows_now * (now - self._last)
+            if not self._rows_now:
+                self._idle += now - self._last
+        self._last, self._rows_now = now, rows_in_flight
+        elapsed = now - self._start
+        if elapsed >= WINDOW_S and self._requests >= WINDOW_REQUESTS:
+            if self._idle < MOST_IDLE * elapsed:
+                self._file(self._area / elapsed, self._rows_answered / elapsed)
+            self._start, self._area, self._idle, self._rows_answered, self._requests = now, 0.0, 0.0, 0, 0
+
+    def answered(self, rows: int, rows_in_flight: int, now: float) -> None:
+        """A request of ``rows`` rows was answered at ``now``, leaving ``rows_in_flight``."""
+        self._rows_answered += rows
+        self._requests += 1
+        self.changed(rows_in_flight, now)
+
+    def _file(self, rows: float, throughput: float) -> None:
+        key = math.floor(BUCKETS_PER_DOUBLING * math.log2(rows))
+        if key not in self.buckets:
+            self.buckets[key] = (rows, throughput)
+        else:
+            old_rows, old_throughput = self.buckets[key]
+            self.buckets[key] = (old_rows + BUCKET_WEIGHT * (rows - old_rows), old_throughput + BUCKET_WEIGHT * (throughput - old_throughput))
+
+
 class Admission:
     """Rows admitted and not yet answered, at most ``max_rows``, and running estimates of how long
     a row takes to drain and of that time's mean deviation (a finished request took ``elapsed`` for
@@ -75,16 +169,17 @@ class Admission:
     served), or when its rows fit under ``max_rows`` and either the estimated time to drain
     everything admitted, itself included, stays within ``max_delay_s``, or all of it fits in
     ``batch_rows`` (the rows of one model batch, which run together whatever their number): a model
-    slower than the bound still runs full batches instead of one request at a time.
+    slower than the bound still runs full batches instead of one request at a time. With
+    ``adaptive`` it must also stay within the `RowLimit` learnt from the throughput.
     Used from the event loop only.
     """
 
     @classmethod
     def for_service(cls, name: str, settings: ServiceSettings, metrics: ServiceMetrics) -> Admission:
         """The door of a service: ``queue_size`` rows, the ``max_delay_ms`` bound, ``max_batch`` rows always."""
-        return cls(name, max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics, batch_rows=settings.max_batch)
+        return cls(name, max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics, batch_rows=settings.max_batch, adaptive=settings.adaptive_limit)
 
-    def __init__(self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batch_rows: int = 0) -> None:
+    def __init__(self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batch_rows: int = 0, adaptive: bool = False) -> None:
         self.name = name
         self.max_rows = max_rows
         self.max_delay_s = max_delay_s
@@ -97,7 +192,16 @@ class Admission:
         self.row_deviation = 0.0
         # Per Content-Type, the most of any admitted request that came through the door.
         self.bytes_per_row: dict[bytes | None, float] = {}
+        self.row_limit = RowLimit() if adaptive else None
+        # (due, rows) of the refusals told to come back and not yet due, oldest first.
+        self._told: deque[tuple[float, int]] = deque()
+        self._told_rows = 0
         self._rejected, self._admitted, self._wait = metrics.rejected.labels(name), metrics.admitted.labels(name), metrics.admission_wait.labels(name)
+        self._limit_shown = metrics.admission_row_limit.labels(name)
+
+    def _rows_changed(self) -> None:
+        if self.row_limit is not None:
+            self.row_limit.changed(self.in_flight + self.at_door, time.monotonic())
 
     def predicted_s(self, rows: int) -> float:
         """Seconds until everything admitted or let through the door drains, and ``rows`` more, if
@@ -128,12 +232,15 @@ class Admission:
         passage = self.check_door(body_bytes, media)
         passage.rows = self.door_rows(body_bytes, media)
         self.at_door += passage.rows
+        self._rows_changed()
         return passage
 
     def release(self, passage: Passage) -> None:
         """Gives back the rows still held for ``passage`` at the door (none after `admit`)."""
-        self.at_door -= passage.rows
-        passage.rows = 0
+        if passage.rows:
+            self.at_door -= passage.rows
+            passage.rows = 0
+            self._rows_changed()
 
     def _refuse_beyond_room(self, rows: int) -> None:
         """QueueFull unless ``rows`` more fit: an idle door admits any size. The refusal carries the
@@ -141,15 +248,37 @@ class Admission:
         before a request has finished, as there is no estimate yet)."""
         ahead = self.in_flight + self.at_door
         total = ahead + rows
-        if not ahead or (total <= self.max_rows and (total <= self.batch_rows or self.predicted_s(rows) <= self.max_delay_s)):
+        if not ahead:
+            return
+        limit = self.row_limit.limit() if self.row_limit is not None else None
+        if self.row_limit is not None:
+            self._limit_shown.set(limit or 0.0)
+        within_limit = limit is None or total <= limit
+        if within_limit and total <= self.max_rows and (total <= self.batch_rows or self.predicted_s(rows) <= self.max_delay_s):
             return
         self._rejected.inc()
         reading = f" and ~{self.at_door} being read" if self.at_door else ""
-        raise QueueFull(
-            f"{self.name} queue is full ({self.in_flight} rows admitted{reading}, limit {self.max_rows}; "
-            f"~{self.predicted_s(rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms)",
-            retry_after_s=self.predicted_s(0) if self.row_seconds else None,
-        )
+        if not within_limit:
+            learnt = f"{limit:.0f} rows, learnt from its throughput (--adaptive-limit)"
+        else:
+            learnt = f"{self.max_rows}; ~{self.predicted_s(rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms"
+        raise QueueFull(f"{self.name} queue is full ({self.in_flight} rows admitted{reading}, limit {learnt})", retry_after_s=self._come_back_in(rows))
+
+    def _come_back_in(self, rows: int) -> float | None:
+        """The Retry-After of a refusal of ``rows`` rows: when the work admitted now, and that of the
+        refused requests told to come back before it (not yet due), should have drained. Without the
+        second term, the clients refused at a full door all come back when the admitted work
+        drains and most are refused again: at 4x overload with one-row requests, 560 refusals a
+        second took a fifth of the throughput. None before a request has finished (no estimate)."""
+        if not self.row_seconds:
+            return None
+        now = time.monotonic()
+        while self._told and self._told[0][0] <= now:
+            self._told_rows -= self._told.popleft()[1]
+        wait_s = self.predicted_s(self._told_rows)
+        self._told.append((now + wait_s, rows))
+        self._told_rows += rows
+        return wait_s
 
     @contextmanager
     def admit(self, rows: int) -> Iterator[None]:
@@ -163,6 +292,7 @@ class Admission:
             self.bytes_per_row[own.media] = max(self.bytes_per_row.get(own.media, 0.0), own.body_bytes / rows)
         ahead = self.in_flight + rows
         self.in_flight += rows
+        self._rows_changed()
         self._admitted.set(self.in_flight)
         self._wait.set(self.predicted_s(0))
         started = time.monotonic()
@@ -173,6 +303,10 @@ class Admission:
         finally:
             self.in_flight -= rows
             self._admitted.set(self.in_flight)
+            if completed and self.row_limit is not None:
+                self.row_limit.answered(rows, self.in_flight + self.at_door, time.monotonic())
+            else:
+                self._rows_changed()
             if completed:
                 sample = (time.monotonic() - started) / ahead
                 if self.row_seconds == 0.0:

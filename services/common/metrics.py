@@ -38,6 +38,11 @@ class ServiceMetrics:
             "Estimated seconds for the rows admitted now to drain, at the mean row time plus 2 deviations: what the door compares with max_delay_ms, and the Retry-After-Ms of a refusal.",
             ["model"], registry=r,
         )
+        self.admission_row_limit = Gauge(
+            "flowdance_admission_row_limit",
+            "Most rows in flight the door admits, learnt from the service's throughput (adaptive_limit); 0 before it has measured any.",
+            ["model"], registry=r,
+        )
         self.cache_entries = Gauge("flowdance_cache_entries", "Entries held by a cache.", ["cache"], registry=r)
         self.cache_bytes = Gauge("flowdance_cache_bytes", "Bytes held by a cache (memory: array bytes; disk: file sizes).", ["cache"], registry=r)
         # process_cpu_seconds_total, resident memory, open files: what a request costs the machine.

@@ -227,3 +227,116 @@ def test_the_door_middleware_reads_content_length_and_admit_learns_from_it(clock
     with pytest.raises(ValueError):
         asyncio.run(Door(failing, {"/reward": door}, retry_after_s=1)({"type": "http", "method": "POST", "path": "/reward", "headers": [(b"content-type", b"application/x-protobuf"), (b"content-length", b"4000")]}, None, None))
     assert door.at_door == 0  # ... and given back when the request ended without being admitted
+
+
+def test_refused_clients_are_told_to_come_back_after_those_refused_before_them(clock):
+    door = _door(max_delay_s=0.1)
+    with door.admit(4):
+        clock[0] += 0.2  # 0.05 s a row, no deviation yet
+    with door.admit(2):
+        hints = []
+        for _ in range(3):
+            with pytest.raises(QueueFull) as refused:
+                door.check_door()  # one row: (2 + 1) x 0.05 = 0.15 s, over the 0.1 s bound
+            hints.append(refused.value.retry_after_s)
+        # The 2 admitted rows drain in 0.1 s; each refused row told to come back is counted ahead
+        # of the next refused one: 0.1, then (2 + 1) x 0.05, then (2 + 2) x 0.05.
+        assert hints == pytest.approx([0.1, 0.15, 0.2])
+        clock[0] += 0.11  # the first refused client is due back (at 0.1 s): no longer ahead
+        with pytest.raises(QueueFull) as refused:
+            door.check_door()
+        assert refused.value.retry_after_s == pytest.approx((2 + 2) * 0.05)
+
+
+def _window(limit, rows: int, throughput: int, start: float, requests: int = 25) -> float:
+    """Half a second with ``rows`` in flight throughout and ``throughput`` rows answered a second,
+    in ``requests`` answers; returns its end."""
+    per_answer = throughput * 0.5 / requests
+    limit.changed(rows, start)
+    for k in range(1, requests):
+        limit.answered(per_answer, rows, start + 0.5 * k / requests)
+    limit.answered(per_answer, rows, start + 0.5)
+    return start + 0.5
+
+
+def test_the_row_limit_is_half_again_the_fewest_rows_that_reached_nine_tenths_of_the_best_throughput():
+    from services.common.admission import RowLimit
+
+    limit = RowLimit()
+    assert limit.limit() is None  # nothing measured: no limit
+    t = _window(limit, 8, 400, 100.0)
+    assert limit.limit() == pytest.approx(12)  # one window: its rows are the knee
+    t = _window(limit, 16, 800, t)
+    t = _window(limit, 32, 850, t)
+    # Best 850 rows/s; 9/10 of it is 765, first reached with 16 rows in flight: limit 1.5 x 16.
+    assert limit.knee() == pytest.approx(16) and limit.limit() == pytest.approx(24)
+    # A window at 17 rows falls in 16's bucket (2^(1/2) apart) and moves it by 0.3 of the gap.
+    t = _window(limit, 17, 900, t)
+    assert sorted(limit.buckets.values())[1] == pytest.approx((16.3, 830))
+    # More rows that raised the throughput past 850 / 0.9 make a new knee: the limit climbs.
+    t = _window(limit, 48, 1000, t)
+    assert limit.knee() == pytest.approx(48) and limit.limit() == pytest.approx(72)
+    # A window in which the door stood empty more than 5 % of the time measured its clients (light
+    # load): not filed, or it would make a knee of 0.4 rows.
+    limit.changed(0, t)
+    limit.changed(1, t + 0.3)
+    for k in range(1, 26):
+        limit.answered(1, 1, t + 0.3 + 0.2 * k / 25)
+    assert len(limit.buckets) == 4
+    t += 0.5
+    # Fewer than 20 answers do not close a window, however long.
+    limit.changed(4, t)
+    for k in range(1, 19):
+        limit.answered(1, 4, t + k)
+    assert len(limit.buckets) == 4
+
+
+def _closed_loop(door: Admission, clock, clients: int, seconds: float) -> tuple[float, float]:
+    """``clients`` one-row clients, each sending again when answered or when its 503 says, against
+    a simulated service whose rows answered per second rise with the rows in flight up to 16 and
+    stay at 1,000 beyond (a batch of 16 fills the machine): (mean seconds to an answer, answers a
+    second)."""
+    from collections import deque
+
+    dt = 0.001
+    due = [clock[0]] * clients
+    in_flight: deque = deque()
+    credit, latencies, end = 0.0, [], clock[0] + seconds
+    while clock[0] < end:
+        for client in range(clients):
+            if due[client] is not None and due[client] <= clock[0]:
+                held = door.admit(1)
+                try:
+                    held.__enter__()
+                except QueueFull as refused:
+                    due[client] = clock[0] + (refused.retry_after_s or 0.02)
+                    continue
+                in_flight.append((client, held, clock[0]))
+                due[client] = None
+        credit = credit + 1000 * min(len(in_flight), 16) / 16 * dt if in_flight else 0.0
+        while credit >= 1 and in_flight:
+            client, held, sent = in_flight.popleft()
+            credit -= 1
+            held.__exit__(None, None, None)
+            latencies.append(clock[0] - sent)
+            due[client] = clock[0]
+        clock[0] += dt
+    return sum(latencies) / len(latencies), len(latencies) / seconds
+
+
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_at_4x_overload_the_learnt_limit_keeps_latency_near_the_knee_and_the_throughput(clock, adaptive):
+    metrics = ServiceMetrics()
+    door = Admission("reward", max_rows=1024, max_delay_s=0.1, metrics=metrics, batch_rows=32, adaptive=adaptive)
+    # 16 clients fill the simulated service: 1,000 answers a second, 16 ms each.
+    capacity_latency, capacity_rate = _closed_loop(door, clock, 16, 10.0)
+    assert capacity_latency == pytest.approx(0.016, rel=0.1) and capacity_rate == pytest.approx(1000, rel=0.02)
+    latency, rate = _closed_loop(door, clock, 64, 20.0)
+    if adaptive:
+        # The knee is 16 rows, the limit 24: 24 ms, 1.5x the latency at capacity, at full throughput.
+        assert metrics.registry.get_sample_value("flowdance_admission_row_limit", {"model": "reward"}) == pytest.approx(24, rel=0.1)
+        assert latency / capacity_latency == pytest.approx(1.5, rel=0.1)
+        assert rate >= 0.97 * capacity_rate
+    else:
+        # The 100 ms bound admits all 64 (64 ms of work at 1 ms a row): 4x the latency, no more answers.
+        assert latency / capacity_latency == pytest.approx(4, rel=0.1)
