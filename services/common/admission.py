@@ -65,6 +65,9 @@ MIN_RETRY_S = 0.02
 # batches to form while others run, and few enough rows that the admitted latency stays within
 # about LIMIT_GAIN of the latency at the knee. A limit that raises the throughput by more than the
 # tolerance becomes the knee, so the limit climbs while more rows pay (a larger batch on a GPU).
+# Buckets are closer than the gain (2^(1/4) = 1.19 against 1.25), so the windows run at the limit
+# fall in a bucket above the knee's: at 2^(1/2) apart they fell in the knee's own, pulled its rows
+# up and the limit with them, a step at a time to 1.4x the knee.
 # Buckets do not expire: with ones that did (30 s, and probing windows below the knee to see it
 # again), each probe compared the knee only with the throughput at the limit, the buckets above
 # went stale, and the knee walked down a step at a time; at 4x overload with one-row requests it
@@ -75,9 +78,9 @@ MIN_RETRY_S = 0.02
 MOST_IDLE = 0.05
 WINDOW_S = 0.5
 WINDOW_REQUESTS = 20
-BUCKETS_PER_DOUBLING = 2
+BUCKETS_PER_DOUBLING = 4
 LIMIT_TOLERANCE = 0.1
-LIMIT_GAIN = 1.5
+LIMIT_GAIN = 1.25
 # Weight of a new window in its bucket's running figures.
 BUCKET_WEIGHT = 0.3
 

@@ -259,23 +259,23 @@ def _window(limit, rows: int, throughput: int, start: float, requests: int = 25)
     return start + 0.5
 
 
-def test_the_row_limit_is_half_again_the_fewest_rows_that_reached_nine_tenths_of_the_best_throughput():
+def test_the_row_limit_is_a_quarter_over_the_fewest_rows_that_reached_nine_tenths_of_the_best_throughput():
     from services.common.admission import RowLimit
 
     limit = RowLimit()
     assert limit.limit() is None  # nothing measured: no limit
     t = _window(limit, 8, 400, 100.0)
-    assert limit.limit() == pytest.approx(12)  # one window: its rows are the knee
+    assert limit.limit() == pytest.approx(10)  # one window: its rows are the knee
     t = _window(limit, 16, 800, t)
     t = _window(limit, 32, 850, t)
-    # Best 850 rows/s; 9/10 of it is 765, first reached with 16 rows in flight: limit 1.5 x 16.
-    assert limit.knee() == pytest.approx(16) and limit.limit() == pytest.approx(24)
-    # A window at 17 rows falls in 16's bucket (2^(1/2) apart) and moves it by 0.3 of the gap.
+    # Best 850 rows/s; 9/10 of it is 765, first reached with 16 rows in flight: limit 1.25 x 16.
+    assert limit.knee() == pytest.approx(16) and limit.limit() == pytest.approx(20)
+    # A window at 17 rows falls in 16's bucket (2^(1/4) apart) and moves it by 0.3 of the gap.
     t = _window(limit, 17, 900, t)
     assert sorted(limit.buckets.values())[1] == pytest.approx((16.3, 830))
     # More rows that raised the throughput past 850 / 0.9 make a new knee: the limit climbs.
     t = _window(limit, 48, 1000, t)
-    assert limit.knee() == pytest.approx(48) and limit.limit() == pytest.approx(72)
+    assert limit.knee() == pytest.approx(48) and limit.limit() == pytest.approx(60)
     # A window in which the door stood empty more than 5 % of the time measured its clients (light
     # load): not filed, or it would make a knee of 0.4 rows.
     limit.changed(0, t)
@@ -333,10 +333,22 @@ def test_at_4x_overload_the_learnt_limit_keeps_latency_near_the_knee_and_the_thr
     assert capacity_latency == pytest.approx(0.016, rel=0.1) and capacity_rate == pytest.approx(1000, rel=0.02)
     latency, rate = _closed_loop(door, clock, 64, 20.0)
     if adaptive:
-        # The knee is 16 rows, the limit 24: 24 ms, 1.5x the latency at capacity, at full throughput.
-        assert metrics.registry.get_sample_value("flowdance_admission_row_limit", {"model": "reward"}) == pytest.approx(24, rel=0.1)
-        assert latency / capacity_latency == pytest.approx(1.5, rel=0.1)
+        # The knee is 16 rows, the limit 20: 20 ms, 1.25x the latency at capacity, at full throughput.
+        assert metrics.registry.get_sample_value("flowdance_admission_row_limit", {"model": "reward"}) == pytest.approx(20, rel=0.1)
+        assert latency / capacity_latency == pytest.approx(1.25, rel=0.1)
         assert rate >= 0.97 * capacity_rate
     else:
         # The 100 ms bound admits all 64 (64 ms of work at 1 ms a row): 4x the latency, no more answers.
         assert latency / capacity_latency == pytest.approx(4, rel=0.1)
+
+
+def test_windows_run_at_the_limit_do_not_pull_the_knee_up():
+    from services.common.admission import RowLimit
+
+    limit = RowLimit()
+    t = _window(limit, 16, 1000, 100.0)
+    for _ in range(10):  # saturated: as many rows as the limit lets in, no more throughput
+        t = _window(limit, int(limit.limit()), 1000, t)
+    # 20 rows fall in the bucket above 16's; had they fallen in 16's, each window would have moved
+    # the knee (and the limit) up by 0.3 of the gap, to ~22.6 after ten.
+    assert limit.knee() == pytest.approx(16) and limit.limit() == pytest.approx(20)
