@@ -55,7 +55,7 @@ class OverloadConfig:
     frame_size: int = 64
     backoff_ms: float | None = None
     max_delay_ms: float | None = None
-    adaptive_limit: bool = True
+    adaptive_limit: bool | None = None
     model_dir: str | None = None
 
 
@@ -145,7 +145,8 @@ def run(config: OverloadConfig, out: Path | None, command: str) -> None:
         settings = {"model_dir": str(model), "ort_intra_op_threads": 1}
         if config.max_delay_ms is not None:
             settings["max_delay_ms"] = config.max_delay_ms
-        settings["adaptive_limit"] = config.adaptive_limit
+        if config.adaptive_limit is not None:
+            settings["adaptive_limit"] = config.adaptive_limit
         with ServiceProcess("services.reward", settings, folder / "reward.log", env={"OMP_NUM_THREADS": "1", "FLOWDANCE_CACHE_DIR": str(folder / "cache")}) as url:
             with RewardClient(url) as client:
                 track = client.register_track(write_song(folder))
@@ -190,14 +191,14 @@ def parse_args(argv: Sequence[str] | None) -> tuple[OverloadConfig, Path | None]
     parser.add_argument("--frame-size", type=int, default=defaults.frame_size, help="frame side in px (default %(default)s)")
     parser.add_argument("--backoff-ms", type=float, default=defaults.backoff_ms, help="a fixed pause after a 503 instead of the pause the answer asks for (default: Retry-After-Ms, else Retry-After, spread as flowdance_client does)")
     parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission bound (default: the service's own default)")
-    parser.add_argument("--adaptive-limit", choices=("true", "false"), default="true", help="the service's adaptive_limit: also refuse rows beyond the limit learnt from its throughput (default %(default)s)")
+    parser.add_argument("--adaptive-limit", choices=("true", "false"), help="the service's adaptive_limit: also refuse rows beyond the limit learnt from its throughput (default: the service's own default)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
     parser.add_argument("--quick", action="store_true", help="4 clients at capacity for 3 s, 4x for 5 s")
     parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")
     args = parser.parse_args(argv)
-    config = OverloadConfig(args.capacity, args.factor, args.capacity_s, args.overload_s, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, args.adaptive_limit == "true", args.model_dir)
+    config = OverloadConfig(args.capacity, args.factor, args.capacity_s, args.overload_s, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, None if args.adaptive_limit is None else args.adaptive_limit == "true", args.model_dir)
     if args.quick:
-        config = OverloadConfig(4, args.factor, 3.0, 5.0, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, args.adaptive_limit == "true", args.model_dir)
+        config = OverloadConfig(4, args.factor, 3.0, 5.0, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, None if args.adaptive_limit is None else args.adaptive_limit == "true", args.model_dir)
     return config, args.out
 
 

@@ -79,6 +79,8 @@ class RewardLoadConfig:
     max_batch: int = 32
     max_wait_ms: float = 0.0
     flow_preset: str = "medium"
+    adaptive_limit: bool = False
+    max_delay_ms: float = 600_000.0
     timing: WindowTiming = field(default_factory=WindowTiming)
     variants: bool = True
     model_dir: str | None = None
@@ -136,7 +138,8 @@ def server_settings(config: RewardLoadConfig, model_dir: Path, case: Case) -> di
     refuses here: this bench's clients do not retry, so a 503 would be an error in a figure of the
     model path, and shedding is `bench.overload`'s to measure (at the services' 100 ms default the
     batching-off variant at 16 clients was refused hundreds of times)."""
-    common = {"model_dir": str(model_dir), "flow_backend": "dis", "flow_options": {"preset": config.flow_preset}, "max_delay_ms": 600_000.0}
+    common = {"model_dir": str(model_dir), "flow_backend": "dis", "flow_options": {"preset": config.flow_preset}, "max_delay_ms": config.max_delay_ms,
+              "adaptive_limit": config.adaptive_limit}
     if case.batching:
         return {**common, "max_batch": config.max_batch, "max_wait_ms": config.max_wait_ms}
     return {**common, "max_batch": case.items, "max_wait_ms": 0}
@@ -449,6 +452,8 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
     parser.add_argument("--max-wait-ms", type=float, default=defaults.max_wait_ms, help="service max_wait_ms with batching on (default %(default)s)")
     parser.add_argument("--flow-preset", choices=("ultrafast", "fast", "medium"), default=defaults.flow_preset, help="DIS preset of the frames input, service and limit (default %(default)s)")
     add_timing_flags(parser, defaults.timing)
+    parser.add_argument("--adaptive-limit", choices=("true", "false"), default="false", help="the service's adaptive_limit, the row limit learnt from its throughput (default %(default)s)")
+    parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission delay bound (default %(default)s: never refuse, as the sweep measures throughput; the service's own default is 100)")
     parser.add_argument("--model-dir", type=Path, help="exported model folder (default: export an untrained small model to a temp dir)")
     parser.add_argument("--quick", action="store_true", help="CI mode, about a minute: 1 and 16 clients, variants at 4 items, batching off for 1 item, protocols at 1 client, 0.25 s windows, at most 3 (overrides those flags)")
     parser.add_argument("--out", type=Path, help="also write the markdown report here (and the config as <out>.json)")
@@ -462,7 +467,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
         batching_off_items=args.batching_off_items, protocol_concurrency=args.protocol_concurrency,
         torch_one_thread=args.torch_one_thread,
         frame_size=args.frame_size, protocol_frame_size=args.protocol_frame_size, max_batch=args.max_batch,
-        max_wait_ms=args.max_wait_ms, flow_preset=args.flow_preset, timing=timing, variants=args.variants,
+        max_wait_ms=args.max_wait_ms, flow_preset=args.flow_preset, adaptive_limit=args.adaptive_limit == "true", max_delay_ms=args.max_delay_ms, timing=timing, variants=args.variants,
         model_dir=str(args.model_dir) if args.model_dir else None, quick=args.quick,
     )
     if args.quick:

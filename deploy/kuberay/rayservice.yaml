@@ -24,8 +24,6 @@ spec:
             model_dir: /models
             ort_intra_op_threads: 1
             max_delay_ms: 1000
-            # Load is the autoscaler's to answer: no row limit learnt from one replica's throughput.
-            adaptive_limit: false
           flow:
             flow_backend: dis
           min_replicas: 1

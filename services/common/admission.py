@@ -60,8 +60,9 @@ MIN_RETRY_S = 0.02
 
 # RowLimit: the throughput of a window of at least WINDOW_S and WINDOW_REQUESTS answered requests
 # (shorter windows on 2 cores swing by more than the tolerance) in which the door was empty less
-# than MOST_IDLE of the time is filed under the mean rows in flight during it, in buckets a factor 2^(1/BUCKETS_PER_DOUBLING) apart. The knee is the fewest rows whose throughput came
-# within LIMIT_TOLERANCE of the best, and the limit is LIMIT_GAIN times the knee: a margin for
+# than MOST_IDLE of the time is filed under the mean rows in flight during it, in buckets a factor
+# 2^(1/BUCKETS_PER_DOUBLING) apart. The knee is the fewest rows whose throughput came within
+# LIMIT_TOLERANCE of the best, and the limit is LIMIT_GAIN times the knee: a margin for
 # batches to form while others run, and few enough rows that the admitted latency stays within
 # about LIMIT_GAIN of the latency at the knee. A limit that raises the throughput by more than the
 # tolerance becomes the knee, so the limit climbs while more rows pay (a larger batch on a GPU).
@@ -180,10 +181,16 @@ class Admission:
     @classmethod
     def for_service(cls, name: str, settings: ServiceSettings, metrics: ServiceMetrics) -> Admission:
         """The door of a service: ``queue_size`` rows, the ``max_delay_ms`` bound, ``max_batch`` rows always."""
-        return cls(name, max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics, batch_rows=settings.max_batch, adaptive=settings.adaptive_limit)
+        return cls(
+            name, max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics, batch_rows=settings.max_batch,
+            adaptive=settings.adaptive_limit, retry_after_s=settings.retry_after_s,
+        )
 
-    def __init__(self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batch_rows: int = 0, adaptive: bool = False) -> None:
+    def __init__(
+        self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batch_rows: int = 0, adaptive: bool = False, retry_after_s: float = 1.0,
+    ) -> None:
         self.name = name
+        self.retry_after_s = retry_after_s
         self.max_rows = max_rows
         self.max_delay_s = max_delay_s
         self.batch_rows = batch_rows
@@ -269,16 +276,18 @@ class Admission:
 
     def _come_back_in(self, rows: int) -> float | None:
         """The Retry-After of a refusal of ``rows`` rows: when the work admitted now, and that of the
-        refused requests told to come back before it (not yet due), should have drained. Without the
-        second term, the clients refused at a full door all come back when the admitted work
-        drains and most are refused again: at 4x overload with one-row requests, 560 refusals a
-        second took a fifth of the throughput. None before a request has finished (no estimate)."""
+        refused requests told to come back before it (not yet due), should have drained, within the
+        hint's bounds (`retry_after_ms`), so that each refusal is remembered no longer than its
+        client stays away. Without the second term, the clients refused at a full door all come
+        back when the admitted work drains and most are refused again: at 4x overload with one-row
+        requests, 560 refusals a second took a fifth of the throughput. None before a request has
+        finished (no estimate)."""
         if not self.row_seconds:
             return None
         now = time.monotonic()
         while self._told and self._told[0][0] <= now:
             self._told_rows -= self._told.popleft()[1]
-        wait_s = self.predicted_s(self._told_rows)
+        wait_s = min(max(self.predicted_s(self._told_rows), MIN_RETRY_S), max(self.retry_after_s, MIN_RETRY_S))
         self._told.append((now + wait_s, rows))
         self._told_rows += rows
         return wait_s

@@ -246,6 +246,21 @@ def test_refused_clients_are_told_to_come_back_after_those_refused_before_them(c
         with pytest.raises(QueueFull) as refused:
             door.check_door()
         assert refused.value.retry_after_s == pytest.approx((2 + 2) * 0.05)
+    # A hint, and the time a refusal is remembered, never exceed Retry-After's whole seconds: the
+    # client comes back by then, and would be counted twice.
+    door = _door(max_delay_s=0.1, retry_after_s=1)
+    with door.admit(4):
+        clock[0] += 2.0  # 0.5 s a row
+    with door.admit(2):
+        hints = []
+        for _ in range(3):
+            with pytest.raises(QueueFull) as refused:
+                door.check_door()
+            hints.append(refused.value.retry_after_s)
+        assert hints == pytest.approx([1.0, 1.0, 1.0])
+        clock[0] += 1.0
+        door._come_back_in(1)
+        assert door._told_rows == 1  # the three are due back
 
 
 def _window(limit, rows: int, throughput: int, start: float, requests: int = 25) -> float:
