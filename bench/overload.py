@@ -196,9 +196,10 @@ def parse_args(argv: Sequence[str] | None) -> tuple[OverloadConfig, Path | None]
     parser.add_argument("--quick", action="store_true", help="4 clients at capacity for 3 s, 4x for 5 s")
     parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")
     args = parser.parse_args(argv)
-    config = OverloadConfig(args.capacity, args.factor, args.capacity_s, args.overload_s, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, None if args.adaptive_limit is None else args.adaptive_limit == "true", args.model_dir)
+    adaptive_limit = None if args.adaptive_limit is None else args.adaptive_limit == "true"
+    config = OverloadConfig(args.capacity, args.factor, args.capacity_s, args.overload_s, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, adaptive_limit, args.model_dir)
     if args.quick:
-        config = OverloadConfig(4, args.factor, 3.0, 5.0, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, None if args.adaptive_limit is None else args.adaptive_limit == "true", args.model_dir)
+        config = OverloadConfig(4, args.factor, 3.0, 5.0, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, adaptive_limit, args.model_dir)
     return config, args.out
 
 

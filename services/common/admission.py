@@ -120,6 +120,7 @@ class RowLimit:
         self._rows_answered = 0
         self._requests = 0
         self._idle = 0.0  # seconds of the window with no rows in flight
+        self._knee: float | None = None  # of the buckets as last filed: the door asks on every request
 
     def limit(self) -> float | None:
         """The rows in flight to admit at most, LIMIT_GAIN x the knee; None before any window."""
@@ -129,10 +130,7 @@ class RowLimit:
     def knee(self) -> float | None:
         """Rows in flight of the fewest-rows bucket whose throughput is within LIMIT_TOLERANCE of the
         best bucket's; None before any window."""
-        if not self.buckets:
-            return None
-        best = max(throughput for _, throughput in self.buckets.values())
-        return next(rows for _, (rows, throughput) in sorted(self.buckets.items()) if throughput >= (1 - LIMIT_TOLERANCE) * best)
+        return self._knee
 
     def changed(self, rows_in_flight: int, now: float) -> None:
         """Rows in flight are ``rows_in_flight`` from ``now`` on."""
@@ -162,6 +160,8 @@ class RowLimit:
         else:
             old_rows, old_throughput = self.buckets[key]
             self.buckets[key] = (old_rows + BUCKET_WEIGHT * (rows - old_rows), old_throughput + BUCKET_WEIGHT * (throughput - old_throughput))
+        best = max(throughput for _, throughput in self.buckets.values())
+        self._knee = next(rows for _, (rows, throughput) in sorted(self.buckets.items()) if throughput >= (1 - LIMIT_TOLERANCE) * best)
 
 
 class Admission:
@@ -269,15 +269,15 @@ class Admission:
         self._rejected.inc()
         reading = f" and ~{self.at_door} being read" if self.at_door else ""
         if not within_limit:
-            learnt = f"{limit:.0f} rows, learnt from its throughput (--adaptive-limit)"
+            bound = f"{limit:.0f} rows, learnt from its throughput (--adaptive-limit)"
         else:
-            learnt = f"{self.max_rows}; ~{self.predicted_s(rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms"
-        raise QueueFull(f"{self.name} queue is full ({self.in_flight} rows admitted{reading}, limit {learnt})", retry_after_s=self._come_back_in(rows))
+            bound = f"{self.max_rows}; ~{self.predicted_s(rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms"
+        raise QueueFull(f"{self.name} queue is full ({self.in_flight} rows admitted{reading}, limit {bound})", retry_after_s=self._come_back_in(rows))
 
     def _come_back_in(self, rows: int) -> float | None:
         """The Retry-After of a refusal of ``rows`` rows: when the work admitted now, and that of the
         refused requests told to come back before it (not yet due), should have drained, within the
-        hint's bounds (`retry_after_ms`), so that each refusal is remembered no longer than its
+        hint's bounds (`retry_hint_s`), so that each refusal is remembered no longer than its
         client stays away. Without the second term, the clients refused at a full door all come
         back when the admitted work drains and most are refused again: at 4x overload with one-row
         requests, 560 refusals a second took a fifth of the throughput. None before a request has
@@ -287,7 +287,7 @@ class Admission:
         now = time.monotonic()
         while self._told and self._told[0][0] <= now:
             self._told_rows -= self._told.popleft()[1]
-        wait_s = min(max(self.predicted_s(self._told_rows), MIN_RETRY_S), max(self.retry_after_s, MIN_RETRY_S))
+        wait_s = retry_hint_s(self.predicted_s(self._told_rows), self.retry_after_s)
         self._told.append((now + wait_s, rows))
         self._told_rows += rows
         return wait_s
@@ -340,9 +340,14 @@ def busy_response(request: Request, exc: QueueFull, retry_after_s: int) -> Respo
 
 
 def retry_after_ms(drain_s: float, retry_after_s: int) -> int:
-    """The Retry-After-Ms of a refusal whose work ahead drains in ``drain_s``: at least MIN_RETRY_S,
-    at most the whole seconds of Retry-After (a hint sooner than those, never later)."""
-    return round(1000 * min(max(drain_s, MIN_RETRY_S), max(retry_after_s, MIN_RETRY_S)))
+    """The Retry-After-Ms of a refusal whose work ahead drains in ``drain_s`` (see `retry_hint_s`)."""
+    return round(1000 * retry_hint_s(drain_s, retry_after_s))
+
+
+def retry_hint_s(drain_s: float, retry_after_s: float) -> float:
+    """Seconds a refused client is told to stay away when the work ahead drains in ``drain_s``: at
+    least MIN_RETRY_S, at most the whole seconds of Retry-After (a hint sooner than those, never later)."""
+    return min(max(drain_s, MIN_RETRY_S), max(retry_after_s, MIN_RETRY_S))
 
 
 class Door:
