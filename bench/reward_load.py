@@ -81,6 +81,7 @@ class RewardLoadConfig:
     flow_preset: str = "medium"
     adaptive_limit: bool = False
     max_delay_ms: float = 600_000.0
+    client_retries: bool = False
     timing: WindowTiming = field(default_factory=WindowTiming)
     variants: bool = True
     model_dir: str | None = None
@@ -255,8 +256,8 @@ def measure_case(case: Case, url: str, track: tuple[str, int], inputs: Inputs, l
         payload["track_frames"] = inputs.rng.integers(0, frames, case.items)
 
     level = run_closed_loop(
-        # No retries: a 503 must show up as an error, not as a slow request.
-        lambda: RewardClient(url, protocol=case.protocol, retries=0, timeout=120.0),
+        # No retries by default: a 503 must show up as an error, not as a slow request.
+        lambda: RewardClient(url, protocol=case.protocol, retries=None if config.client_retries else 0, timeout=120.0),
         lambda client: client.reward(**payload),
         concurrency=case.concurrency,
         items_per_request=case.items,
@@ -408,7 +409,7 @@ def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measur
     parts = [
         report_header("Reward service under closed-loop load vs its in-process limit", command, config, machine),
         "Load generator: one thread per client, each with its own keep-alive httpx client (flowdance_client.clients, "
-        "no retries), in this process; the service runs as its own process (`python -m services.reward`). "
+        + ("retrying a 503 as told" if config.client_retries else "no retries") + "), in this process; the service runs as its own process (`python -m services.reward`). "
         "`client CPU ms/req` is this process's CPU time per request: the generator shares the cores with the service. "
         "`limit`: the models alone (the same ONNX sessions; for frame input also the same DIS flow backend) called here back "
         "to back at the batch size the batcher formed (flow_encoder items / executions from /metrics, rounded), measured "
@@ -454,6 +455,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
     add_timing_flags(parser, defaults.timing)
     parser.add_argument("--adaptive-limit", choices=("true", "false"), default="false", help="the service's adaptive_limit, the row limit learnt from its throughput (default %(default)s)")
     parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission delay bound (default %(default)s: never refuse, as the sweep measures throughput; the service's own default is 100)")
+    parser.add_argument("--client-retries", action="store_true", help="clients retry a 503 when told (Retry-After-Ms), as flowdance_client does by default: latencies then include the retries, and errors count only what failed for good")
     parser.add_argument("--model-dir", type=Path, help="exported model folder (default: export an untrained small model to a temp dir)")
     parser.add_argument("--quick", action="store_true", help="CI mode, about a minute: 1 and 16 clients, variants at 4 items, batching off for 1 item, protocols at 1 client, 0.25 s windows, at most 3 (overrides those flags)")
     parser.add_argument("--out", type=Path, help="also write the markdown report here (and the config as <out>.json)")
@@ -467,7 +469,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
         batching_off_items=args.batching_off_items, protocol_concurrency=args.protocol_concurrency,
         torch_one_thread=args.torch_one_thread,
         frame_size=args.frame_size, protocol_frame_size=args.protocol_frame_size, max_batch=args.max_batch,
-        max_wait_ms=args.max_wait_ms, flow_preset=args.flow_preset, adaptive_limit=args.adaptive_limit == "true", max_delay_ms=args.max_delay_ms, timing=timing, variants=args.variants,
+        max_wait_ms=args.max_wait_ms, flow_preset=args.flow_preset, adaptive_limit=args.adaptive_limit == "true", max_delay_ms=args.max_delay_ms, client_retries=args.client_retries, timing=timing, variants=args.variants,
         model_dir=str(args.model_dir) if args.model_dir else None, quick=args.quick,
     )
     if args.quick:

@@ -21,7 +21,9 @@ The delay bound is absolute, and what it admits depends on the request: 64 one-r
 from 30 to 104 ms for nothing). So the door also keeps a limit it learns from the service's own
 throughput (`RowLimit`): no more rows in flight than a margin over the fewest with which the
 service reached nearly its best throughput, as BBR keeps a TCP sender's data in flight at a gain
-over the bandwidth-delay product it measured instead of filling the bottleneck's buffer.
+over the bandwidth-delay product it measured instead of filling the bottleneck's buffer; and, as
+BBR probes for more bandwidth, a window now and then runs at twice the limit, so that a limit
+learnt while few rows were offered climbs when more of them pay.
 """
 
 from __future__ import annotations
@@ -82,6 +84,19 @@ WINDOW_REQUESTS = 20
 BUCKETS_PER_DOUBLING = 4
 LIMIT_TOLERANCE = 0.1
 LIMIT_GAIN = 1.25
+# Probes: the windows run at the limit measure only the rows below it (a mean of 1.08x the knee at
+# 16 clients x 8 rows, as requests of 8 rows leave gaps under a cap of 1.25x), so a throughput that
+# keeps rising with more rows never shows a step of more than the tolerance, and a knee learnt low
+# stays: 1,024-1,591 answered items/s against 1,977-2,155 without the limit, the refused clients
+# starving (bench.reward_load --concurrency 16 --items 8 --frame-size 24 --max-delay-ms 100).
+# So one window in a while runs at PROBE_GAIN x the limit, as BBR's probing phase sends at a gain
+# over the bandwidth it measured: the first PROBE_FIRST_S after the first window, then twice as long
+# after each probe that left the knee where it was, up to PROBE_MOST_S, and PROBE_FIRST_S again
+# after one that moved it up. Backing off keeps the probes (latency up to PROBE_GAIN x the limit's)
+# to about 1 % of the time where more rows do not pay, so that they stay out of the p99.
+PROBE_GAIN = 2.0
+PROBE_FIRST_S = 2.0
+PROBE_MOST_S = 60.0
 # Weight of a new window in its bucket's running figures.
 BUCKET_WEIGHT = 0.3
 
@@ -104,7 +119,8 @@ _PASSAGE: ContextVar[Passage | None] = ContextVar("passage", default=None)
 
 class RowLimit:
     """The most rows in flight worth admitting, learnt from throughput (rows answered per second)
-    against rows in flight, window by window; None until a window has been measured.
+    against rows in flight, window by window; None until a window has been measured. During a
+    probe window (`probing`) the limit is PROBE_GAIN times higher.
 
     `changed` is told the rows in flight (admitted and at the door) whenever they change, and
     `answered` each answered request's rows; both close the window once it is long enough.
@@ -121,11 +137,17 @@ class RowLimit:
         self._requests = 0
         self._idle = 0.0  # seconds of the window with no rows in flight
         self._knee: float | None = None  # of the buckets as last filed: the door asks on every request
+        self.probing = False
+        self._probe_every = PROBE_FIRST_S
+        self._probe_at: float | None = None  # when the next probe window starts
 
     def limit(self) -> float | None:
-        """The rows in flight to admit at most, LIMIT_GAIN x the knee; None before any window."""
+        """The rows in flight to admit at most, LIMIT_GAIN x the knee (PROBE_GAIN x that in a probe
+        window); None before any window."""
         knee = self.knee()
-        return None if knee is None else knee * LIMIT_GAIN
+        if knee is None:
+            return None
+        return knee * LIMIT_GAIN * (PROBE_GAIN if self.probing else 1.0)
 
     def knee(self) -> float | None:
         """Rows in flight of the fewest-rows bucket whose throughput is within LIMIT_TOLERANCE of the
@@ -143,9 +165,25 @@ class RowLimit:
         self._last, self._rows_now = now, rows_in_flight
         elapsed = now - self._start
         if elapsed >= WINDOW_S and self._requests >= WINDOW_REQUESTS:
+            knee = self._knee
             if self._idle < MOST_IDLE * elapsed:
                 self._file(self._area / elapsed, self._rows_answered / elapsed)
             self._start, self._area, self._idle, self._rows_answered, self._requests = now, 0.0, 0.0, 0, 0
+            self._schedule_probe(knee, now)
+
+    def _schedule_probe(self, knee_before: float | None, now: float) -> None:
+        """After a window closed at ``now`` with the knee at ``knee_before`` when it opened: ends a
+        probe (the next one sooner if it moved the knee up, else later), or starts one when due."""
+        if self.probing:
+            self.probing = False
+            raised = knee_before is not None and self._knee is not None and self._knee > knee_before
+            self._probe_every = PROBE_FIRST_S if raised else min(2 * self._probe_every, PROBE_MOST_S)
+            self._probe_at = now + self._probe_every
+        elif self._probe_at is None:
+            if self._knee is not None:
+                self._probe_at = now + self._probe_every
+        elif now >= self._probe_at:
+            self.probing = True
 
     def answered(self, rows: int, rows_in_flight: int, now: float) -> None:
         """A request of ``rows`` rows was answered at ``now``, leaving ``rows_in_flight``."""

@@ -290,7 +290,8 @@ def test_the_row_limit_is_a_quarter_over_the_fewest_rows_that_reached_nine_tenth
     assert sorted(limit.buckets.values())[1] == pytest.approx((16.3, 830))
     # More rows that raised the throughput past 850 / 0.9 make a new knee: the limit climbs.
     t = _window(limit, 48, 1000, t)
-    assert limit.knee() == pytest.approx(48) and limit.limit() == pytest.approx(60)
+    assert limit.probing  # 2 s after the first window: a probe (see below) at twice the limit
+    assert limit.knee() == pytest.approx(48) and limit.limit() == pytest.approx(2 * 60)
     # A window in which the door stood empty more than 5 % of the time measured its clients (light
     # load): not filed, or it would make a knee of 0.4 rows.
     limit.changed(0, t)
@@ -306,21 +307,26 @@ def test_the_row_limit_is_a_quarter_over_the_fewest_rows_that_reached_nine_tenth
     assert len(limit.buckets) == 4
 
 
-def _closed_loop(door: Admission, clock, clients: int, seconds: float) -> tuple[float, float]:
-    """``clients`` one-row clients, each sending again when answered or when its 503 says, against
-    a simulated service whose rows answered per second rise with the rows in flight up to 16 and
-    stay at 1,000 beyond (a batch of 16 fills the machine): (mean seconds to an answer, answers a
-    second)."""
+def _saturating(rows_in_flight: int) -> float:
+    """Rows answered a second by a simulated service whose throughput rises with the rows in flight
+    up to 16 and stays at 1,000 beyond (a batch of 16 fills the machine)."""
+    return 1000 * min(rows_in_flight, 16) / 16
+
+
+def _closed_loop(door: Admission, clock, clients: int, seconds: float, rows: int = 1, throughput=_saturating) -> tuple[float, float]:
+    """``clients`` clients of ``rows`` rows each, each sending again when answered or when its 503
+    says, against a simulated service that answers ``throughput(rows in flight)`` rows a second,
+    first come first served: (mean seconds to an answer, rows answered a second)."""
     from collections import deque
 
     dt = 0.001
     due = [clock[0]] * clients
     in_flight: deque = deque()
-    credit, latencies, end = 0.0, [], clock[0] + seconds
+    credit, latencies, answered, end = 0.0, [], 0, clock[0] + seconds
     while clock[0] < end:
         for client in range(clients):
             if due[client] is not None and due[client] <= clock[0]:
-                held = door.admit(1)
+                held = door.admit(rows)
                 try:
                     held.__enter__()
                 except QueueFull as refused:
@@ -328,15 +334,16 @@ def _closed_loop(door: Admission, clock, clients: int, seconds: float) -> tuple[
                     continue
                 in_flight.append((client, held, clock[0]))
                 due[client] = None
-        credit = credit + 1000 * min(len(in_flight), 16) / 16 * dt if in_flight else 0.0
-        while credit >= 1 and in_flight:
+        credit = credit + throughput(rows * len(in_flight)) * dt if in_flight else 0.0
+        while credit >= rows and in_flight:
             client, held, sent = in_flight.popleft()
-            credit -= 1
+            credit -= rows
             held.__exit__(None, None, None)
             latencies.append(clock[0] - sent)
+            answered += rows
             due[client] = clock[0]
         clock[0] += dt
-    return sum(latencies) / len(latencies), len(latencies) / seconds
+    return sum(latencies) / len(latencies), answered / seconds
 
 
 @pytest.mark.parametrize("adaptive", [True, False])
@@ -348,13 +355,64 @@ def test_at_4x_overload_the_learnt_limit_keeps_latency_near_the_knee_and_the_thr
     assert capacity_latency == pytest.approx(0.016, rel=0.1) and capacity_rate == pytest.approx(1000, rel=0.02)
     latency, rate = _closed_loop(door, clock, 64, 20.0)
     if adaptive:
-        # The knee is 16 rows, the limit 20: 20 ms, 1.25x the latency at capacity, at full throughput.
+        # The knee is 16 rows, the limit 20: 20 ms, 1.25x the latency at capacity, at full
+        # throughput. One probe window (2 x 20 rows, 0.5 s) falls in these 20 s, and adds ~2 %.
         assert metrics.registry.get_sample_value("flowdance_admission_row_limit", {"model": "reward"}) == pytest.approx(20, rel=0.1)
         assert latency / capacity_latency == pytest.approx(1.25, rel=0.1)
         assert rate >= 0.97 * capacity_rate
     else:
         # The 100 ms bound admits all 64 (64 ms of work at 1 ms a row): 4x the latency, no more answers.
         assert latency / capacity_latency == pytest.approx(4, rel=0.1)
+
+
+def _rising(rows_in_flight: int) -> float:
+    """A service whose throughput keeps rising with the rows in flight, as rows^0.3 (1,000 rows a
+    second at 64): a step of 1.25x the rows pays 7 %, under the knee's tolerance of 10 %, while twice
+    the rows pay 23 %."""
+    return 1000 * (max(rows_in_flight, 1) / 64) ** 0.3
+
+
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_probes_let_the_limit_climb_where_more_rows_keep_paying(clock, adaptive):
+    door = Admission("reward", max_rows=1024, max_delay_s=1.0, metrics=ServiceMetrics(), batch_rows=32, adaptive=adaptive)
+    # 8 clients of 8 rows first: the knee is learnt at their 64 rows, the limit 80 ...
+    _closed_loop(door, clock, 8, 5.0, rows=8, throughput=_rising)
+    # ... then 16 of them. Without probes the windows under the limit of 80 (at most 10 requests
+    # of 8 rows) never show a step of more than 10 %, and half the clients would be refused for good.
+    latency, rate = _closed_loop(door, clock, 16, 20.0, rows=8, throughput=_rising)
+    full = 1000 * 2**0.3  # all 128 rows in flight
+    if adaptive:
+        assert door.row_limit.limit() >= 128
+        assert rate >= 0.95 * full
+    else:
+        assert rate == pytest.approx(full, rel=0.02)  # the control: no limit, every row admitted
+
+
+def test_probe_windows_run_at_twice_the_limit_and_back_off_while_they_find_nothing():
+    from services.common.admission import RowLimit
+
+    limit = RowLimit()
+    t = _window(limit, 16, 800, 100.0)  # knee 16, limit 20; the first probe is due 2 s later
+    starts, ends, probing = [], [], False
+    for _ in range(400):
+        if limit.probing:
+            assert limit.limit() == pytest.approx(2 * 1.25 * limit.knee())
+            # The first probe finds that 36 rows answer 1,000 a second (> 800 / 0.9): the knee
+            # climbs to 36; every later probe (72 rows) finds no more.
+            t = _window(limit, 36 if not starts[1:] else 72, 1000, t)
+        else:
+            t = _window(limit, 17 if not starts else 40, 800 if not starts else 1000, t)
+        if limit.probing and not probing:
+            starts.append(t)
+        elif probing and not limit.probing:
+            ends.append(t)
+        probing = limit.probing
+    assert starts[0] == pytest.approx(100.5 + 2.0)
+    assert limit.knee() == pytest.approx(36) and limit.limit() == pytest.approx(45)
+    # One window each; 2 s after the probe that raised the knee, then twice as long after each
+    # that did not, up to 60 s.
+    assert [end - start for start, end in zip(starts, ends)] == pytest.approx([0.5] * len(ends))
+    assert [start - end for end, start in zip(ends, starts[1:])] == pytest.approx([2, 4, 8, 16, 32, 60, 60])
 
 
 def test_windows_run_at_the_limit_do_not_pull_the_knee_up():
