@@ -63,11 +63,18 @@ MIN_RETRY_S = 0.02
 # RowLimit: the throughput of a window of at least WINDOW_S and WINDOW_REQUESTS answered requests
 # (shorter windows on 2 cores swing by more than the tolerance) in which the door was empty less
 # than MOST_IDLE of the time is filed under the mean rows in flight during it, in buckets a factor
-# 2^(1/BUCKETS_PER_DOUBLING) apart. The knee is the fewest rows whose throughput came within
-# LIMIT_TOLERANCE of the best, and the limit is LIMIT_GAIN times the knee: a margin for
-# batches to form while others run, and few enough rows that the admitted latency stays within
-# about LIMIT_GAIN of the latency at the knee. A limit that raises the throughput by more than the
-# tolerance becomes the knee, so the limit climbs while more rows pay (a larger batch on a GPU).
+# 2^(1/BUCKETS_PER_DOUBLING) apart. The knee is the fewest rows beyond which no bucket's throughput
+# rose by more than LIMIT_TOLERANCE (noise) and a LIMIT_ELASTICITY power of the rows: a doubling of
+# the rows must bring 2^0.25 = 19 % more answers, and a factor 1/0.9 on top, to be worth its
+# latency (by Little's law the rest of the doubling is latency). The limit is LIMIT_GAIN times the
+# knee: a margin for batches to form while others run, and few enough rows that the admitted latency
+# stays within about LIMIT_GAIN of the latency at the knee. Rows that pay that much become the knee,
+# so the limit climbs while more rows pay (a larger batch on a GPU). The elasticity term matters
+# once probes (below) measure rows far above the knee: with the tolerance alone, twice the rows for
+# 11 % more answers were worth it, and the one-row 4x overload's limit climbed on answers that
+# more rows bought at 5-16 % (64 rows against 13) to an admitted p99 of 2.40x the p99 at capacity.
+# Where more rows keep paying, they pay far more: 16 clients of 8 rows, 32 % more answers for 1.49x
+# the rows (an elasticity of 0.7).
 # Buckets are closer than the gain (2^(1/4) = 1.19 against 1.25), so the windows run at the limit
 # fall in a bucket above the knee's: at 2^(1/2) apart they fell in the knee's own, pulled its rows
 # up and the limit with them, a step at a time to 1.4x the knee.
@@ -83,10 +90,11 @@ WINDOW_S = 0.5
 WINDOW_REQUESTS = 20
 BUCKETS_PER_DOUBLING = 4
 LIMIT_TOLERANCE = 0.1
+LIMIT_ELASTICITY = 0.25
 LIMIT_GAIN = 1.25
 # Probes: the windows run at the limit measure only the rows below it (a mean of 1.08x the knee at
 # 16 clients x 8 rows, as requests of 8 rows leave gaps under a cap of 1.25x), so a throughput that
-# keeps rising with more rows never shows a step of more than the tolerance, and a knee learnt low
+# keeps rising with more rows never shows a step of more than it needs, and a knee learnt low
 # stays: 1,024-1,591 answered items/s against 1,977-2,155 without the limit, the refused clients
 # starving (bench.reward_load --concurrency 16 --items 8 --frame-size 24 --max-delay-ms 100).
 # So one window in a while runs at PROBE_GAIN x the limit, as BBR's probing phase sends at a gain
@@ -150,8 +158,8 @@ class RowLimit:
         return knee * LIMIT_GAIN * (PROBE_GAIN if self.probing else 1.0)
 
     def knee(self) -> float | None:
-        """Rows in flight of the fewest-rows bucket whose throughput is within LIMIT_TOLERANCE of the
-        best bucket's; None before any window."""
+        """Rows in flight of the fewest-rows bucket that no bucket with more rows beat by more than
+        the tolerance and the elasticity allow (see LIMIT_ELASTICITY); None before any window."""
         return self._knee
 
     def changed(self, rows_in_flight: int, now: float) -> None:
@@ -198,8 +206,11 @@ class RowLimit:
         else:
             old_rows, old_throughput = self.buckets[key]
             self.buckets[key] = (old_rows + BUCKET_WEIGHT * (rows - old_rows), old_throughput + BUCKET_WEIGHT * (throughput - old_throughput))
-        best = max(throughput for _, throughput in self.buckets.values())
-        self._knee = next(rows for _, (rows, throughput) in sorted(self.buckets.items()) if throughput >= (1 - LIMIT_TOLERANCE) * best)
+        filed = [self.buckets[key] for key in sorted(self.buckets)]
+        self._knee = next(
+            rows for k, (rows, throughput) in enumerate(filed)
+            if all(more <= throughput * (more_rows / rows) ** LIMIT_ELASTICITY / (1 - LIMIT_TOLERANCE) for more_rows, more in filed[k + 1:])
+        )
 
 
 class Admission:

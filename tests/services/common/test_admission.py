@@ -274,7 +274,7 @@ def _window(limit, rows: int, throughput: int, start: float, requests: int = 25)
     return start + 0.5
 
 
-def test_the_row_limit_is_a_quarter_over_the_fewest_rows_that_reached_nine_tenths_of_the_best_throughput():
+def test_the_row_limit_is_a_quarter_over_the_fewest_rows_beyond_which_more_rows_did_not_pay():
     from services.common.admission import RowLimit
 
     limit = RowLimit()
@@ -283,28 +283,36 @@ def test_the_row_limit_is_a_quarter_over_the_fewest_rows_that_reached_nine_tenth
     assert limit.limit() == pytest.approx(10)  # one window: its rows are the knee
     t = _window(limit, 16, 800, t)
     t = _window(limit, 32, 850, t)
-    # Best 850 rows/s; 9/10 of it is 765, first reached with 16 rows in flight: limit 1.25 x 16.
+    # Rows pay when a doubling brings more than 2^0.25 / 0.9 = 1.321x the answers: 8 -> 16 did
+    # (800 > 528), 16 -> 32 did not (850 <= 1,057). Knee 16, limit 1.25 x 16.
     assert limit.knee() == pytest.approx(16) and limit.limit() == pytest.approx(20)
     # A window at 17 rows falls in 16's bucket (2^(1/4) apart) and moves it by 0.3 of the gap.
     t = _window(limit, 17, 900, t)
     assert sorted(limit.buckets.values())[1] == pytest.approx((16.3, 830))
-    # More rows that raised the throughput past 850 / 0.9 make a new knee: the limit climbs.
+    # 20 % more answers for 2.9x the rows are not worth it: at most 830 x (48 / 16.3)^0.25 / 0.9
+    # = 1,208 would be (as 850 from 32 rows is not).
     t = _window(limit, 48, 1000, t)
+    assert limit.knee() == pytest.approx(16.3)
     assert limit.probing  # 2 s after the first window: a probe (see below) at twice the limit
-    assert limit.knee() == pytest.approx(48) and limit.limit() == pytest.approx(2 * 60)
+    assert limit.limit() == pytest.approx(2 * 1.25 * 16.3)
+    # 1,400 from 64 rows is: over 830 x (64 / 16.3)^0.25 / 0.9 = 1,298, and over what 32 and 48
+    # rows allow (1,123 and 1,194). A new knee: the limit climbs (the probe over).
+    t = _window(limit, 64, 1400, t)
+    assert not limit.probing
+    assert limit.knee() == pytest.approx(64) and limit.limit() == pytest.approx(80)
     # A window in which the door stood empty more than 5 % of the time measured its clients (light
     # load): not filed, or it would make a knee of 0.4 rows.
     limit.changed(0, t)
     limit.changed(1, t + 0.3)
     for k in range(1, 26):
         limit.answered(1, 1, t + 0.3 + 0.2 * k / 25)
-    assert len(limit.buckets) == 4
+    assert len(limit.buckets) == 5
     t += 0.5
     # Fewer than 20 answers do not close a window, however long.
     limit.changed(4, t)
     for k in range(1, 19):
         limit.answered(1, 4, t + k)
-    assert len(limit.buckets) == 4
+    assert len(limit.buckets) == 5
 
 
 def _saturating(rows_in_flight: int) -> float:
@@ -366,10 +374,10 @@ def test_at_4x_overload_the_learnt_limit_keeps_latency_near_the_knee_and_the_thr
 
 
 def _rising(rows_in_flight: int) -> float:
-    """A service whose throughput keeps rising with the rows in flight, as rows^0.3 (1,000 rows a
-    second at 64): a step of 1.25x the rows pays 7 %, under the knee's tolerance of 10 %, while twice
-    the rows pay 23 %."""
-    return 1000 * (max(rows_in_flight, 1) / 64) ** 0.3
+    """A service whose throughput keeps rising with the rows in flight, as rows^0.6 (1,000 rows a
+    second at 64): a step of 1.25x the rows pays 14 %, under the 1.25^0.25 / 0.9 = 17 % a step must
+    pay, while twice the rows pay 52 %, over the 32 % a doubling must."""
+    return 1000 * (max(rows_in_flight, 1) / 64) ** 0.6
 
 
 @pytest.mark.parametrize("adaptive", [True, False])
@@ -378,9 +386,9 @@ def test_probes_let_the_limit_climb_where_more_rows_keep_paying(clock, adaptive)
     # 8 clients of 8 rows first: the knee is learnt at their 64 rows, the limit 80 ...
     _closed_loop(door, clock, 8, 5.0, rows=8, throughput=_rising)
     # ... then 16 of them. Without probes the windows under the limit of 80 (at most 10 requests
-    # of 8 rows) never show a step of more than 10 %, and half the clients would be refused for good.
+    # of 8 rows) never show a step that pays enough, and some clients would be refused for good.
     latency, rate = _closed_loop(door, clock, 16, 20.0, rows=8, throughput=_rising)
-    full = 1000 * 2**0.3  # all 128 rows in flight
+    full = 1000 * 2**0.6  # all 128 rows in flight
     if adaptive:
         assert door.row_limit.limit() >= 128
         assert rate >= 0.95 * full
@@ -397,11 +405,12 @@ def test_probe_windows_run_at_twice_the_limit_and_back_off_while_they_find_nothi
     for _ in range(400):
         if limit.probing:
             assert limit.limit() == pytest.approx(2 * 1.25 * limit.knee())
-            # The first probe finds that 36 rows answer 1,000 a second (> 800 / 0.9): the knee
-            # climbs to 36; every later probe (72 rows) finds no more.
-            t = _window(limit, 36 if not starts[1:] else 72, 1000, t)
+            # The first probe finds that 36 rows answer 1,200 a second (over the 800 x (36 /
+            # 16.8)^0.25 / 0.9 = 1,076 that would not pay): the knee climbs to 36; every later
+            # probe (72 rows) finds no more.
+            t = _window(limit, 36 if not starts[1:] else 72, 1200, t)
         else:
-            t = _window(limit, 17 if not starts else 40, 800 if not starts else 1000, t)
+            t = _window(limit, 17 if not starts else 40, 800 if not starts else 1200, t)
         if limit.probing and not probing:
             starts.append(t)
         elif probing and not limit.probing:
