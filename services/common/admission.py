@@ -63,10 +63,14 @@ MIN_RETRY_S = 0.02
 # RowLimit: the throughput of a window of at least WINDOW_S and WINDOW_REQUESTS answered requests
 # (shorter windows on 2 cores swing by more than the tolerance) in which the door was empty less
 # than MOST_IDLE of the time is filed under the mean rows in flight during it, in buckets a factor
-# 2^(1/BUCKETS_PER_DOUBLING) apart. The knee is the fewest rows beyond which no bucket's throughput
-# rose by more than LIMIT_TOLERANCE (noise) and a LIMIT_ELASTICITY power of the rows: a doubling of
-# the rows must bring 2^0.25 = 19 % more answers, and a factor 1/0.9 on top, to be worth its
-# latency (by Little's law the rest of the doubling is latency). The limit is LIMIT_GAIN times the
+# 2^(1/BUCKETS_PER_DOUBLING) apart. The knee climbs to the fewest rows beyond which no bucket's
+# throughput rose by more than LIMIT_TOLERANCE (noise) and a LIMIT_ELASTICITY power of the rows: a
+# doubling of the rows must bring 2^0.25 = 19 % more answers, and a factor 1/0.9 on top, to be worth
+# its latency (by Little's law the rest of the doubling is latency). It comes down only to rows
+# whose throughput came within LIMIT_TOLERANCE of the best: the windows run at the limit have fewer
+# rows in flight than it while refused clients stay away, and with the climbing rule both ways
+# each of them pulled the knee down a bucket (16 clients of 8 rows retrying their 503s: 65 -> 49
+# rows in 4 s, at 12 % under the best). The limit is LIMIT_GAIN times the
 # knee: a margin for batches to form while others run, and few enough rows that the admitted latency
 # stays within about LIMIT_GAIN of the latency at the knee. Rows that pay that much become the knee,
 # so the limit climbs while more rows pay (a larger batch on a GPU). The elasticity term matters
@@ -145,6 +149,7 @@ class RowLimit:
         self._requests = 0
         self._idle = 0.0  # seconds of the window with no rows in flight
         self._knee: float | None = None  # of the buckets as last filed: the door asks on every request
+        self._knee_key: int | None = None
         self.probing = False
         self._probe_every = PROBE_FIRST_S
         self._probe_at: float | None = None  # when the next probe window starts
@@ -158,8 +163,7 @@ class RowLimit:
         return knee * LIMIT_GAIN * (PROBE_GAIN if self.probing else 1.0)
 
     def knee(self) -> float | None:
-        """Rows in flight of the fewest-rows bucket that no bucket with more rows beat by more than
-        the tolerance and the elasticity allow (see LIMIT_ELASTICITY); None before any window."""
+        """Rows in flight of the knee's bucket (see LIMIT_ELASTICITY); None before any window."""
         return self._knee
 
     def changed(self, rows_in_flight: int, now: float) -> None:
@@ -206,11 +210,20 @@ class RowLimit:
         else:
             old_rows, old_throughput = self.buckets[key]
             self.buckets[key] = (old_rows + BUCKET_WEIGHT * (rows - old_rows), old_throughput + BUCKET_WEIGHT * (throughput - old_throughput))
-        filed = [self.buckets[key] for key in sorted(self.buckets)]
-        self._knee = next(
-            rows for k, (rows, throughput) in enumerate(filed)
-            if all(more <= throughput * (more_rows / rows) ** LIMIT_ELASTICITY / (1 - LIMIT_TOLERANCE) for more_rows, more in filed[k + 1:])
-        )
+        keys = sorted(self.buckets)
+        knee = keys.index(self._knee_key) if self._knee_key is not None else 0
+
+        def pays_off_beyond(k: int) -> bool:  # no bucket with more rows beat k by what rows must pay
+            rows_k, throughput_k = self.buckets[keys[k]]
+            return all(more <= throughput_k * (more_rows / rows_k) ** LIMIT_ELASTICITY / (1 - LIMIT_TOLERANCE) for more_rows, more in (self.buckets[key] for key in keys[k + 1:]))
+
+        if not pays_off_beyond(knee):
+            knee = next(k for k in range(knee + 1, len(keys)) if pays_off_beyond(k))  # the top always does
+        else:
+            best = max(throughput for _, throughput in self.buckets.values())
+            knee = next(k for k in range(knee + 1) if k == knee or self.buckets[keys[k]][1] >= (1 - LIMIT_TOLERANCE) * best)
+        self._knee_key = keys[knee]
+        self._knee = self.buckets[self._knee_key][0]
 
 
 class Admission:

@@ -315,6 +315,25 @@ def test_the_row_limit_is_a_quarter_over_the_fewest_rows_beyond_which_more_rows_
     assert len(limit.buckets) == 5
 
 
+def test_the_knee_comes_down_only_to_rows_within_a_tenth_of_the_best_throughput():
+    from services.common.admission import RowLimit
+
+    limit = RowLimit()
+    t = _window(limit, 64, 1785, 100.0)
+    t = _window(limit, 112, 1871, t)  # 5 % more for 1.75x the rows: does not pay, knee 64
+    assert limit.knee() == pytest.approx(64)
+    # Windows under the limit while refused clients stay away: 50 rows at 1,650, 88 % of the best.
+    # By the climbing rule they would be the knee (64 and 112 rows do not beat them by what rows
+    # must pay: 1,785 <= 1,650 x (64 / 50)^0.25 / 0.9 = 1,950), but the knee comes down only to rows
+    # within a tenth of the best (1,684).
+    t = _window(limit, 50, 1650, t)
+    assert limit.knee() == pytest.approx(64)
+    t = _window(limit, 50, 1750, t)  # the bucket's running throughput: 1,650 + 0.3 x 100 = 1,680
+    assert limit.knee() == pytest.approx(64)
+    t = _window(limit, 50, 1750, t)  # 1,701: within a tenth of 1,871
+    assert limit.knee() == pytest.approx(50)
+
+
 def _saturating(rows_in_flight: int) -> float:
     """Rows answered a second by a simulated service whose throughput rises with the rows in flight
     up to 16 and stays at 1,000 beyond (a batch of 16 fills the machine)."""
