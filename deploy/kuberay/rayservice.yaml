@@ -24,6 +24,9 @@ spec:
             model_dir: /models
             ort_intra_op_threads: 1
             max_delay_ms: 1000
+            # As in deploy/ray/serve.yaml: load is the autoscaler's to answer, so a 1 s bound and no
+            # row limit learnt from one replica's throughput.
+            adaptive_limit: false
           flow:
             flow_backend: dis
           min_replicas: 1

@@ -24,6 +24,9 @@ applications:
         # of queued work. The plain service's 100 ms sheds much of the traffic of the longer Ray
         # path (proxy, handle) at its usual latency on small machines (bench.ray_serve).
         max_delay_ms: 1000
+        # Nor a row limit learnt from one replica's throughput: the refusals would hide the load
+        # from the autoscaler, which counts the requests in flight.
+        adaptive_limit: false
       flow:
         flow_backend: dis
       # Autoscaling on requests in flight per reward replica, between these bounds. With GPUs each
