@@ -149,7 +149,7 @@ class RowLimit:
         self._requests = 0
         self._idle = 0.0  # seconds of the window with no rows in flight
         self._knee: float | None = None  # of the buckets as last filed: the door asks on every request
-        self._knee_key: int | None = None
+        self._knee_key: int | None = None  # the knee's bucket
         self.probing = False
         self._probe_every = PROBE_FIRST_S
         self._probe_at: float | None = None  # when the next probe window starts
@@ -177,18 +177,19 @@ class RowLimit:
         self._last, self._rows_now = now, rows_in_flight
         elapsed = now - self._start
         if elapsed >= WINDOW_S and self._requests >= WINDOW_REQUESTS:
-            knee = self._knee
+            knee_key = self._knee_key
             if self._idle < MOST_IDLE * elapsed:
                 self._file(self._area / elapsed, self._rows_answered / elapsed)
             self._start, self._area, self._idle, self._rows_answered, self._requests = now, 0.0, 0.0, 0, 0
-            self._schedule_probe(knee, now)
+            self._schedule_probe(knee_key, now)
 
-    def _schedule_probe(self, knee_before: float | None, now: float) -> None:
-        """After a window closed at ``now`` with the knee at ``knee_before`` when it opened: ends a
-        probe (the next one sooner if it moved the knee up, else later), or starts one when due."""
+    def _schedule_probe(self, knee_key_before: int | None, now: float) -> None:
+        """After a window closed at ``now`` with the knee in bucket ``knee_key_before`` when it
+        opened: ends a probe (the next one sooner if it moved the knee to a bucket with more rows,
+        else later), or starts one when due."""
         if self.probing:
             self.probing = False
-            raised = knee_before is not None and self._knee is not None and self._knee > knee_before
+            raised = knee_key_before is not None and self._knee_key is not None and self._knee_key > knee_key_before
             self._probe_every = PROBE_FIRST_S if raised else min(2 * self._probe_every, PROBE_MOST_S)
             self._probe_at = now + self._probe_every
         elif self._probe_at is None:
@@ -213,12 +214,12 @@ class RowLimit:
         keys = sorted(self.buckets)
         knee = keys.index(self._knee_key) if self._knee_key is not None else 0
 
-        def pays_off_beyond(k: int) -> bool:  # no bucket with more rows beat k by what rows must pay
+        def nothing_pays_beyond(k: int) -> bool:  # no bucket with more rows beat k by what rows must pay
             rows_k, throughput_k = self.buckets[keys[k]]
             return all(more <= throughput_k * (more_rows / rows_k) ** LIMIT_ELASTICITY / (1 - LIMIT_TOLERANCE) for more_rows, more in (self.buckets[key] for key in keys[k + 1:]))
 
-        if not pays_off_beyond(knee):
-            knee = next(k for k in range(knee + 1, len(keys)) if pays_off_beyond(k))  # the top always does
+        if not nothing_pays_beyond(knee):
+            knee = next(k for k in range(knee + 1, len(keys)) if nothing_pays_beyond(k))  # the top always holds
         else:
             best = max(throughput for _, throughput in self.buckets.values())
             knee = next(k for k in range(knee + 1) if k == knee or self.buckets[keys[k]][1] >= (1 - LIMIT_TOLERANCE) * best)
