@@ -155,7 +155,7 @@ def timing_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) 
 
 
 def bench_main(prog: str, parse_args: Callable[[Sequence[str] | None], tuple[Any, Path | None]], run: Callable[[Any, Path | None, str], Any], argv: Sequence[str] | None) -> int:
-    """A benchmark's ``main``: parse, run, and turn BenchError into one line and exit status 2."""
+    """A benchmark's ``main``: parse, run, and turn BenchError into one line and exit status 1 (see `run_cli`)."""
     config, out = parse_args(argv)
     return run_cli(prog, lambda: run(config, out, command_line(prog, argv)))
 
