@@ -21,7 +21,7 @@ import asyncio
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -199,7 +199,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[OverloadConfig, Path | None]
     adaptive_limit = None if args.adaptive_limit is None else args.adaptive_limit == "true"
     config = OverloadConfig(args.capacity, args.factor, args.capacity_s, args.overload_s, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, adaptive_limit, args.model_dir)
     if args.quick:
-        config = OverloadConfig(4, args.factor, 3.0, 5.0, args.items, args.frame_size, args.backoff_ms, args.max_delay_ms, adaptive_limit, args.model_dir)
+        config = replace(config, capacity=4, capacity_s=3.0, overload_s=5.0)
     return config, args.out
 
 

@@ -70,9 +70,9 @@ MIN_RETRY_S = 0.02
 # whose throughput came within LIMIT_TOLERANCE of the best: the windows run at the limit have fewer
 # rows in flight than it while refused clients stay away, and with the climbing rule both ways
 # each of them pulled the knee down a bucket (16 clients of 8 rows retrying their 503s: 65 -> 49
-# rows in 4 s, at 12 % under the best). The limit is LIMIT_GAIN times the
-# knee: a margin for batches to form while others run, and few enough rows that the admitted latency
-# stays within about LIMIT_GAIN of the latency at the knee. Rows that pay that much become the knee,
+# rows in 4 s, at 12 % under the best). The limit is LIMIT_GAIN times the knee: a margin for
+# batches to form while others run, and few enough rows that the admitted latency stays within
+# about LIMIT_GAIN of the latency at the knee. Rows that pay that much become the knee,
 # so the limit climbs while more rows pay (a larger batch on a GPU). The elasticity term matters
 # once probes (below) measure rows far above the knee: with the tolerance alone, twice the rows for
 # 11 % more answers were worth it, and the one-row 4x overload's limit climbed on answers that
@@ -148,8 +148,7 @@ class RowLimit:
         self._rows_answered = 0
         self._requests = 0
         self._idle = 0.0  # seconds of the window with no rows in flight
-        self._knee: float | None = None  # of the buckets as last filed: the door asks on every request
-        self._knee_key: int | None = None  # the knee's bucket
+        self._knee_key: int | None = None  # the knee's bucket, worked out when a window is filed
         self.probing = False
         self._probe_every = PROBE_FIRST_S
         self._probe_at: float | None = None  # when the next probe window starts
@@ -164,7 +163,7 @@ class RowLimit:
 
     def knee(self) -> float | None:
         """Rows in flight of the knee's bucket (see LIMIT_ELASTICITY); None before any window."""
-        return self._knee
+        return None if self._knee_key is None else self.buckets[self._knee_key][0]
 
     def changed(self, rows_in_flight: int, now: float) -> None:
         """Rows in flight are ``rows_in_flight`` from ``now`` on."""
@@ -193,7 +192,7 @@ class RowLimit:
             self._probe_every = PROBE_FIRST_S if raised else min(2 * self._probe_every, PROBE_MOST_S)
             self._probe_at = now + self._probe_every
         elif self._probe_at is None:
-            if self._knee is not None:
+            if self._knee_key is not None:
                 self._probe_at = now + self._probe_every
         elif now >= self._probe_at:
             self.probing = True
@@ -224,7 +223,6 @@ class RowLimit:
             best = max(throughput for _, throughput in self.buckets.values())
             knee = next(k for k in range(knee + 1) if k == knee or self.buckets[keys[k]][1] >= (1 - LIMIT_TOLERANCE) * best)
         self._knee_key = keys[knee]
-        self._knee = self.buckets[self._knee_key][0]
 
 
 class Admission:
