@@ -103,3 +103,18 @@ def test_the_ray_image_installs_the_ray_extra_on_the_pinned_ray():
     assert "pip install '.[ray]'" in text
     for copied in re.findall(r"^COPY --chown=ray (\S+)", text, flags=re.M):
         assert (ROOT / copied).exists(), copied
+
+
+def test_every_node_runs_serve_with_the_haproxy_ingress_the_tests_and_bench_use():
+    from ray.serve._private import constants
+
+    from services.cluster.local import INGRESS_ENV
+
+    ((name, value),) = INGRESS_ENV["haproxy"].items()
+    # The variable Serve reads for it, on this Ray: a rename in a later Ray fails here, not in a cluster.
+    assert hasattr(constants, name)
+    cluster = RAY_SERVICE["spec"]["rayClusterConfig"]
+    for group in [cluster["headGroupSpec"], *cluster["workerGroupSpecs"]]:
+        (container,) = _containers(group)
+        assert {"name": name, "value": value} in container.get("env", []), container["name"]
+    assert f"export {name}={value}" in (ROOT / "deploy" / "ray" / "serve.yaml").read_text()

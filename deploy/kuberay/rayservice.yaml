@@ -46,7 +46,7 @@ spec:
     # Adds GPU workers (up to maxReplicas) when the Serve autoscaler asks for replicas that do not fit.
     enableInTreeAutoscaling: true
     headGroupSpec:
-      # No replicas on the head: it runs the Serve controller, the proxy and the dashboard.
+      # No replicas on the head: it runs the Serve controller, HAProxy and the dashboard.
       rayStartParams:
         num-cpus: "0"
         dashboard-host: 0.0.0.0
@@ -55,6 +55,9 @@ spec:
           containers:
             - name: ray-head
               image: flowdance-ray:latest
+              # On every node: HAProxy forwards requests straight to the replicas (deploy/ray/serve.yaml).
+              env:
+                - {name: RAY_SERVE_ENABLE_HA_PROXY, value: "1"}
               ports:
                 - {containerPort: 6379, name: gcs-server}
                 - {containerPort: 8265, name: dashboard}
@@ -80,12 +83,14 @@ spec:
             containers:
               - name: ray-worker
                 image: flowdance-ray:latest
+                env:
+                  - {name: RAY_SERVE_ENABLE_HA_PROXY, value: "1"}
                 ports:
                   - {containerPort: 8000, name: serve}
                 resources:
                   requests: {cpu: "4", memory: 16Gi, nvidia.com/gpu: "1"}
                   limits: {cpu: "4", memory: 16Gi, nvidia.com/gpu: "1"}
-                # Ready once the application answers /readyz through this node's proxy: its model is
+                # Ready once the application answers /readyz through this node's HAProxy: its model is
                 # loaded and warmed up and the flow deployment answers.
                 readinessProbe:
                   httpGet: {path: /readyz, port: 8000}

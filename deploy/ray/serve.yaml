@@ -1,7 +1,15 @@
 # flowdance on a running Ray cluster (Ray Serve):
-#   FLOWDANCE_API_KEY=... ray start --head          # and `ray start --address HEAD:6379` on the other machines
+#   export RAY_SERVE_ENABLE_HA_PROXY=1 FLOWDANCE_API_KEY=...
+#   ray start --head                                 # and `ray start --address HEAD:6379` on the other machines
 #   serve run deploy/ray/serve.yaml                  # or `serve deploy deploy/ray/serve.yaml` to leave it running
 # then http://HEAD:8000 is the reward service's API (POST /reward, /tracks, /readyz, ...).
+# RAY_SERVE_ENABLE_HA_PROXY=1 on every node before `ray start` (a cluster setting, not the app's):
+# HAProxy on each node forwards every request straight to an HTTP server in the replica that takes
+# it (Serve's direct ingress; HAProxy comes with ray[serve]). Without it Serve's Python proxy hands
+# each request to a replica as an actor call, at about 2.5x the CPU per request (bench.ray_serve).
+# With HAProxy every replica's HTTP server listens on all interfaces (HAProxy on other nodes must
+# reach it): keep the nodes on a private network, as Ray asks anyway, and set FLOWDANCE_API_KEY,
+# which each replica checks on every request whichever way it came.
 # Every node needs flowdance installed with the `ray` extra (pip install '.[ray]', or
 # docker/ray.Dockerfile) and the exported model at reward.model_dir (an absolute path).
 # The same application runs on Kubernetes from deploy/kuberay/rayservice.yaml.

@@ -1,4 +1,4 @@
-"""A Ray head on loopback, started by this process, with Serve's HTTP proxy on a given port: for the
+"""A Ray head on loopback, started by this process, with Serve's HTTP ingress on a given port: for the
 tests, the benchmark, and trying the application on one machine (`serve run` needs a cluster
 started with ``ray start --head`` instead)."""
 
@@ -9,7 +9,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import ray
 from ray import serve
@@ -20,13 +20,20 @@ from services.cluster.app import APP_NAME, build_app
 # code the driver runs, not another copy an editable install may point at.
 SOURCE_ROOT = Path(__file__).resolve().parents[2]
 DEPLOY_TIMEOUT_S = 300.0
+# Serve's HTTP ingress, a setting of the whole cluster (its processes read it from the environment):
+# "haproxy" forwards each request from HAProxy (C) straight to an HTTP server in the replica that
+# takes it (Serve's direct ingress), as deploy/ray/serve.yaml asks of `ray start`; "proxy" is
+# Serve's Python proxy, which hands every request to a replica as an actor call, at about 2.5x the
+# CPU per request on small machines (bench.ray_serve measures both).
+Ingress = Literal["haproxy", "proxy"]
+INGRESS_ENV: dict[str, dict[str, str]] = {"haproxy": {"RAY_SERVE_ENABLE_HA_PROXY": "1"}, "proxy": {"RAY_SERVE_ENABLE_HA_PROXY": "0"}}
 
 
 @contextmanager
-def local_cluster(num_cpus: int, http_port: int, env: dict[str, str] | None = None) -> Iterator[str]:
-    """A Ray head on 127.0.0.1 with ``num_cpus`` CPUs and Serve's proxy on ``http_port``; yields the
-    proxy's URL and shuts Serve and Ray down after. ``env``: extra environment of every worker."""
-    worker_env = {"PYTHONPATH": os.pathsep.join(filter(None, [str(SOURCE_ROOT), os.environ.get("PYTHONPATH")])), **(env or {})}
+def local_cluster(num_cpus: int, http_port: int, env: dict[str, str] | None = None, ingress: Ingress = "haproxy") -> Iterator[str]:
+    """A Ray head on 127.0.0.1 with ``num_cpus`` CPUs and Serve's ``ingress`` on ``http_port``;
+    yields its URL and shuts Serve and Ray down after. ``env``: extra environment of every worker."""
+    worker_env = {"PYTHONPATH": os.pathsep.join(filter(None, [str(SOURCE_ROOT), os.environ.get("PYTHONPATH")])), **INGRESS_ENV[ingress], **(env or {})}
     # Serve's controller and proxy read their settings (RAY_SERVE_*) from the environment they
     # inherit from the raylet, which inherits this process's.
     saved = {name: os.environ.get(name) for name in worker_env}

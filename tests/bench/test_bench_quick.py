@@ -148,6 +148,7 @@ def test_help_documents_every_flag(module):
     ("bench.train_steps", ["--variants", "1x1o/0"], "--variants"),
     ("bench.train_steps", ["--rollouts", "1"], "--rollouts"),
     ("bench.ray_serve", ["--replicas", "0"], "--replicas"),
+    ("bench.ray_serve", ["--ingress", "nginx"], "--ingress"),
 ])
 def test_bad_flags_are_refused_in_words(module, args, message):
     done = _run(module, *args, timeout=120)
