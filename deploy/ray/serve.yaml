@@ -5,7 +5,8 @@
 # then http://HEAD:8000 is the reward service's API (POST /reward, /tracks, /readyz, ...).
 # RAY_SERVE_ENABLE_HA_PROXY=1 on every node before `ray start` (a cluster setting, not the app's):
 # HAProxy on each node forwards every request straight to an HTTP server in the replica that takes
-# it (Serve's direct ingress; HAProxy comes with ray[serve]). Without it Serve's Python proxy hands
+# it (Serve's direct ingress; ray[serve] brings the binary on Linux; elsewhere put haproxy on PATH or
+# set RAY_SERVE_HAPROXY_BINARY_PATH). Without it Serve's Python proxy hands
 # each request to a replica as an actor call, at about 2.5x the CPU per request (bench.ray_serve).
 # With HAProxy every replica's HTTP server listens on all interfaces (HAProxy on other nodes must
 # reach it): keep the nodes on a private network, as Ray asks anyway, and set FLOWDANCE_API_KEY,
