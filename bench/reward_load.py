@@ -82,6 +82,7 @@ class RewardLoadConfig:
     adaptive_limit: bool = False
     max_delay_ms: float = 600_000.0
     client_retries: bool = False
+    ticket_grace_ms: float = 100.0
     timing: WindowTiming = field(default_factory=WindowTiming)
     variants: bool = True
     model_dir: str | None = None
@@ -140,7 +141,7 @@ def server_settings(config: RewardLoadConfig, model_dir: Path, case: Case) -> di
     model path, and shedding is `bench.overload`'s to measure (at the services' 100 ms default the
     batching-off variant at 16 clients was refused hundreds of times)."""
     common = {"model_dir": str(model_dir), "flow_backend": "dis", "flow_options": {"preset": config.flow_preset}, "max_delay_ms": config.max_delay_ms,
-              "adaptive_limit": config.adaptive_limit}
+              "adaptive_limit": config.adaptive_limit, "ticket_grace_ms": config.ticket_grace_ms}
     if case.batching:
         return {**common, "max_batch": config.max_batch, "max_wait_ms": config.max_wait_ms}
     return {**common, "max_batch": case.items, "max_wait_ms": 0}
@@ -456,6 +457,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
     parser.add_argument("--adaptive-limit", choices=("true", "false"), default="false", help="the service's adaptive_limit, the row limit learnt from its throughput (default %(default)s)")
     parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission delay bound (default %(default)s: never refuse, as the sweep measures throughput; the service's own default is 100)")
     parser.add_argument("--client-retries", action="store_true", help="clients retry a 503 when told (Retry-After-Ms), as flowdance_client does by default: latencies then include the retries, and errors count only what failed for good")
+    parser.add_argument("--ticket-grace-ms", type=float, default=defaults.ticket_grace_ms, help="the service's ticket_grace_ms: how long past its due time a refused client's ticket holds its rows (default %(default)s, the service's own; 0: no tickets, the refused clients get in in no order)")
     parser.add_argument("--model-dir", type=Path, help="exported model folder (default: export an untrained small model to a temp dir)")
     parser.add_argument("--quick", action="store_true", help="CI mode, about a minute: 1 and 16 clients, variants at 4 items, batching off for 1 item, protocols at 1 client, 0.25 s windows, at most 3 (overrides those flags)")
     parser.add_argument("--out", type=Path, help="also write the markdown report here (and the config as <out>.json)")
@@ -463,13 +465,15 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
     for name in ("frame_size", "protocol_frame_size", "max_batch", "variant_concurrency", "variant_items"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    if not args.ticket_grace_ms >= 0:
+        parser.error("--ticket-grace-ms must be >= 0 (0: no tickets)")
     timing = timing_from_args(parser, args)
     config = RewardLoadConfig(
         concurrency=args.concurrency, items=args.items, variant_concurrency=args.variant_concurrency, variant_items=args.variant_items,
         batching_off_items=args.batching_off_items, protocol_concurrency=args.protocol_concurrency,
         torch_one_thread=args.torch_one_thread,
         frame_size=args.frame_size, protocol_frame_size=args.protocol_frame_size, max_batch=args.max_batch,
-        max_wait_ms=args.max_wait_ms, flow_preset=args.flow_preset, adaptive_limit=args.adaptive_limit == "true", max_delay_ms=args.max_delay_ms, client_retries=args.client_retries, timing=timing, variants=args.variants,
+        max_wait_ms=args.max_wait_ms, flow_preset=args.flow_preset, adaptive_limit=args.adaptive_limit == "true", max_delay_ms=args.max_delay_ms, client_retries=args.client_retries, ticket_grace_ms=args.ticket_grace_ms, timing=timing, variants=args.variants,
         model_dir=str(args.model_dir) if args.model_dir else None, quick=args.quick,
     )
     if args.quick:

@@ -40,6 +40,10 @@ BACKOFF_MAX_S = 5.0
 # Longer than a service takes to restart (10-15 s with a model to load), so a restart is ridden out.
 RETRY_DEADLINE_S = 60.0
 READY_POLL_S = 0.25
+# Sent with every request: should the service refuse it, its 503 carries a ticket, which the retry
+# sends back so that the service lets refused clients in in the order it refused them.
+TICKET_HEADER = "Retry-Ticket"
+TICKET_ASK = "ask"
 
 
 def retry_after_seconds(headers: Mapping[str, str]) -> float | None:
@@ -136,15 +140,20 @@ class _ServiceClient:
 
     def _call(self, method: str, path: str, *, content: bytes | None = None, content_type: str | None = None, params: dict[str, Any] | None = None) -> httpx.Response:
         """One request, retried on RETRYABLE_ERRORS and RETRYABLE_STATUSES with jittered exponential
-        backoff (or the server's Retry-After) until ``retries`` or ``retry_deadline_s`` runs out."""
-        headers = {"Content-Type": content_type} if content_type else None
+        backoff (or the server's Retry-After) until ``retries`` or ``retry_deadline_s`` runs out. A
+        refusal's ticket is sent back with the retry, after exactly the wait it asked for: the
+        service holds the room for it then, so the spread that keeps clients without tickets from
+        coming back together would only leave that room idle."""
+        headers = {TICKET_HEADER: TICKET_ASK}
+        if content_type:
+            headers["Content-Type"] = content_type
         started = time.monotonic()
         attempt = 0
         while True:
             try:
                 response = self._http.request(method, path, content=content, headers=headers, params=params)
             except RETRYABLE_ERRORS as exc:
-                failure, wait = f"unreachable ({type(exc).__name__}: {exc})", None
+                failure, wait, ticket = f"unreachable ({type(exc).__name__}: {exc})", None, None
                 cause: Exception | None = exc
             else:
                 if response.status_code == 200:
@@ -152,9 +161,15 @@ class _ServiceClient:
                 if response.status_code not in RETRYABLE_STATUSES and not self._proxy_failure(response):
                     raise ServiceError(f"{self.service} {method} {path}: HTTP {response.status_code}: {self._error_message(response)}", response.status_code)
                 failure, wait, cause = f"HTTP {response.status_code}: {self._error_message(response)}", self._retry_after(response), None
+                ticket = response.headers.get(TICKET_HEADER)
+                if ticket:
+                    headers[TICKET_HEADER] = ticket
             attempt += 1
             backoff = random.uniform(0.5, 1.0) * min(BACKOFF_START_S * 2 ** (attempt - 1), BACKOFF_MAX_S)
-            delay = spread_retry_after(wait) if wait is not None else backoff
+            if wait is None:
+                delay = backoff
+            else:
+                delay = wait if ticket else spread_retry_after(wait)
             elapsed = time.monotonic() - started
             if (self.retries is not None and attempt > self.retries) or elapsed >= self.retry_deadline_s:
                 status = None if cause is not None else response.status_code

@@ -24,6 +24,15 @@ service reached nearly its best throughput, as BBR keeps a TCP sender's data in 
 over the bandwidth-delay product it measured instead of filling the bottleneck's buffer; and, as
 BBR probes for more bandwidth, a window now and then runs at twice the limit, so that a limit
 learnt while few rows were offered climbs when more of them pay.
+
+A refused client that asks for one (``Retry-Ticket: ask``) is given a ticket with its 503 (the
+``Retry-Ticket`` header) and sends it back with its retry. Without tickets the refused clients
+wait outside in no order: an admitted client sends again the moment it is answered and takes the
+room that a refused one was told would be free, so the same client can lose again and again. With
+them, the rows of every ticket out count ahead of a request that brings none, and a request that
+brings one back counts only the rows in flight and those of earlier tickets already due back:
+refused clients get in in the order they were refused, each told to come back when the rows over
+the room ahead of it should have drained.
 """
 
 from __future__ import annotations
@@ -111,6 +120,21 @@ PROBE_FIRST_S = 2.0
 PROBE_MOST_S = 60.0
 # Weight of a new window in its bucket's running figures.
 BUCKET_WEIGHT = 0.3
+# Tickets (the header names what a client sends and gets back): at most MAX_TICKETS out at once;
+# beyond them a refusal carries none (the client then retries as it would without one). A ticket
+# is forgotten the grace (ticket_grace_ms) after it was due: a client that waits as told arrives
+# within a round trip and a wake-up of its thread, and one that went away holds its rows no longer.
+TICKET_HEADER = "Retry-Ticket"
+MAX_TICKETS = 256
+
+
+@dataclass
+class Ticket:
+    """The rows held for a refused client told to come back at ``due``, until ``expires``."""
+
+    rows: int
+    due: float
+    expires: float
 
 
 @dataclass
@@ -123,6 +147,10 @@ class Passage:
     media: bytes | None
     body_bytes: int | None
     rows: int = 0
+    # The request asked for a ticket should it be refused (it sent Retry-Ticket); ``ticket``: the
+    # one it brought back, if still out.
+    wants_ticket: bool = False
+    ticket: int | None = None
 
 
 # The endpoint runs in the door's task or a task it started, so it sees the door's passage.
@@ -244,11 +272,12 @@ class Admission:
         """The door of a service: ``queue_size`` rows, the ``max_delay_ms`` bound, ``max_batch`` rows always."""
         return cls(
             name, max_rows=settings.queue_size, max_delay_s=settings.max_delay_ms / 1000, metrics=metrics, batch_rows=settings.max_batch,
-            adaptive=settings.adaptive_limit, retry_after_s=settings.retry_after_s,
+            adaptive=settings.adaptive_limit, retry_after_s=settings.retry_after_s, ticket_grace_s=settings.ticket_grace_ms / 1000,
         )
 
     def __init__(
         self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batch_rows: int = 0, adaptive: bool = False, retry_after_s: float = 1.0,
+        ticket_grace_s: float = 0.1,
     ) -> None:
         self.name = name
         self.retry_after_s = retry_after_s
@@ -267,6 +296,10 @@ class Admission:
         # (due, rows) of the refusals told to come back and not yet due, oldest first.
         self._told: deque[tuple[float, int]] = deque()
         self._told_rows = 0
+        self.ticket_grace_s = ticket_grace_s  # 0: no tickets
+        # Ticket number -> the rows held for it; numbers rise, so a lower one was refused first.
+        self._tickets: dict[int, Ticket] = {}
+        self._next_ticket = 1
         self._rejected, self._admitted, self._wait = metrics.rejected.labels(name), metrics.admitted.labels(name), metrics.admission_wait.labels(name)
         self._limit_shown = metrics.admission_row_limit.labels(name)
 
@@ -287,20 +320,29 @@ class Admission:
             return 1
         return max(1, int(body_bytes // per_row))
 
-    def check_door(self, body_bytes: int | None = None, media: bytes | None = None) -> Passage:
+    def check_door(self, body_bytes: int | None = None, media: bytes | None = None, ticket: bytes | None = None) -> Passage:
         """QueueFull when a request of ``body_bytes`` (its Content-Length) and Content-Type ``media``
         would be refused: called before the body is read and decoded, so that under overload a 503
         costs the service almost nothing and reaches the client at once, not after the decoding
-        that `admit` needs to count the rows. Remembers both for `admit`, and returns the passage."""
+        that `admit` needs to count the rows. ``ticket``: its Retry-Ticket header, if any (a ticket
+        number brought back, or ``ask``). Remembers all three for `admit`, and returns the passage."""
         passage = Passage(self, media, body_bytes)
+        if ticket is not None and self.ticket_grace_s > 0:
+            passage.wants_ticket = True
+            number = int(ticket) if ticket.isdigit() and len(ticket) < 20 else None
+            if number in self._tickets:
+                passage.ticket = number
         _PASSAGE.set(passage)
-        self._refuse_beyond_room(self.door_rows(body_bytes, media))
+        self._refuse_beyond_room(self.door_rows(body_bytes, media), passage)
         return passage
 
-    def hold_at_door(self, body_bytes: int | None = None, media: bytes | None = None) -> Passage:
+    def hold_at_door(self, body_bytes: int | None = None, media: bytes | None = None, ticket: bytes | None = None) -> Passage:
         """`check_door`, then holds the rows the door estimated until `admit` counts the real ones or
-        `release` is called (the door's middleware calls it when the request ends)."""
-        passage = self.check_door(body_bytes, media)
+        `release` is called (the door's middleware calls it when the request ends); a ticket
+        brought back is spent, its rows now held at the door."""
+        passage = self.check_door(body_bytes, media, ticket)
+        if passage.ticket is not None:
+            del self._tickets[passage.ticket]
         passage.rows = self.door_rows(body_bytes, media)
         self.at_door += passage.rows
         self._rows_changed()
@@ -313,11 +355,17 @@ class Admission:
             passage.rows = 0
             self._rows_changed()
 
-    def _refuse_beyond_room(self, rows: int) -> None:
-        """QueueFull unless ``rows`` more fit: an idle door admits any size. The refusal carries the
-        estimated time for the work admitted now to drain, the client's cue to come back (none
-        before a request has finished, as there is no estimate yet)."""
-        ahead = self.in_flight + self.at_door
+    def _refuse_beyond_room(self, rows: int, passage: Passage | None = None) -> None:
+        """QueueFull unless ``rows`` more fit: an idle door admits any size. A request that brings a
+        ticket back counts only the rows in flight ahead of it; any other counts the rows held for
+        every ticket out too. The refusal carries the estimated time for the work ahead to drain,
+        the client's cue to come back (none before a request has finished, as there is no estimate
+        yet), and a ticket if ``passage`` asked for one."""
+        now = time.monotonic()
+        returning = passage is not None and passage.ticket is not None
+        queued = self._held_for_tickets(now, passage.ticket if returning else None)  # tickets before its own
+        held = self._held_for_tickets(now, passage.ticket, due_only=True) if returning else queued
+        ahead = self.in_flight + self.at_door + held
         total = ahead + rows
         if not ahead:
             return
@@ -325,17 +373,60 @@ class Admission:
         if self.row_limit is not None:
             self._limit_shown.set(limit or 0.0)
         within_limit = limit is None or total <= limit
-        if within_limit and total <= self.max_rows and (total <= self.batch_rows or self.predicted_s(rows) <= self.max_delay_s):
+        if within_limit and total <= self.max_rows and (total <= self.batch_rows or self.predicted_s(held + rows) <= self.max_delay_s):
             return
         self._rejected.inc()
         reading = f" and ~{self.at_door} being read" if self.at_door else ""
+        reading += f", {held} held for clients refused before" if held else ""
         if not within_limit:
             bound = f"{limit:.0f} rows, learnt from its throughput (--adaptive-limit)"
         else:
-            bound = f"{self.max_rows}; ~{self.predicted_s(rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms"
-        raise QueueFull(f"{self.name} queue is full ({self.in_flight} rows admitted{reading}, limit {bound})", retry_after_s=self._come_back_in(rows))
+            bound = f"{self.max_rows}; ~{self.predicted_s(held + rows) * 1000:.0f} ms of work ahead of {rows} more, limit {self.max_delay_s * 1000:.0f} ms"
+        ticket = self._issue_ticket(passage, rows, self.in_flight + self.at_door + queued + rows, limit, now)
+        wait_s = self._tickets[ticket].due - now if ticket is not None else self._come_back_in(rows, held)
+        raise QueueFull(f"{self.name} queue is full ({self.in_flight} rows admitted{reading}, limit {bound})", retry_after_s=wait_s, ticket=ticket)
 
-    def _come_back_in(self, rows: int) -> float | None:
+    def _held_for_tickets(self, now: float, before: int | None, due_only: bool = False) -> int:
+        """Rows held for the tickets out at ``now`` (all of them, or those numbered below
+        ``before``; with ``due_only``, only those due back by now); forgets the tickets past their
+        grace."""
+        if not self._tickets:
+            return 0
+        held = 0
+        for number, ticket in list(self._tickets.items()):
+            if ticket.expires <= now:
+                del self._tickets[number]
+            elif (before is None or number < before) and (not due_only or ticket.due <= now):
+                held += ticket.rows
+        return held
+
+    def _issue_ticket(self, passage: Passage | None, rows: int, total: int, limit: float | None, now: float) -> int | None:
+        """The ticket of a refusal of ``rows`` that would make ``total`` rows with those in flight
+        and those of the tickets before it (``limit``: the row limit then): the one ``passage``
+        brought back (its number kept), a new one if it asked, else None; None too without an
+        estimate or with MAX_TICKETS out. It is told to come back when the rows over the room
+        should have drained (`room`), not all of them: the tickets' rows keep later arrivals out
+        meanwhile, and those before it are due back sooner."""
+        if passage is None or not passage.wants_ticket or not self.row_seconds:
+            return None
+        number = passage.ticket
+        if number is None:
+            if len(self._tickets) >= MAX_TICKETS:
+                return None
+            number, self._next_ticket = self._next_ticket, self._next_ticket + 1
+        over = max(total - self.room(limit), 0)
+        wait_s = retry_hint_s(over * (self.row_seconds + DEVIATIONS * self.row_deviation), self.retry_after_s)
+        self._tickets[number] = Ticket(rows, now + wait_s, now + wait_s + self.ticket_grace_s)
+        return number
+
+    def room(self, limit: float | None) -> float:
+        """The most rows the door lets in, under the row limit ``limit`` (None: none) and the rows
+        the delay bound allows at the current estimate (never fewer than one batch's)."""
+        per_row = self.row_seconds + DEVIATIONS * self.row_deviation
+        by_delay = max(self.batch_rows, self.max_delay_s / per_row) if per_row else math.inf
+        return min(limit if limit is not None else math.inf, self.max_rows, by_delay)
+
+    def _come_back_in(self, rows: int, held: int = 0) -> float | None:
         """The Retry-After of a refusal of ``rows`` rows: when the work admitted now, and that of the
         refused requests told to come back before it (not yet due), should have drained, within the
         hint's bounds (`retry_hint_s`), so that each refusal is remembered no longer than its
@@ -348,7 +439,7 @@ class Admission:
         now = time.monotonic()
         while self._told and self._told[0][0] <= now:
             self._told_rows -= self._told.popleft()[1]
-        wait_s = retry_hint_s(self.predicted_s(self._told_rows), self.retry_after_s)
+        wait_s = retry_hint_s(self.predicted_s(self._told_rows + held), self.retry_after_s)
         self._told.append((now + wait_s, rows))
         self._told_rows += rows
         return wait_s
@@ -360,7 +451,7 @@ class Admission:
         own = passage if passage is not None and passage.admission is self else None
         if own is not None:
             self.release(own)  # its own estimate is not ahead of it
-        self._refuse_beyond_room(rows)
+        self._refuse_beyond_room(rows, own)
         if own is not None and own.body_bytes and rows:
             self.bytes_per_row[own.media] = max(self.bytes_per_row.get(own.media, 0.0), own.body_bytes / rows)
         ahead = self.in_flight + rows
@@ -397,6 +488,8 @@ def busy_response(request: Request, exc: QueueFull, retry_after_s: int) -> Respo
     headers = {"Retry-After": str(retry_after_s)}
     if exc.retry_after_s is not None:
         headers["Retry-After-Ms"] = str(retry_after_ms(exc.retry_after_s, retry_after_s))
+    if exc.ticket is not None:
+        headers[TICKET_HEADER] = str(exc.ticket)
     return error_response(request, 503, f"busy, retry later: {exc}", headers)
 
 
@@ -441,10 +534,13 @@ class Door:
             admission.release(passage)
 
 
-def _body_headers(scope: Scope) -> tuple[int | None, bytes | None]:
-    """Content-Length (None when absent or malformed: the app answers that; the door only estimates)
-    and the Content-Type's media type, lower-cased without parameters."""
-    length, media = None, None
+_TICKET_NAME = TICKET_HEADER.lower().encode()
+
+
+def _body_headers(scope: Scope) -> tuple[int | None, bytes | None, bytes | None]:
+    """Content-Length (None when absent or malformed: the app answers that; the door only estimates),
+    the Content-Type's media type, lower-cased without parameters, and the Retry-Ticket."""
+    length, media, ticket = None, None, None
     for name, value in scope["headers"]:
         if name == b"content-length":
             try:
@@ -453,7 +549,9 @@ def _body_headers(scope: Scope) -> tuple[int | None, bytes | None]:
                 length = None
         elif name == b"content-type":
             media = value.split(b";", 1)[0].strip().lower()
-    return length, media
+        elif name == _TICKET_NAME:
+            ticket = value.strip()
+    return length, media, ticket
 
 
 @functools.lru_cache(maxsize=64)

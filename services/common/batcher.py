@@ -20,11 +20,13 @@ BatchFn = Callable[[np.ndarray], tuple[np.ndarray, ...]]
 
 class QueueFull(RuntimeError):
     """The batcher's queue has no room for the job; the caller should answer 503. ``retry_after_s``:
-    when the work ahead should have drained, if the raiser knows (sent as ``Retry-After-Ms``)."""
+    when the work ahead should have drained, if the raiser knows (sent as ``Retry-After-Ms``);
+    ``ticket``: the admission ticket to send back with the retry (sent as ``Retry-Ticket``)."""
 
-    def __init__(self, message: str, retry_after_s: float | None = None) -> None:
+    def __init__(self, message: str, retry_after_s: float | None = None, ticket: int | None = None) -> None:
         super().__init__(message)
         self.retry_after_s = retry_after_s
+        self.ticket = ticket
 
 
 @dataclass

@@ -141,6 +141,7 @@ def test_help_documents_every_flag(module):
 @pytest.mark.parametrize("module,args,message", [
     ("bench.reward_load", ["--concurrency", "0,2"], "--concurrency"),
     ("bench.reward_load", ["--tolerance", "1.5"], "--tolerance"),
+    ("bench.reward_load", ["--ticket-grace-ms", "-5"], "--ticket-grace-ms"),
     ("bench.flow", ["--presets", "slow"], "--presets"),
     ("bench.env_steps", ["--agents", "hopper"], "--agents"),
     ("bench.train_steps", ["--variants", "1x0"], "--variants"),

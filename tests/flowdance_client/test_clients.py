@@ -241,3 +241,31 @@ def test_a_proxys_500_is_retried_but_the_services_own_500_is_not():
             client._call("GET", "/service/tracks/t1")
     assert failed.value.status == 500 and not isinstance(failed.value, ServiceUnavailable)
     assert tried == ["/proxy/tracks/t1", "/proxy/tracks/t1", "/service/tracks/t1"]
+
+
+def test_a_refusals_ticket_is_sent_back_after_exactly_the_wait_it_asked_for(monkeypatch):
+    """The service side is tested on a real server (tests/services/reward/test_reward_api.py); here
+    the transport is scripted so that the client's headers and pauses can be read exactly."""
+    import flowdance_client.clients as clients_module
+
+    busy = {"Retry-After": "1", "Retry-After-Ms": "40"}
+    answers = [httpx.Response(503, headers={**busy, "Retry-Ticket": "7"}, json={"message": "busy"}),
+               httpx.Response(503, headers={**busy, "Retry-Ticket": "7"}, json={"message": "busy"}),
+               httpx.Response(200, json={"track_id": "t1"}),
+               httpx.Response(503, headers=busy, json={"message": "busy"}),
+               httpx.Response(200, json={"track_id": "t1"})]
+    tickets, pauses = [], []
+
+    def answer(request: httpx.Request) -> httpx.Response:
+        tickets.append(request.headers.get("retry-ticket"))
+        return answers.pop(0)
+
+    monkeypatch.setattr(clients_module.time, "sleep", pauses.append)
+    with RewardClient("http://test", protocol="json") as client:
+        client._http = httpx.Client(base_url="http://test", transport=httpx.MockTransport(answer))
+        assert client._call("POST", "/reward", content=b"{}", content_type="application/json").status_code == 200
+        assert client._call("POST", "/reward", content=b"{}", content_type="application/json").status_code == 200
+    # Every first try asks; the ticket goes back with each retry of that call, and the next call asks anew.
+    assert tickets == ["ask", "7", "7", "ask", "ask"]
+    # With a ticket the wait is what was asked (its room is held then); without, up to 50 % more.
+    assert pauses[:2] == [0.04, 0.04] and 0.04 <= pauses[2] <= 0.06

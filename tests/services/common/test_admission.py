@@ -263,6 +263,56 @@ def test_refused_clients_are_told_to_come_back_after_those_refused_before_them(c
         assert door._told_rows == 1  # the three are due back
 
 
+def test_a_ticket_holds_a_refused_clients_place_until_it_comes_back(clock, monkeypatch):
+    door = _door(max_delay_s=0.1)
+    with door.admit(4):
+        clock[0] += 0.2  # 0.05 s a row, no deviation yet: the delay bound lets 2 rows in
+    with door.admit(2):
+        with pytest.raises(QueueFull) as first:
+            door.check_door(ticket=b"ask")  # (2 + 1) x 0.05 = 0.15 s > 0.1
+        # Told to come back when the row over the room of 2 has drained: 0.05 s.
+        assert first.value.ticket == 1 and first.value.retry_after_s == pytest.approx(0.05)
+        with pytest.raises(QueueFull, match="1 held for clients refused before") as plain:
+            door.check_door()  # no ticket asked for, none given, and the ticket's row is ahead of it
+        assert plain.value.ticket is None
+        with pytest.raises(QueueFull) as second:
+            door.check_door(ticket=b"ask")  # 2 in flight + ticket 1's row + its own: 2 over
+        assert second.value.ticket == 2 and second.value.retry_after_s == pytest.approx(0.1)
+        clock[0] += 0.06  # ticket 1 is due back, ticket 2 is not
+        with pytest.raises(QueueFull) as early:
+            door.check_door(ticket=b"2")  # back early: ticket 1, due, is still ahead of it
+        assert early.value.ticket == 2
+    # The door is empty now, but for the rows held for the two tickets.
+    with pytest.raises(QueueFull, match="2 held"):
+        door.check_door()
+    passage = door.hold_at_door(ticket=b"1")  # ticket 1 comes back: nothing in flight ahead of it
+    assert door.at_door == 1 and 1 not in door._tickets
+    door.release(passage)
+    # Ticket 2 was told to come back 0.1 s after its last refusal; 0.1 s of grace after that it is
+    # forgotten, and brought back it is a request like any other that asks for a ticket.
+    clock[0] += 0.21
+    door.release(door.hold_at_door())
+    assert not door._tickets
+    with door.admit(2):
+        with pytest.raises(QueueFull) as again:
+            door.check_door(ticket=b"2")
+        assert again.value.ticket == 3
+        with pytest.raises(QueueFull) as malformed:
+            door.check_door(ticket=b"-1" * 20)  # not a ticket number: asks for one
+        assert malformed.value.ticket == 4
+        # At most MAX_TICKETS out: a refusal beyond them gets none.
+        monkeypatch.setattr(admission_module, "MAX_TICKETS", 2)
+        with pytest.raises(QueueFull) as beyond:
+            door.check_door(ticket=b"ask")
+        assert beyond.value.ticket is None
+    off = _door(max_delay_s=0.1, ticket_grace_s=0.0)  # ticket_grace_ms 0: no tickets
+    with off.admit(4):
+        clock[0] += 0.2
+    with off.admit(2), pytest.raises(QueueFull) as refused:
+        off.check_door(ticket=b"ask")
+    assert refused.value.ticket is None
+
+
 def _window(limit, rows: int, throughput: int, start: float, requests: int = 25) -> float:
     """Half a second with ``rows`` in flight throughout and ``throughput`` rows answered a second,
     in ``requests`` answers; returns its end."""
@@ -340,24 +390,35 @@ def _saturating(rows_in_flight: int) -> float:
     return 1000 * min(rows_in_flight, 16) / 16
 
 
-def _closed_loop(door: Admission, clock, clients: int, seconds: float, rows: int = 1, throughput=_saturating) -> tuple[float, float]:
+def _closed_loop(
+    door: Admission, clock, clients: int, seconds: float, rows: int = 1, throughput=_saturating, tickets: bool | None = None, waited: list | None = None,
+) -> tuple[float, float]:
     """``clients`` clients of ``rows`` rows each, each sending again when answered or when its 503
     says, against a simulated service that answers ``throughput(rows in flight)`` rows a second,
-    first come first served: (mean seconds to an answer, rows answered a second)."""
+    first come first served: (mean seconds to an answer, rows answered a second). ``tickets``: None,
+    the rows go straight to `admit`; else through the door first, the clients asking for tickets
+    and bringing them back (True) or not (False). ``waited`` gets each answer's client and seconds
+    since the request's first try."""
     from collections import deque
 
     dt = 0.001
     due = [clock[0]] * clients
+    first_try = [clock[0]] * clients
+    ticket: list[bytes | None] = [b"ask" if tickets else None] * clients
     in_flight: deque = deque()
     credit, latencies, answered, end = 0.0, [], 0, clock[0] + seconds
     while clock[0] < end:
         for client in range(clients):
             if due[client] is not None and due[client] <= clock[0]:
-                held = door.admit(rows)
                 try:
+                    if tickets is not None:
+                        door.hold_at_door(ticket=ticket[client])  # then admit, as an endpoint does
+                    held = door.admit(rows)
                     held.__enter__()
                 except QueueFull as refused:
                     due[client] = clock[0] + (refused.retry_after_s or 0.02)
+                    if tickets and refused.ticket is not None:
+                        ticket[client] = str(refused.ticket).encode()
                     continue
                 in_flight.append((client, held, clock[0]))
                 due[client] = None
@@ -367,8 +428,11 @@ def _closed_loop(door: Admission, clock, clients: int, seconds: float, rows: int
             credit -= rows
             held.__exit__(None, None, None)
             latencies.append(clock[0] - sent)
+            if waited is not None:
+                waited.append((client, clock[0] - first_try[client]))
             answered += rows
-            due[client] = clock[0]
+            due[client] = first_try[client] = clock[0]
+            ticket[client] = b"ask" if tickets else None
         clock[0] += dt
     return sum(latencies) / len(latencies), answered / seconds
 
@@ -453,3 +517,26 @@ def test_windows_run_at_the_limit_do_not_pull_the_knee_up():
     # 20 rows fall in the bucket above 16's; had they fallen in 16's, each window would have moved
     # the knee (and the limit) up by 0.3 of the gap, to ~22.6 after ten.
     assert limit.knee() == pytest.approx(16) and limit.limit() == pytest.approx(20)
+
+
+@pytest.mark.parametrize("tickets", [True, False])
+def test_tickets_let_refused_clients_in_in_the_order_they_were_refused(clock, tickets):
+    door = Admission("reward", max_rows=1024, max_delay_s=0.1, metrics=ServiceMetrics(), batch_rows=32, adaptive=True)
+    # 16 clients of 8 rows, each retrying when its 503 says, on a service that 64 rows fill (1,000
+    # rows a second): the door lets ~100 rows in, so 3-4 clients stand outside at any time. Served
+    # in turn, each request takes 16 x 8 / 1,000 = 128 ms from its first try to its answer.
+    fill = lambda rows: 1000 * min(rows, 64) / 64  # noqa: E731
+    _closed_loop(door, clock, 16, 5.0, rows=8, throughput=fill)
+    waited: list[tuple[int, float]] = []
+    _, rate = _closed_loop(door, clock, 16, 20.0, rows=8, throughput=fill, tickets=tickets, waited=waited)
+    answers = [sum(1 for client, _ in waited if client == k) for k in range(16)]
+    seconds = sorted(s for _, s in waited)
+    assert rate == pytest.approx(1000, rel=0.03)
+    if tickets:
+        # Every client gets its turn: 20 s / 128 ms = 156 answers each, none waiting much longer.
+        assert min(answers) >= 0.95 * 20 / 0.128 and max(answers) <= 1.05 * 20 / 0.128
+        assert seconds[int(0.99 * len(seconds))] <= 1.1 * 0.128
+    else:
+        # The control: an answered client sends again at once and takes the room that a refused one
+        # was told would be free, so the clients refused once are refused for good.
+        assert min(answers) == 0

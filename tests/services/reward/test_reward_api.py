@@ -339,6 +339,40 @@ def test_requests_beyond_the_admitted_rows_get_503_with_retry_after_at_the_door_
         assert metric(running.url, "flowdance_admitted_items", model="reward") == 0
 
 
+def test_a_refused_client_that_asked_for_a_ticket_gets_in_before_later_arrivals(model_dir):
+    encoders = HeldEncoders(model_dir, intra_op_threads=1)
+    # A grace far longer than the test, so that the ticket outlives a slow machine's pauses.
+    settings = settings_for(model_dir, max_batch=2, queue_size=2, max_wait_ms=0.0, ticket_grace_ms=60_000.0)
+    with ServerThread(create_app(settings, encoders)) as running:
+        with RewardClient(running.url) as client:
+            client.wait_ready(30)
+
+        def post(ticket: str | None = None) -> httpx.Response:
+            return httpx.post(f"{running.url}/reward", json=_good(), headers={"Retry-Ticket": ticket} if ticket else {}, timeout=30)
+
+        assert post().status_code == 200  # the door learns how long a row takes
+        encoders.hold.clear()
+        blocker = threading.Thread(target=post)
+        blocker.start()
+        wait_for_metric(running.url, "flowdance_admitted_items", 2, model="reward")  # a request is 2 rows
+        asked = post("ask")
+        assert asked.status_code == 503 and asked.headers["retry-ticket"].isdigit()
+        assert 20 <= int(asked.headers["retry-after-ms"]) <= 1000
+        plain = post()
+        assert plain.status_code == 503 and "retry-ticket" not in plain.headers  # asked for none
+        encoders.hold.set()
+        blocker.join()
+        wait_for_metric(running.url, "flowdance_admitted_items", 0, model="reward")
+        # Nothing in flight, but the ticket's row is held: a later arrival is refused ...
+        later = post()
+        assert later.status_code == 503
+        assert "2 held for clients refused before" in later.json()["message"]
+        # ... and the ticket holder gets in; its ticket spent, the door is open again.
+        assert post(asked.headers["retry-ticket"]).status_code == 200
+        assert post().status_code == 200
+        _assert_still_serving(running.url)
+
+
 def test_api_key_guards_every_endpoint_but_the_probes(model_dir):
     with ServerThread(create_app(settings_for(model_dir, api_key="s3cret"))) as running:
         assert httpx.get(f"{running.url}/healthz").status_code == 200
