@@ -142,6 +142,7 @@ def test_help_documents_every_flag(module):
     ("bench.reward_load", ["--concurrency", "0,2"], "--concurrency"),
     ("bench.reward_load", ["--tolerance", "1.5"], "--tolerance"),
     ("bench.reward_load", ["--ticket-grace-ms", "-5"], "--ticket-grace-ms"),
+    ("bench.overload", ["--ticket-grace-ms", "-5"], "--ticket-grace-ms"),
     ("bench.flow", ["--presets", "slow"], "--presets"),
     ("bench.env_steps", ["--agents", "hopper"], "--agents"),
     ("bench.train_steps", ["--variants", "1x0"], "--variants"),
@@ -277,7 +278,7 @@ def test_overload_client_reads_the_status_and_retry_after_of_a_real_answer():
     answers = [
         b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 2\r\nContent-Length: 4\r\n\r\nbusy",
         b"HTTP/1.1 200 OK\r\ncontent-length: 3\r\n\r\nok!",
-        b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 1\r\nretry-after-ms: 150\r\nContent-Length: 4\r\n\r\nbusy",
+        b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 1\r\nretry-after-ms: 150\r\nRetry-Ticket: 12\r\nContent-Length: 4\r\n\r\nbusy",
     ]
 
     async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -287,7 +288,7 @@ def test_overload_client_reads_the_status_and_retry_after_of_a_real_answer():
             await writer.drain()
         writer.close()
 
-    async def main() -> list[tuple[int, float | None]]:
+    async def main() -> list[tuple[int, float | None, bytes | None]]:
         server = await asyncio.start_server(handle, "127.0.0.1", 0)
         port = server.sockets[0].getsockname()[1]
         stream = await asyncio.open_connection("127.0.0.1", port)
@@ -297,5 +298,5 @@ def test_overload_client_reads_the_status_and_retry_after_of_a_real_answer():
         server.close()
         return got
 
-    # The third's finer hint wins over its whole second, as flowdance_client reads it.
-    assert asyncio.run(main()) == [(503, 2.0), (200, None), (503, 0.15)]
+    # The third's finer hint wins over its whole second, as flowdance_client reads it; its ticket is read.
+    assert asyncio.run(main()) == [(503, 2.0, None), (200, None, None), (503, 0.15, b"12")]
