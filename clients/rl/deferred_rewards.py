@@ -114,7 +114,7 @@ class DeferredRewards:
             dance.update(similarity=float(similarity[i]), penalty=float(step.penalty[i]), reward_scale=float(step.reward_scale[i]))
         self._returns += rewards
         for i in np.flatnonzero(step.dones):
-            step.episodes[i]["r"] = round(float(self._returns[i]), 6)
+            step.episodes[i]["r"] = self._returns[i]  # a float32 scalar as VecMonitor books it: their logged means agree to the bit
             self._returns[i] = 0.0
         self._scored.append(rewards)
 
