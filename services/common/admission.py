@@ -29,10 +29,11 @@ A refused client that asks for one (``Retry-Ticket: ask``) is given a ticket wit
 ``Retry-Ticket`` header) and sends it back with its retry. Without tickets the refused clients
 wait outside in no order: an admitted client sends again the moment it is answered and takes the
 room that a refused one was told would be free, so the same client can lose again and again. With
-them, the rows of every ticket out count ahead of a request that brings none, and a request that
-brings one back counts only the rows in flight and those of earlier tickets already due back:
-refused clients get in in the order they were refused, each told to come back when the rows over
-the room ahead of it should have drained.
+them, from the time a ticket is due back (and, should its holder be refused again, until it gets
+in) its rows count ahead of every request that brings no earlier ticket: refused clients get in in
+the order they were refused, each told to come back when the rows over the room ahead of it should
+have drained. Until then the room is anyone's: holding it from the refusal on kept the service
+idle while its holders waited outside (at 4x overload with one-row requests, half the answers).
 """
 
 from __future__ import annotations
@@ -130,11 +131,13 @@ MAX_TICKETS = 256
 
 @dataclass
 class Ticket:
-    """The rows held for a refused client told to come back at ``due``, until ``expires``."""
+    """The rows held for a refused client told to come back at ``due``, from ``held_from`` (its
+    first due time) until ``expires``."""
 
     rows: int
     due: float
     expires: float
+    held_from: float
 
 
 @dataclass
@@ -151,6 +154,9 @@ class Passage:
     # one it brought back, if still out.
     wants_ticket: bool = False
     ticket: int | None = None
+    # When the ticket brought back began to hold its rows: kept from the door to `admit`, should
+    # the request's real rows be refused there, so that it keeps its place.
+    held_from: float | None = None
 
 
 # The endpoint runs in the door's task or a task it started, so it sees the door's passage.
@@ -342,7 +348,7 @@ class Admission:
         brought back is spent, its rows now held at the door."""
         passage = self.check_door(body_bytes, media, ticket)
         if passage.ticket is not None:
-            del self._tickets[passage.ticket]
+            passage.held_from = self._tickets.pop(passage.ticket).held_from
         passage.rows = self.door_rows(body_bytes, media)
         self.at_door += passage.rows
         self._rows_changed()
@@ -364,7 +370,7 @@ class Admission:
         now = time.monotonic()
         returning = passage is not None and passage.ticket is not None
         queued = self._held_for_tickets(now, passage.ticket if returning else None)  # tickets before its own
-        held = self._held_for_tickets(now, passage.ticket, due_only=True) if returning else queued
+        held = self._held_for_tickets(now, passage.ticket if returning else None, due_only=True)
         ahead = self.in_flight + self.at_door + held
         total = ahead + rows
         if not ahead:
@@ -388,15 +394,15 @@ class Admission:
 
     def _held_for_tickets(self, now: float, before: int | None, due_only: bool = False) -> int:
         """Rows held for the tickets out at ``now`` (all of them, or those numbered below
-        ``before``; with ``due_only``, only those due back by now); forgets the tickets past their
-        grace."""
+        ``before``; with ``due_only``, only those that have come due, even if refused again since);
+        forgets the tickets past their grace."""
         if not self._tickets:
             return 0
         held = 0
         for number, ticket in list(self._tickets.items()):
             if ticket.expires <= now:
                 del self._tickets[number]
-            elif (before is None or number < before) and (not due_only or ticket.due <= now):
+            elif (before is None or number < before) and (not due_only or ticket.held_from <= now):
                 held += ticket.rows
         return held
 
@@ -416,7 +422,9 @@ class Admission:
             number, self._next_ticket = self._next_ticket, self._next_ticket + 1
         over = max(total - self.room(limit), 0)
         wait_s = retry_hint_s(over * (self.row_seconds + DEVIATIONS * self.row_deviation), self.retry_after_s)
-        self._tickets[number] = Ticket(rows, now + wait_s, now + wait_s + self.ticket_grace_s)
+        earlier = self._tickets[number].held_from if number in self._tickets else passage.held_from
+        held_from = min(earlier, now + wait_s) if earlier is not None else now + wait_s
+        self._tickets[number] = Ticket(rows, now + wait_s, now + wait_s + self.ticket_grace_s, held_from)
         return number
 
     def room(self, limit: float | None) -> float:

@@ -272,16 +272,19 @@ def test_a_ticket_holds_a_refused_clients_place_until_it_comes_back(clock, monke
             door.check_door(ticket=b"ask")  # (2 + 1) x 0.05 = 0.15 s > 0.1
         # Told to come back when the row over the room of 2 has drained: 0.05 s.
         assert first.value.ticket == 1 and first.value.retry_after_s == pytest.approx(0.05)
-        with pytest.raises(QueueFull, match="1 held for clients refused before") as plain:
-            door.check_door()  # no ticket asked for, none given, and the ticket's row is ahead of it
-        assert plain.value.ticket is None
+        with pytest.raises(QueueFull) as plain:
+            door.check_door()  # no ticket asked for, none given; ticket 1, not due yet, holds nothing
+        assert plain.value.ticket is None and "held" not in str(plain.value)
         with pytest.raises(QueueFull) as second:
             door.check_door(ticket=b"ask")  # 2 in flight + ticket 1's row + its own: 2 over
         assert second.value.ticket == 2 and second.value.retry_after_s == pytest.approx(0.1)
-        clock[0] += 0.06  # ticket 1 is due back, ticket 2 is not
+        clock[0] += 0.06  # ticket 1 is due back and holds its row, ticket 2 is not
+        with pytest.raises(QueueFull, match="1 held for clients refused before"):
+            door.check_door()
         with pytest.raises(QueueFull) as early:
             door.check_door(ticket=b"2")  # back early: ticket 1, due, is still ahead of it
-        assert early.value.ticket == 2
+        assert early.value.ticket == 2 and early.value.retry_after_s == pytest.approx(0.1)
+    clock[0] += 0.05  # ticket 2's first due time: it holds its row from then on, though told to come later
     # The door is empty now, but for the rows held for the two tickets.
     with pytest.raises(QueueFull, match="2 held"):
         door.check_door()
@@ -290,7 +293,7 @@ def test_a_ticket_holds_a_refused_clients_place_until_it_comes_back(clock, monke
     door.release(passage)
     # Ticket 2 was told to come back 0.1 s after its last refusal; 0.1 s of grace after that it is
     # forgotten, and brought back it is a request like any other that asks for a ticket.
-    clock[0] += 0.21
+    clock[0] += 0.16
     door.release(door.hold_at_door())
     assert not door._tickets
     with door.admit(2):
@@ -517,6 +520,25 @@ def test_windows_run_at_the_limit_do_not_pull_the_knee_up():
     # 20 rows fall in the bucket above 16's; had they fallen in 16's, each window would have moved
     # the knee (and the limit) up by 0.3 of the gap, to ~22.6 after ten.
     assert limit.knee() == pytest.approx(16) and limit.limit() == pytest.approx(20)
+
+
+def test_until_a_ticket_is_due_its_rows_are_anyones(clock):
+    door = _door(max_delay_s=0.1)
+    with door.admit(4):
+        clock[0] += 0.2  # 0.05 s a row: the delay bound lets 2 rows in
+    with door.admit(2):
+        with pytest.raises(QueueFull) as refused:
+            door.check_door(ticket=b"ask")
+    assert refused.value.retry_after_s == pytest.approx(0.05)
+    # Its holder waits outside: the room is not kept for it meanwhile (the door is idle) ...
+    door.check_door()
+    clock[0] += 0.05
+    # ... but from its due time its row counts ahead of others: its row and one more take longer
+    # than the bound (the rows answered at once pulled the estimate to 65 ms a row with its spread).
+    with pytest.raises(QueueFull, match="1 held.*130 ms"):
+        door.check_door()
+    door.release(door.hold_at_door(ticket=str(refused.value.ticket).encode()))  # its holder gets in
+    assert not door._tickets
 
 
 @pytest.mark.parametrize("tickets", [True, False])

@@ -356,6 +356,7 @@ def test_a_refused_client_that_asked_for_a_ticket_gets_in_before_later_arrivals(
         blocker.start()
         wait_for_metric(running.url, "flowdance_admitted_items", 2, model="reward")  # a request is 2 rows
         asked = post("ask")
+        due = time.monotonic() + int(asked.headers["retry-after-ms"]) / 1000
         assert asked.status_code == 503 and asked.headers["retry-ticket"].isdigit()
         assert 20 <= int(asked.headers["retry-after-ms"]) <= 1000
         plain = post()
@@ -363,7 +364,8 @@ def test_a_refused_client_that_asked_for_a_ticket_gets_in_before_later_arrivals(
         encoders.hold.set()
         blocker.join()
         wait_for_metric(running.url, "flowdance_admitted_items", 0, model="reward")
-        # Nothing in flight, but the ticket's row is held: a later arrival is refused ...
+        time.sleep(max(due - time.monotonic(), 0.0))
+        # Nothing in flight, but the ticket, due back, holds its rows: a later arrival is refused ...
         later = post()
         assert later.status_code == 503
         assert "2 held for clients refused before" in later.json()["message"]
