@@ -412,7 +412,10 @@ class Admission:
         brought back (its number kept), a new one if it asked, else None; None too without an
         estimate or with MAX_TICKETS out. It is told to come back when the rows over the room
         should have drained (`room`), not all of them: the tickets' rows keep later arrivals out
-        meanwhile, and those before it are due back sooner."""
+        from their due times, and those before it are due back sooner. The drain is reckoned at
+        the mean time a row takes, without the spread the other hints add: a holder back early is
+        refused again for the cost of a parse and keeps its place, one back late leaves its held
+        room idle."""
         if passage is None or not passage.wants_ticket or not self.row_seconds:
             return None
         number = passage.ticket
@@ -421,7 +424,7 @@ class Admission:
                 return None
             number, self._next_ticket = self._next_ticket, self._next_ticket + 1
         over = max(total - self.room(limit), 0)
-        wait_s = retry_hint_s(over * (self.row_seconds + DEVIATIONS * self.row_deviation), self.retry_after_s)
+        wait_s = retry_hint_s(over * self.row_seconds, self.retry_after_s)
         earlier = self._tickets[number].held_from if number in self._tickets else passage.held_from
         held_from = min(earlier, now + wait_s) if earlier is not None else now + wait_s
         self._tickets[number] = Ticket(rows, now + wait_s, now + wait_s + self.ticket_grace_s, held_from)
