@@ -13,7 +13,9 @@ wait is spread as `flowdance_client` spreads it); or, with `--backoff-ms`, a fix
 that come back sooner than they were told. A probe on its own connection GETs
 /healthz every 100 ms throughout. The clients are coroutines on one event loop speaking raw
 HTTP/1.1, so the generator costs the shared cores little. Reports: how fast 503s arrive, the admitted requests' p99 against the unloaded
-p99, throughput, and /healthz's latency.
+p99, throughput, and /healthz's latency; and where the time went, from the service's /metrics over
+each phase: the flow encoder's busy share of the phase, the batch it formed, the service's CPU per
+answer (503s included), and the row limit learnt by the phase's end.
 """
 
 from __future__ import annotations
@@ -30,12 +32,14 @@ import numpy as np
 
 from bench.common import (
     ServiceProcess,
+    batcher_split,
     bench_main,
     ensure_model,
     machine_info,
     markdown_table,
     moving_frames,
     report_header,
+    scrape,
     write_report,
     write_song,
 )
@@ -179,19 +183,27 @@ def run(config: OverloadConfig, out: Path | None, command: str) -> None:
             health: dict[str, list[float]] = {}
             results = {}
             for label, clients, seconds in (("capacity", config.capacity, config.capacity_s), (f"{config.factor}x overload", config.capacity * config.factor, config.overload_s)):
+                before = scrape(url)
                 records, answers, probe = _load(url, body, clients, seconds, backoff_s)
+                after = scrape(url)
+                delta = after.minus(before)
+                encoder = batcher_split(delta, "flow_encoder")
                 ok = [s for status, s in records if status == 200]
                 shed = [s for status, s in records if status == 503]
                 other = sum(1 for status, _ in records if status not in (200, 503))
                 results[label] = ok
                 health[label] = probe
                 rows.append((label, clients, f"{seconds:g}", len(ok), f"{len(ok) / seconds:.1f}", _ms(ok, 50), _ms(ok, 99), len(shed), _ms(shed, 50), _ms(shed, 99), f"{1e3 * max(shed):.1f}" if shed else "-", other,
-                             _ms(answers, 50), _ms(answers, 99), f"{1e3 * max(answers):.1f}" if answers else "-", _ms(probe, 99), f"{1e3 * max(probe):.1f}"))
+                             _ms(answers, 50), _ms(answers, 99), f"{1e3 * max(answers):.1f}" if answers else "-", _ms(probe, 99), f"{1e3 * max(probe):.1f}",
+                             f"{100 * encoder.compute_s / seconds:.0f}", f"{encoder.items_per_execution:.1f}",
+                             f"{1e3 * delta.value('process_cpu_seconds_total') / len(ok):.2f}" if ok else "-",
+                             f"{after.value('flowdance_admission_row_limit', model='reward'):.0f}"))
     capacity_p99 = float(np.percentile(results["capacity"], 99))
     overload_p99 = float(np.percentile(results[f"{config.factor}x overload"], 99))
     table = markdown_table(
         ["phase", "clients", "s", "200s", "200/s", "200 p50 ms", "200 p99 ms", "503s", "503 p50 ms", "503 p99 ms", "503 max ms", "other",
-         "answer p50 ms", "answer p99 ms", "answer max ms", "/healthz p99 ms", "/healthz max ms"], rows
+         "answer p50 ms", "answer p99 ms", "answer max ms", "/healthz p99 ms", "/healthz max ms",
+         "encoder busy %", "formed batch", "service CPU ms/200", "row limit at end"], rows
     )
     verdict = markdown_table(
         ["target", "measured", "verdict"],
@@ -216,7 +228,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[OverloadConfig, Path | None]
     parser.add_argument("--backoff-ms", type=float, default=defaults.backoff_ms, help="a fixed pause after a 503 instead of the pause the answer asks for (default: Retry-After-Ms, else Retry-After, spread as flowdance_client does)")
     parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission bound (default: the service's own default)")
     parser.add_argument("--adaptive-limit", choices=("true", "false"), help="the service's adaptive_limit: also refuse rows beyond the limit learnt from its throughput (default: the service's own default)")
-    parser.add_argument("--ticket-grace-ms", type=float, help="the service's ticket_grace_ms (default: the service's own; 0: no tickets, the refused clients get in in no order)")
+    parser.add_argument("--ticket-grace-ms", type=float, help="the service's ticket_grace_ms (default: the service's own, 0: no tickets, the refused clients get in in no order; 100 turns them on)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
     parser.add_argument("--quick", action="store_true", help="4 clients at capacity for 3 s, 4x for 5 s")
     parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")

@@ -82,7 +82,7 @@ class RewardLoadConfig:
     adaptive_limit: bool = False
     max_delay_ms: float = 600_000.0
     client_retries: bool = False
-    ticket_grace_ms: float = 100.0
+    ticket_grace_ms: float = 0.0
     timing: WindowTiming = field(default_factory=WindowTiming)
     variants: bool = True
     model_dir: str | None = None
@@ -457,7 +457,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardLoadConfig, Path | Non
     parser.add_argument("--adaptive-limit", choices=("true", "false"), default="false", help="the service's adaptive_limit, the row limit learnt from its throughput (default %(default)s)")
     parser.add_argument("--max-delay-ms", type=float, default=defaults.max_delay_ms, help="the service's admission delay bound (default %(default)s: never refuse, as the sweep measures throughput; the service's own default is 100)")
     parser.add_argument("--client-retries", action="store_true", help="clients retry a 503 when told (Retry-After-Ms), as flowdance_client does by default: latencies then include the retries, and errors count only what failed for good")
-    parser.add_argument("--ticket-grace-ms", type=float, default=defaults.ticket_grace_ms, help="the service's ticket_grace_ms: how long past its due time a refused client's ticket holds its rows (default %(default)s, the service's own; 0: no tickets, the refused clients get in in no order)")
+    parser.add_argument("--ticket-grace-ms", type=float, default=defaults.ticket_grace_ms, help="the service's ticket_grace_ms: how long past its due time a refused client's ticket holds its rows (default %(default)s, the service's own: no tickets, the refused clients get in in no order; 100 turns them on)")
     parser.add_argument("--model-dir", type=Path, help="exported model folder (default: export an untrained small model to a temp dir)")
     parser.add_argument("--quick", action="store_true", help="CI mode, about a minute: 1 and 16 clients, variants at 4 items, batching off for 1 item, protocols at 1 client, 0.25 s windows, at most 3 (overrides those flags)")
     parser.add_argument("--out", type=Path, help="also write the markdown report here (and the config as <out>.json)")

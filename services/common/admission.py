@@ -283,7 +283,7 @@ class Admission:
 
     def __init__(
         self, name: str, *, max_rows: int, max_delay_s: float, metrics: ServiceMetrics, batch_rows: int = 0, adaptive: bool = False, retry_after_s: float = 1.0,
-        ticket_grace_s: float = 0.1,
+        ticket_grace_s: float = 0.0,
     ) -> None:
         self.name = name
         self.retry_after_s = retry_after_s

@@ -264,7 +264,7 @@ def test_refused_clients_are_told_to_come_back_after_those_refused_before_them(c
 
 
 def test_a_ticket_holds_a_refused_clients_place_until_it_comes_back(clock, monkeypatch):
-    door = _door(max_delay_s=0.1)
+    door = _door(max_delay_s=0.1, ticket_grace_s=0.1)
     with door.admit(4):
         clock[0] += 0.2  # 0.05 s a row, no deviation yet: the delay bound lets 2 rows in
     with door.admit(2):
@@ -308,7 +308,7 @@ def test_a_ticket_holds_a_refused_clients_place_until_it_comes_back(clock, monke
         with pytest.raises(QueueFull) as beyond:
             door.check_door(ticket=b"ask")
         assert beyond.value.ticket is None
-    off = _door(max_delay_s=0.1, ticket_grace_s=0.0)  # ticket_grace_ms 0: no tickets
+    off = _door(max_delay_s=0.1)  # ticket_grace_ms 0, the default: no tickets
     with off.admit(4):
         clock[0] += 0.2
     with off.admit(2), pytest.raises(QueueFull) as refused:
@@ -523,7 +523,7 @@ def test_windows_run_at_the_limit_do_not_pull_the_knee_up():
 
 
 def test_until_a_ticket_is_due_its_rows_are_anyones(clock):
-    door = _door(max_delay_s=0.1)
+    door = _door(max_delay_s=0.1, ticket_grace_s=0.1)
     with door.admit(4):
         clock[0] += 0.2  # 0.05 s a row: the delay bound lets 2 rows in
     with door.admit(2):
@@ -543,7 +543,7 @@ def test_until_a_ticket_is_due_its_rows_are_anyones(clock):
 
 @pytest.mark.parametrize("tickets", [True, False])
 def test_tickets_let_refused_clients_in_in_the_order_they_were_refused(clock, tickets):
-    door = Admission("reward", max_rows=1024, max_delay_s=0.1, metrics=ServiceMetrics(), batch_rows=32, adaptive=True)
+    door = Admission("reward", max_rows=1024, max_delay_s=0.1, metrics=ServiceMetrics(), batch_rows=32, adaptive=True, ticket_grace_s=0.1)
     # 16 clients of 8 rows, each retrying when its 503 says, on a service that 64 rows fill (1,000
     # rows a second): the door lets ~100 rows in, so 3-4 clients stand outside at any time. Served
     # in turn, each request takes 16 x 8 / 1,000 = 128 ms from its first try to its answer.
