@@ -12,7 +12,8 @@ simulate and draw their frame inside ``step``) is stepped with random actions:
   (``train --reward-model``: DIS flow -> prepare_flow -> flow encoder ONNX -> cosine with the
   track's cached z, in this process);
 - services: the same wrapper with `RewardClient` (the reward service computes the flow), sending
-  each frame once over POST /streams (as training does) or frame pairs over POST /reward, and
+  each frame once over the /streams/ws WebSocket (as training does) or POST /streams, or frame
+  pairs over POST /reward, and
   with `FlowClient` + `RewardClient` (flow service, then flows to the reward service).
 """
 
@@ -51,7 +52,8 @@ PROG = "python -m bench.env_steps"
 AGENTS = ("cartpole", "ur5")
 QUICK_TIMING = WindowTiming(window_s=0.5, warmup_s=0.3, max_windows=4)
 SONG_SECONDS = 20.0
-MODES = ("simulator alone", "in-process reward", "services: reward, frame streams", "services: reward, frame pairs", "services: flow + reward")
+MODES = ("simulator alone", "in-process reward", "services: reward, frame streams over a WebSocket", "services: reward, frame streams over HTTP",
+         "services: reward, frame pairs", "services: flow + reward")
 
 
 @dataclass(frozen=True)
@@ -122,7 +124,8 @@ def agent_rows(agent: str, config: EnvStepsConfig, urls: tuple[str, str], local:
         wrappers = {
             "simulator alone": lambda: venv,
             "in-process reward": lambda: DanceRewardVecEnv(venv, local, local_library),
-            "services: reward, frame streams": lambda: DanceRewardVecEnv(venv, client, library),
+            "services: reward, frame streams over a WebSocket": lambda: DanceRewardVecEnv(venv, client, library, stream_transport="websocket"),
+            "services: reward, frame streams over HTTP": lambda: DanceRewardVecEnv(venv, client, library, stream_transport="http"),
             "services: reward, frame pairs": lambda: DanceRewardVecEnv(venv, client, library, streams=False),
             "services: flow + reward": lambda: DanceRewardVecEnv(venv, client, library, flow_client=flow_client),
         }

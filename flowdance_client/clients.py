@@ -66,6 +66,12 @@ def spread_retry_after(seconds: float) -> float:
     return seconds * random.uniform(1.0, 1.5)
 
 
+def backoff_s(attempt: int) -> float:
+    """The pause before try ``attempt + 1`` when the server said nothing of when to come back:
+    jittered and doubling from BACKOFF_START_S up to BACKOFF_MAX_S."""
+    return random.uniform(0.5, 1.0) * min(BACKOFF_START_S * 2 ** (attempt - 1), BACKOFF_MAX_S)
+
+
 class _ServiceClient:
     service = "service"
     start_hint = ""
@@ -81,6 +87,7 @@ class _ServiceClient:
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
         self.url = url.rstrip("/")
+        self.timeout = timeout
         self.retries = retries
         self.retry_deadline_s = retry_deadline_s
         self.media = PROTOCOLS[protocol]
@@ -165,7 +172,7 @@ class _ServiceClient:
                 if ticket:
                     headers[TICKET_HEADER] = ticket
             attempt += 1
-            backoff = random.uniform(0.5, 1.0) * min(BACKOFF_START_S * 2 ** (attempt - 1), BACKOFF_MAX_S)
+            backoff = backoff_s(attempt)
             if wait is None:
                 delay = backoff
             else:
@@ -319,13 +326,27 @@ class RewardClient(_ServiceClient):
         ``previous_rows``, where the service may not hold them. Music as for `reward`. A stream the
         service does not hold raises ServiceError 409; `flowdance_client.streams.FrameStreams`
         handles that (and the bookkeeping)."""
-        values: dict[str, Any] = {"stream_ids": list(stream_ids), "frames": np.ascontiguousarray(frames, dtype=np.uint8)}
-        if previous is not None and len(previous):
-            values["previous"] = np.ascontiguousarray(previous, dtype=np.uint8)
-            values["previous_rows"] = np.asarray(previous_rows, dtype=np.int64)
-        values.update(_music_values(windows, track_ids, track_frames))
+        values = stream_values(stream_ids, frames, previous, previous_rows, windows, track_ids, track_frames)
         reply = self._track_call(list(track_ids or []), lambda: self._post("/streams", values, reward_pb2.StreamRequest, reward_pb2.RewardResponse))
         return RewardResult(similarity=reply["similarity"])
+
+    def auth_headers(self) -> dict[str, str]:
+        """The Authorization header this client sends, if it has an API key."""
+        key = self._http.headers.get("Authorization")
+        return {"Authorization": key} if key else {}
+
+
+def stream_values(
+    stream_ids: list[str], frames: np.ndarray, previous: np.ndarray | None, previous_rows: list[int] | None,
+    windows: np.ndarray | None, track_ids: list[str] | None, track_frames: np.ndarray | list[int] | None,
+) -> dict[str, Any]:
+    """The fields of a StreamRequest (see `RewardClient.stream_step`)."""
+    values: dict[str, Any] = {"stream_ids": list(stream_ids), "frames": np.ascontiguousarray(frames, dtype=np.uint8)}
+    if previous is not None and len(previous):
+        values["previous"] = np.ascontiguousarray(previous, dtype=np.uint8)
+        values["previous_rows"] = np.asarray(previous_rows, dtype=np.int64)
+    values.update(_music_values(windows, track_ids, track_frames))
+    return values
 
 
 class FlowClient(_ServiceClient):

@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 FIRST_PARTY = ("flowdance_client", "dance", "services", "clients", "bench")
 # The `client` extra of pyproject.toml, as the names these distributions import under.
-CLIENT_EXTRA = ("httpx", "numpy", "google.protobuf")
+CLIENT_EXTRA = ("httpx", "numpy", "google.protobuf", "websockets")
 
 
 def imported_modules(path: Path) -> set[str]:

@@ -18,6 +18,7 @@ import yaml
 
 from clients.rl.envs import UR5E_ID, resolve_env_id
 from dance.data.store import SPLITS
+from flowdance_client.streams import TRANSPORTS
 
 ALGORITHMS = ("auto", "ppo", "sac")
 PRESETS: dict[str, dict[str, Any]] = {
@@ -69,6 +70,7 @@ class TrainConfig:
     reward_url: str = field(default="http://127.0.0.1:8000", metadata=_help("reward service URL"))
     reward_model: str | None = field(default=None, metadata=_help("exported reward model folder (flow_encoder.onnx, music_encoder.onnx): score in this process, as the service would, instead of calling --reward-url; no services needed"))
     flow_url: str | None = field(default=None, metadata=_help("flow service URL; when set, flows are computed there and sent to the reward service instead of frames"))
+    stream_transport: str = field(default="auto", metadata=_help("how each step's frames reach the reward service (--reward-url, no --flow-url): websocket (one connection per trainer to its /streams/ws, several times less CPU per step than HTTP), http (POST /streams), or auto: the WebSocket, else HTTP where the service or a proxy has none"))
     api_key: str | None = field(default=None, metadata=_help("API key of the services (default: $FLOWDANCE_API_KEY); never written to config.yaml"))
     ready_timeout: float = field(default=60.0, metadata=_help("seconds to wait for the services to be ready before giving up"))
     out: str | None = field(default=None, metadata=_help("output folder: config, checkpoints, TensorBoard logs, final model (default: runs/<env>)"))
@@ -121,6 +123,8 @@ class TrainConfig:
             raise ConfigError("reward l1-flow computes the agent's flow with the flow service: give --flow-url")
         if self.reward_model and (self.reward != "rm" or self.flow_url):
             raise ConfigError("reward_model scores the reward model here, with its own flow: it needs reward rm and no flow_url")
+        if self.stream_transport not in TRANSPORTS:
+            raise ConfigError(f"stream_transport must be one of {', '.join(TRANSPORTS)}, got {self.stream_transport!r}")
         if self.activation not in ("gelu", "relu", "tanh"):
             raise ConfigError(f"activation must be gelu, relu or tanh, got {self.activation!r}")
         positive = ("n_envs", "total_steps", "frame_size", "max_episode_steps", "checkpoint_every", "batch_size",

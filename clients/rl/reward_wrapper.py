@@ -86,9 +86,10 @@ class DanceRewardVecEnv(DancerVecEnv):
     """
 
     def __init__(self, venv: VecEnv, client: RewardScorer, library: MusicLibrary, flow_client: FlowClient | None = None, streams: bool = True,
-                 overlap: bool = False):
-        """``streams``: with a `RewardClient` (and no flow client), send each frame once over
-        POST /streams instead of frame pairs over POST /reward (half the bytes per step).
+                 overlap: bool = False, stream_transport: str = "auto"):
+        """``streams``: with a `RewardClient` (and no flow client), send each frame once as frame
+        streams instead of frame pairs over POST /reward (half the bytes per step), over
+        ``stream_transport`` (`flowdance_client.FrameStreams`: the service's WebSocket by default).
         ``overlap``: score each step on worker threads while the next one is made, and answer it
         with zero rewards (`clients.rl.deferred_rewards`: for PPO with `use_deferred_rewards`,
         and instead of `VecMonitor`, whose episode returns would be the zeros)."""
@@ -96,7 +97,7 @@ class DanceRewardVecEnv(DancerVecEnv):
         self.client = client
         self.flow_client = flow_client
         self.library = library
-        self.streams = FrameStreams(client, venv.num_envs) if streams and isinstance(client, RewardClient) and flow_client is None else None
+        self.streams = FrameStreams(client, venv.num_envs, transport=stream_transport) if streams and isinstance(client, RewardClient) and flow_client is None else None
         self.deferred = DeferredRewards(venv.num_envs, dance_reward) if overlap else None
         # Where the frames' flow is computed apart from their reward, scoring takes two stages.
         self._flow = flow_client.flow if flow_client is not None else client.flow if isinstance(client, LocalRewardModel) else None
@@ -175,6 +176,8 @@ class DanceRewardVecEnv(DancerVecEnv):
         try:
             if self.deferred is not None:
                 self.deferred.close()
+            if self.streams is not None:
+                self.streams.close()
         finally:
             super().close()
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import hmac
 
-from starlette.requests import Request
+from starlette.requests import HTTPConnection
 from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.websockets import WebSocket
 
 from services.common.errors import error_response
 
@@ -29,12 +30,21 @@ class BearerAuth:
         self._expected = f"Bearer {api_key}".encode()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] in self._open:
+        if scope["type"] not in ("http", "websocket") or scope["path"] in self._open:
             return await self.app(scope, receive, send)
-        request = Request(scope)
-        given = request.headers.get("authorization", "").encode()
+        connection = HTTPConnection(scope)
+        given = connection.headers.get("authorization", "").encode()
         # Constant-time comparison so the key cannot be guessed byte by byte from timings.
         if hmac.compare_digest(given, self._expected):
             return await self.app(scope, receive, send)
         message = "missing Authorization header: this service needs 'Authorization: Bearer <api key>'" if not given else "wrong API key in the Authorization header"
-        await error_response(request, 401, message, {"WWW-Authenticate": "Bearer"})(scope, receive, send)
+        refusal = error_response(connection, 401, message, {"WWW-Authenticate": "Bearer"})
+        if scope["type"] == "http":
+            return await refusal(scope, receive, send)
+        # A WebSocket handshake is refused with the same 401 where the server can send an HTTP
+        # answer to it (uvicorn can), else closed before it is accepted (clients see a 403).
+        socket = WebSocket(scope, receive, send)
+        if "websocket.http.response" in scope.get("extensions", {}):
+            await socket.send_denial_response(refusal)
+        else:
+            await socket.close(code=1008, reason=message[:120])

@@ -8,6 +8,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import HTTPConnection
 
 from flowdance_client import codec
 from flowdance_client.proto import common_pb2
@@ -26,7 +27,7 @@ class ApiError(Exception):
         self.headers = headers or {}
 
 
-def reply_media(request: Request) -> str:
+def reply_media(request: HTTPConnection) -> str:
     """PROTOBUF when the request body was protobuf or the client accepts only protobuf, else JSON."""
     if codec.media_type(request.headers.get("content-type")) == codec.PROTOBUF:
         return codec.PROTOBUF
@@ -45,7 +46,7 @@ def speaks_inference_protocol(path: str) -> bool:
     return path == INFERENCE_PROTOCOL_PREFIX or path.startswith(INFERENCE_PROTOCOL_PREFIX + "/")
 
 
-def error_response(request: Request, status: int, message: str, headers: dict[str, str] | None = None) -> Response:
+def error_response(request: HTTPConnection, status: int, message: str, headers: dict[str, str] | None = None) -> Response:
     """The error in the form the path's protocol has: flowdance.Error, or {"error"} under /v2. Also
     used by the ASGI middlewares (auth, the door, metrics), so every refusal of a path has one form."""
     if speaks_inference_protocol(request.scope["path"]):

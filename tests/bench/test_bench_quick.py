@@ -241,7 +241,8 @@ def test_env_steps_quick(model_dir, tmp_path):
     assert [(r["agent"], r["mode"]) for r in rows] == [
         ("cartpole", "simulator alone"),
         ("cartpole", "in-process reward"),
-        ("cartpole", "services: reward, frame streams"),
+        ("cartpole", "services: reward, frame streams over a WebSocket"),
+        ("cartpole", "services: reward, frame streams over HTTP"),
         ("cartpole", "services: reward, frame pairs"),
         ("cartpole", "services: flow + reward"),
     ]

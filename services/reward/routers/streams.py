@@ -1,23 +1,31 @@
-"""POST /streams: the next frame of each of N frame streams -> the rewards of (last frame, frame)."""
+"""POST /streams and the /streams/ws WebSocket: the next frame of each of N frame streams -> the
+rewards of (last frame, frame)."""
 
 from __future__ import annotations
 
+import json
+import time
 from typing import Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Request, WebSocket
 from fastapi.responses import Response
 
+from flowdance_client import codec
 from flowdance_client.proto import reward_pb2
 from services.common import openapi
+from services.common.admission import retry_after_ms
 from services.common.app import require_ready
-from services.common.errors import ApiError, read_body
+from services.common.batcher import QueueFull
+from services.common.errors import ApiError, log, read_body
+from services.common.metrics import ServiceMetrics
 from services.common.validation import unprocessable
 from services.reward.query import parse_reward_query
 from services.reward.streams import MAX_STREAM_ID_CHARS, UnknownStreams
 
 router = APIRouter(tags=["reward"])
 MUSIC_FIELDS = ("windows", "track_ids", "track_frames")
+SOCKET_PATH = "/streams/ws"
 
 
 def _stream_ids(values: dict[str, Any], n: int) -> list[str]:
@@ -50,22 +58,11 @@ def _explicit_previous(values: dict[str, Any], frames: np.ndarray) -> dict[int, 
     return {int(row): frame for row, frame in zip(rows, previous)}
 
 
-@router.post(
-    "/streams",
-    dependencies=[Depends(require_ready)],
-    openapi_extra=openapi.body(reward_pb2.StreamRequest),
-    responses=openapi.answers(reward_pb2.RewardResponse, 400, 401, 404, 409, 413, 415, 422, 502, 503),
-    summary="Reward of the next frame of N frame streams (the service keeps each stream's last frame)",
-)
-async def stream_step(request: Request) -> Response:
-    """frames uint8 (N, H, W, 3), one per stream_ids; music as in POST /reward (windows, or
-    track_ids + track_frames). Answers similarity (N,) of each (stream's last frame, frame) pair,
-    and keeps the frames as the streams' last. 409 lists the streams whose last frame the service
-    does not hold: resend that step with their previous frame in previous + previous_rows."""
-    service = request.app.state.service
-    settings = service.settings
-    body, media = await read_body(request, settings.max_body_bytes)
-    values = await request.app.state.offload.decode(body, reward_pb2.StreamRequest, media)
+async def _step(app: Any, body: bytes, media: str) -> bytes:
+    """One step of N frame streams: the encoded StreamRequest ``body`` -> the encoded RewardResponse.
+    ApiError (or QueueFull) for what the caller is answered instead."""
+    service = app.state.service
+    values = await app.state.offload.decode(body, reward_pb2.StreamRequest, media)
     frames = values.get("frames")
     if frames is None or frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
         got = "nothing" if frames is None else f"{frames.dtype} {list(frames.shape)}"
@@ -78,8 +75,89 @@ async def stream_step(request: Request) -> Response:
         shown = ", ".join(exc.stream_ids[:8]) + (f" and {len(exc.stream_ids) - 8} more" if len(exc.stream_ids) > 8 else "")
         raise ApiError(409, f"unknown stream(s) {shown}: this service holds no last frame of theirs (new, expired or restarted); resend the step with their previous frame in previous + previous_rows") from None
     music = {name: values[name] for name in MUSIC_FIELDS if name in values}
-    query = parse_reward_query({"frames_a": previous, "frames_b": frames, **music}, window=service.encoders.info.window, max_items=settings.queue_size, check_size=service.flow.check_size)
+    query = parse_reward_query({"frames_a": previous, "frames_b": frames, **music}, window=service.encoders.info.window, max_items=service.settings.queue_size, check_size=service.flow.check_size)
     reply = await service.score(query)
     service.streams.advance(ids, frames)
     service.count_streams()
-    return Response(await request.app.state.offload.encode(reply, reward_pb2.RewardResponse, media), media_type=media)
+    return await app.state.offload.encode(reply, reward_pb2.RewardResponse, media)
+
+
+@router.post(
+    "/streams",
+    dependencies=[Depends(require_ready)],
+    openapi_extra=openapi.body(reward_pb2.StreamRequest),
+    responses=openapi.answers(reward_pb2.RewardResponse, 400, 401, 404, 409, 413, 415, 422, 502, 503),
+    summary="Reward of the next frame of N frame streams (the service keeps each stream's last frame)",
+)
+async def stream_step(request: Request) -> Response:
+    """frames uint8 (N, H, W, 3), one per stream_ids; music as in POST /reward (windows, or
+    track_ids + track_frames). Answers similarity (N,) of each (stream's last frame, frame) pair,
+    and keeps the frames as the streams' last. 409 lists the streams whose last frame the service
+    does not hold: resend that step with their previous frame in previous + previous_rows."""
+    body, media = await read_body(request, request.app.state.settings.max_body_bytes)
+    return Response(await _step(request.app, body, media), media_type=media)
+
+
+@router.websocket(SOCKET_PATH)
+async def stream_socket(websocket: WebSocket) -> None:
+    """POST /streams over one WebSocket: each message a StreamRequest (binary: protobuf, text:
+    JSON), each answer its RewardResponse in the same form, or a text message
+    ``{"error": {"status", "message"[, "retry_after_ms"]}}`` with the status POST /streams would
+    have answered; the connection stays open after an error. Messages are answered in order."""
+    await websocket.accept()
+    app = websocket.app
+    settings, readiness, metrics = app.state.settings, app.state.readiness, app.state.metrics
+    clock = _SocketClock(metrics)
+    while True:
+        message = await websocket.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+        started = time.perf_counter()
+        body, media = (message["bytes"], codec.PROTOBUF) if message.get("bytes") is not None else (message.get("text", "").encode(), codec.JSON)
+        try:
+            if not readiness.serving:
+                raise ApiError(503, f"service is not ready ({readiness.status}) {readiness.detail}".strip())
+            if len(body) > settings.max_body_bytes:
+                raise ApiError(413, f"message of {len(body)} bytes is over the limit of {settings.max_body_bytes} bytes")
+            reply = await _step(app, body, media)
+        except ApiError as exc:
+            status, error = exc.status, {"status": exc.status, "message": exc.message}
+            if exc.status == 503:
+                error["retry_after_ms"] = 1000 * settings.retry_after_s
+        except QueueFull as exc:
+            status, error = 503, {"status": 503, "message": f"busy, retry later: {exc}"}
+            error["retry_after_ms"] = retry_after_ms(exc.retry_after_s, settings.retry_after_s) if exc.retry_after_s is not None else 1000 * settings.retry_after_s
+        except Exception:
+            # As services.common.metrics answers an HTTP request that raised: a logged 500, and the
+            # connection stays usable.
+            log.exception("unhandled error on a /streams/ws message")
+            status, error = 500, {"status": 500, "message": "internal error (the service log has the details); please report it"}
+        else:
+            status, error = 200, None
+        if error is not None:
+            await websocket.send_text(json.dumps({"error": error}))
+        elif media == codec.PROTOBUF:
+            await websocket.send_bytes(reply)
+        else:
+            await websocket.send_text(reply.decode())
+        clock.answered(status, time.perf_counter() - started)
+
+
+class _SocketClock:
+    """Counts each message of a /streams/ws connection as a request of that endpoint (method WS) in
+    the service's request metrics, as the HTTP middleware counts a POST."""
+
+    def __init__(self, metrics: ServiceMetrics) -> None:
+        self._metrics = metrics
+        self._seconds = metrics.request_seconds.labels(SOCKET_PATH)
+        self._series: dict[int, tuple] = {}
+
+    def answered(self, status: int, seconds: float) -> None:
+        series = self._series.get(status)
+        if series is None:
+            failures = self._metrics.failures.labels(SOCKET_PATH, str(status)) if status >= 400 else None
+            series = self._series[status] = (self._metrics.requests.labels(SOCKET_PATH, "WS", str(status)), failures)
+        series[0].inc()
+        if series[1] is not None:
+            series[1].inc()
+        self._seconds.observe(seconds)

@@ -14,10 +14,11 @@ FRAME = 32
 N_ENVS = 3
 
 
-def requests_served(url: str, endpoint: str) -> float:
-    """POST requests answered 200 on ``endpoint``, read from the service's Prometheus /metrics."""
+def requests_served(url: str, endpoint: str, method: str = "POST") -> float:
+    """Requests (``method`` WS: WebSocket messages) answered 200 on ``endpoint``, read from the
+    service's Prometheus /metrics."""
     text = httpx.get(f"{url}/metrics").text
-    pattern = rf'^flowdance_requests_total\{{endpoint="{re.escape(endpoint)}",method="POST",status="200"\}} (\S+)$'
+    pattern = rf'^flowdance_requests_total\{{endpoint="{re.escape(endpoint)}",method="{method}",status="200"\}} (\S+)$'
     match = re.search(pattern, text, flags=re.M)
     return float(match.group(1)) if match else 0.0
 
@@ -54,11 +55,12 @@ def test_library_refuses_a_folder_without_audio(tmp_path):
 @pytest.mark.parametrize("streams", [True, False], ids=["frame streams", "frame pairs"])
 def test_one_request_per_step_and_rewards_are_the_service_answer_plus_penalties(library, reward_url, reward_client, streams):
     venv = DanceRewardVecEnv(make_venv(library), reward_client, library, streams=streams)
-    route = "/streams" if streams else "/reward"
+    # Frame streams go over the service's WebSocket, a message per step.
+    route, method = ("/streams/ws", "WS") if streams else ("/reward", "POST")
     obs = venv.reset()
     assert obs.shape == (N_ENVS, 512 + 5) and obs.dtype == np.float32
     previous = np.stack([info["frame"] for info in venv.venv.reset_infos])
-    before = requests_served(reward_url, route)
+    before = requests_served(reward_url, route, method)
     steps = 6
     for step in range(steps):
         actions = np.array([step % 2, 1, 0])
@@ -77,7 +79,7 @@ def test_one_request_per_step_and_rewards_are_the_service_answer_plus_penalties(
             np.testing.assert_array_equal(obs[i, 512:], venv.venv.envs[i].unwrapped._observation())
         previous = frames
     # The wrapper's requests (with frame pairs, plus the test's own second opinions).
-    assert requests_served(reward_url, route) - before == (steps if streams else 2 * steps)
+    assert requests_served(reward_url, route, method) - before == (steps if streams else 2 * steps)
 
 
 def test_leaving_the_view_costs_one_and_the_next_episode_starts_with_its_own_music(library, reward_client):
@@ -106,10 +108,10 @@ def test_subprocess_envs_with_one_client_in_the_main_process(library, reward_url
     venv = DanceRewardVecEnv(make_venv(library, n_envs=2, vec_cls=SubprocVecEnv), reward_client, library)
     try:
         venv.reset()
-        before = requests_served(reward_url, "/streams")
+        before = requests_served(reward_url, "/streams/ws", "WS")
         for _ in range(4):
             obs, rewards, dones, infos = venv.step(np.array([0, 1]))
-        assert requests_served(reward_url, "/streams") - before == 4
+        assert requests_served(reward_url, "/streams/ws", "WS") - before == 4
         assert obs.shape == (2, 517) and np.isfinite(rewards).all()
     finally:
         venv.close()

@@ -1,20 +1,25 @@
-"""Frame streams over real HTTP: POST /streams scores (stream's last frame, new frame) exactly as
-POST /reward scores the pair, recovers from a lost stream, and stays bounded."""
+"""Frame streams over real HTTP and a real WebSocket: POST /streams and /streams/ws score (stream's
+last frame, new frame) exactly as POST /reward scores the pair, recover from a lost stream or
+connection, answer bad messages without closing, and stay bounded."""
 
 from __future__ import annotations
 
+import json
 import re
 
 import httpx
 import numpy as np
 import pytest
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import connect
 
 from flowdance_client import FrameStreams, RewardClient, ServiceError, codec
 from flowdance_client.proto import common_pb2, reward_pb2
+from flowdance_client.streams import SOCKET_PATH, NoStreamSocket
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.streams import StreamStore, UnknownStreams
-from tests.services.reward.support import ready_server, settings_for
+from tests.services.reward.support import BODY_LIMIT, metric, ready_server, settings_for
 
 SIZE = 32
 
@@ -45,10 +50,19 @@ def _music(track, n: int, t: int) -> dict:
     return {"track_ids": [track.track_id] * n, "track_frames": np.arange(n) + 10 * t}
 
 
-def test_a_stream_step_scores_what_the_frame_pair_scores(server, track):
+def _socket_url(server) -> str:
+    return server.url.replace("http://", "ws://") + SOCKET_PATH
+
+
+def _socket_messages(url: str, status: int = 200) -> float:
+    return metric(url, "flowdance_requests_total", endpoint=SOCKET_PATH, method="WS", status=str(status))
+
+
+@pytest.mark.parametrize("transport", ["websocket", "http"])
+def test_a_stream_step_scores_what_the_frame_pair_scores(server, track, transport):
     frames = _moving(4, 2)
-    with RewardClient(server.url) as client:
-        streams = FrameStreams(client, 2)
+    before = _socket_messages(server.url)
+    with RewardClient(server.url) as client, FrameStreams(client, 2, transport=transport) as streams:
         streams.start(range(2), frames[0])
         for t in range(1, 4):
             got = streams.reward(frames[t], **_music(track, 2, t)).similarity
@@ -56,6 +70,7 @@ def test_a_stream_step_scores_what_the_frame_pair_scores(server, track):
             expected = client.reward(frames=np.stack([frames[t - 1], frames[t]], 1), **_music(track, 2, t)).similarity
             np.testing.assert_allclose(got, expected, atol=1e-6)
         assert streams.resent_steps == 0
+    assert _socket_messages(server.url) - before == (3 if transport == "websocket" else 0)
 
 
 def test_an_unknown_stream_is_a_409_that_changes_nothing_and_the_previous_frame_fixes_it(server, track):
@@ -164,3 +179,94 @@ def test_the_store_drops_the_least_recently_used_beyond_its_bytes():
     assert store.nbytes == 96 and len(store) == 2
     with pytest.raises(UnknownStreams, match="b"):
         store.previous(["b"], frames[:1], {})
+
+
+def _step_message(values: dict) -> bytes:
+    return codec.encode(values, reward_pb2.StreamRequest, codec.PROTOBUF)
+
+
+def test_socket_errors_are_answered_with_their_status_and_the_connection_stays_open(server, track):
+    frames = _moving(2, 1)
+    music = _music(track, 1, 0)
+    with connect(_socket_url(server), compression=None) as socket:
+        answers = []
+        for message in [
+            b"\xff\xff not protobuf",                                                           # 400
+            _step_message({"stream_ids": ["w", "w"], "frames": _frames(2, 3), **_music(track, 2, 0)}),  # 422
+            _step_message({"stream_ids": ["w-unknown"], "frames": frames[1], **music}),        # 409
+            b"x" * (BODY_LIMIT + 1),                                                            # 413
+        ]:
+            socket.send(message)
+            answers.append(json.loads(socket.recv(timeout=30))["error"])
+        assert [a["status"] for a in answers] == [400, 422, 409, 413]
+        assert "appears more than once" in answers[1]["message"] and "w-unknown" in answers[2]["message"]
+        # The same connection still scores, in protobuf (binary) and in JSON (text).
+        socket.send(_step_message({"stream_ids": ["w-known"], "frames": frames[1], "previous": frames[0], "previous_rows": np.array([0]), **music}))
+        binary = codec.decode(socket.recv(timeout=30), reward_pb2.RewardResponse, codec.PROTOBUF)["similarity"]
+        socket.send(codec.encode({"stream_ids": ["w-known"], "frames": frames[1], **music}, reward_pb2.StreamRequest, codec.JSON).decode())
+        text = codec.decode(socket.recv(timeout=30).encode(), reward_pb2.RewardResponse, codec.JSON)["similarity"]
+    with RewardClient(server.url) as client:
+        np.testing.assert_allclose(binary, client.reward(frames=np.stack([frames[0], frames[1]], 1), **music).similarity, atol=1e-6)
+        # Its second step: the stream's last frame was frames[1], so a still pair.
+        np.testing.assert_allclose(text, client.reward(frames=np.stack([frames[1], frames[1]], 1), **music).similarity, atol=1e-6)
+    assert _socket_messages(server.url, 409) >= 1 and _socket_messages(server.url, 413) >= 1
+
+
+def test_a_step_retried_on_a_new_connection_sends_every_previous_frame(server, track):
+    """A connection lost after the service took a step (and kept its frame) but before its answer
+    arrived: the retry on a new connection must not score (new frame, new frame)."""
+    frames = _moving(3, 2)
+    with RewardClient(server.url) as client, FrameStreams(client, 2, transport="websocket") as streams:
+        streams.start(range(2), frames[0])
+        streams.reward(frames[1], **_music(track, 2, 1))
+        # The service takes step 2 (as if the answer were then lost) ...
+        client.stream_step(streams.ids, frames[2], **_music(track, 2, 2))
+        streams.socket._socket.close()  # ... and the connection drops.
+        got = streams.reward(frames[2], **_music(track, 2, 2)).similarity
+        expected = client.reward(frames=np.stack([frames[1], frames[2]], 1), **_music(track, 2, 2)).similarity
+        assert streams.socket.reconnects == 1 and streams.resent_steps == 0
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+def test_the_socket_needs_the_api_key(model_dir, wav):
+    frames = _moving(2, 1)
+    with ServerThread(create_app(settings_for(model_dir, api_key="s3cret"))) as running:
+        with pytest.raises(InvalidStatus) as refused:
+            connect(_socket_url(running), compression=None)
+        assert refused.value.response.status_code == 401
+        with RewardClient(running.url, api_key="guess") as client:
+            with pytest.raises(ServiceError, match="HTTP 401.*wrong API key") as wrong:
+                FrameStreams(client, 1, transport="auto").socket.step(["k"], frames[1], previous=frames[0], previous_rows=[0], windows=np.zeros((1, 1, 35), np.float32))
+            assert wrong.value.status == 401 and not isinstance(wrong.value, NoStreamSocket)
+        with RewardClient(running.url, api_key="s3cret") as client:
+            client.wait_ready(60)
+            track = client.register_track(wav)
+            with FrameStreams(client, 1, transport="websocket") as streams:
+                streams.start([0], frames[0])
+                got = streams.reward(frames[1], **_music(track, 1, 0)).similarity
+            np.testing.assert_allclose(got, client.reward(frames=np.stack([frames[0], frames[1]], 1), **_music(track, 1, 0)).similarity, atol=1e-6)
+
+
+def test_auto_falls_back_to_post_streams_where_the_service_has_no_socket(model_dir, wav):
+    frames = _moving(2, 1)
+    service = create_app(settings_for(model_dir))
+
+    async def older_service(scope, receive, send):
+        # Closing a handshake unaccepted, as Starlette does for a WebSocket path it has no route for
+        # (a service from before /streams/ws); uvicorn answers it 403.
+        if scope["type"] == "websocket":
+            await receive()
+            return await send({"type": "websocket.close", "code": 1000})
+        return await service(scope, receive, send)
+
+    with ServerThread(older_service) as running, RewardClient(running.url) as client:
+        client.wait_ready(60)
+        track = client.register_track(wav)
+        with FrameStreams(client, 1, transport="websocket") as streams, pytest.raises(NoStreamSocket, match="WebSocket refused with HTTP 403"):
+            streams.start([0], frames[0])
+            streams.reward(frames[1], **_music(track, 1, 0))
+        with FrameStreams(client, 1) as streams, pytest.warns(RuntimeWarning, match="over POST /streams instead"):
+            streams.start([0], frames[0])
+            got = streams.reward(frames[1], **_music(track, 1, 0)).similarity
+        assert streams.socket is None
+        np.testing.assert_allclose(got, client.reward(frames=np.stack([frames[0], frames[1]], 1), **_music(track, 1, 0)).similarity, atol=1e-6)
