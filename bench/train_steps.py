@@ -14,8 +14,8 @@ rollout), ``--update-threads`` (its update after the rollout; 0: every core), ``
 while the next one is made, or waited for); they run one after another
 in this process, so their ratios compare like with like on a machine shared with other work.
 With ``--services`` the same training also runs through a reward service started on loopback
-(`RewardClient`, each frame sent once over POST /streams, as `train --reward-url` does), waiting
-for each reward and overlapped.
+(`RewardClient`, each frame sent once over the /streams/ws WebSocket, as `train --reward-url`
+does, and over POST /streams), waiting for each reward and overlapped.
 
 The report also gives the flow encoder's own in-process rate at batch 8 on one thread: machines
 of one kind differ by up to 3x, and that figure says which one a report came from.
@@ -48,7 +48,7 @@ from bench.common import (
 )
 
 PROG = "python -m bench.train_steps"
-SERVICE = "the reward service (/streams)"
+SERVICE = {"websocket": "the reward service (/streams/ws)", "http": "the reward service (POST /streams)"}
 REFERENCE_BATCH = 8
 
 
@@ -84,9 +84,10 @@ def flow_encoder_reference(model: Path) -> float:
 
 
 def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int, overlap: bool,
-                   update: int = 0, reward_url: str | None = None) -> float:
+                   update: int = 0, reward_url: str | None = None, stream_transport: str = "auto") -> float:
     """Env steps/s of the last rollout plus its PPO update, for one variant: the reward model in
-    this process, or, with ``reward_url``, the reward service there (frames sent over /streams)."""
+    this process, or, with ``reward_url``, the reward service there (frame streams over
+    ``stream_transport``)."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -96,7 +97,7 @@ def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path
     steps = config.n_envs * config.n_steps
     train_config = TrainConfig(
         env="cartpole", music=str(music), store=str(out / "no-store"), out=str(out), n_envs=config.n_envs,
-        **({"reward_url": reward_url} if reward_url else {"reward_model": str(model)}),
+        **({"reward_url": reward_url, "stream_transport": stream_transport} if reward_url else {"reward_model": str(model)}),
         vec_env="dummy", total_steps=steps * config.rollouts, ppo_n_steps=config.n_steps, batch_size=config.batch_size,
         frame_size=config.frame_size, seed=0, torch_threads=torch_threads, reward_threads=reward_threads, overlap_reward=overlap,
         update_threads=update,
@@ -148,9 +149,11 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
         if config.services:
             # The service as `make demo` starts it (its default threads) on the same cores.
             with ServiceProcess("services.reward", {"model_dir": str(model)}, folder / "reward.log") as url:
-                for overlap in (False, True):
-                    print(f"[train_steps] torch threads 1, the reward service, overlap {overlap} ...", file=sys.stderr, flush=True)
-                    rates.append(((1, SERVICE, overlap, 0), timed_training(config, music, model, folder / f"run-service-{overlap}", 1, 1, overlap, reward_url=url)))
+                for transport in SERVICE:
+                    for overlap in (False, True):
+                        print(f"[train_steps] torch threads 1, the reward service over {transport}, overlap {overlap} ...", file=sys.stderr, flush=True)
+                        rates.append(((1, SERVICE[transport], overlap, 0), timed_training(config, music, model, folder / f"run-service-{transport}-{overlap}", 1, 1, overlap,
+                                                                                          reward_url=url, stream_transport=transport)))
     torch.set_num_threads(threads_before)
     base = rates[0][1]
     cores = usable_cores()
@@ -196,7 +199,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainStepsConfig, Path | Non
                              "the first is the baseline of the ratios (default 1x1/1,1x1o/1,1x1,1x1o,1x2o)")
     parser.add_argument("--rollouts", type=int, default=defaults.rollouts, help="rollouts per variant; the last one is timed (default %(default)s)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
-    parser.add_argument("--services", action="store_true", help="also train through a reward service started on loopback (RewardClient, frames over POST /streams), torch threads 1, each reward waited for and overlapped")
+    parser.add_argument("--services", action="store_true", help="also train through a reward service started on loopback (RewardClient, frame streams over its WebSocket and over POST /streams), torch threads 1, each reward waited for and overlapped")
     parser.add_argument("--quick", action="store_true", help="2 envs, rollouts of 64 steps: checks the bench runs, not a figure")
     parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")
     args = parser.parse_args(argv)

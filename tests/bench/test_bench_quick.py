@@ -256,13 +256,13 @@ def test_env_steps_quick(model_dir, tmp_path):
 @pytest.mark.e2e
 def test_train_steps_quick(model_dir, tmp_path):
     (rows,), record = _quick("bench.train_steps", model_dir, tmp_path / "train_steps.md", "--services")
-    service, waited, overlapped = "the reward service (/streams)", "waited for", "overlapped"
+    socket, http, waited, overlapped = "the reward service (/streams/ws)", "the reward service (POST /streams)", "waited for", "overlapped"
     from clients.rl.train import usable_cores
 
     cores = f"{usable_cores()} (default)"
     assert [(r["torch threads"], r["update threads"], r["reward threads"], r["each step's reward"]) for r in rows] == [
         ("1", "1", "1", waited), ("1", "1", "1", overlapped), ("1", cores, "1", waited), ("1", cores, "1", overlapped), ("1", cores, "2", overlapped),
-        ("1", cores, service, waited), ("1", cores, service, overlapped)]
+        ("1", cores, socket, waited), ("1", cores, socket, overlapped), ("1", cores, http, waited), ("1", cores, http, overlapped)]
     base = _positive(rows[0]["env steps/s"])
     for row in rows:
         assert float(row["vs torch 1 / update 1 / reward 1 / waited for"]) == pytest.approx(_positive(row["env steps/s"]) / base, abs=0.01)
