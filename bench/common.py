@@ -533,3 +533,27 @@ def run_closed_loop(
         client_cpu_ms_per_request=1e3 * (cpu[-1] - cpu[first]) / max(len(measured), 1),
         server=snapshots[-1].minus(snapshots[first]),
     )
+
+
+REFERENCE_BATCH = 8
+
+
+def flow_encoder_reference(model: Path) -> float:
+    """Flows/s of the model's flow encoder in this process at batch 8 on one thread."""
+    from dance.reward.runtime import OnnxEncoders
+
+    encoders = OnnxEncoders(model, intra_op_threads=1)
+    size = encoders.info.input_size
+    batch = np.random.default_rng(0).normal(size=(REFERENCE_BATCH, 2, size, size)).astype(np.float32)
+
+    def work() -> int:
+        encoders.encode_flow(batch)
+        return REFERENCE_BATCH
+
+    return in_process_rate(work, WindowTiming()).rate
+
+
+def reference_line(model: Path) -> str:
+    """The report line with the machine's reference figure: machines of one kind differ by up to
+    3x, and this figure says which one a report came from."""
+    return f"Flow encoder in this process, batch {REFERENCE_BATCH}, one thread: {flow_encoder_reference(model):.0f} flows/s (the machine's reference figure).\n"

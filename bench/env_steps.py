@@ -40,6 +40,7 @@ from bench.common import (
     fmt,
     machine_info,
     markdown_table,
+    reference_line,
     report_header,
     timing_from_args,
     windows_until_stable,
@@ -192,6 +193,7 @@ def run(config: EnvStepsConfig, out: Path | None, command: str) -> None:
         model_dir = ensure_model(Path(config.model_dir) if config.model_dir else None, workdir)
         song = write_song(workdir, SONG_SECONDS)
         local = LocalRewardModel(model_dir)
+        reference = reference_line(model_dir)
         with ServiceProcess("services.reward", {"model_dir": str(model_dir)}, workdir / "reward.log") as reward_url, \
                 ServiceProcess("services.flow", {}, workdir / "flow.log") as flow_url, \
                 tqdm(total=len(config.agents) * len(MODES) + 2 * ("ur5" in config.agents), desc="env steps", unit="row", file=sys.stderr) as bar:
@@ -204,6 +206,7 @@ def run(config: EnvStepsConfig, out: Path | None, command: str) -> None:
                 rows += agent_rows(agent, config, (reward_url, flow_url), local, song, progress)
     text = "\n".join([
         report_header("Training env steps per second: reward path through the services vs in-process vs simulator alone", command, config, machine),
+        reference,
         f"Random actions; every dancer draws its {config.frame_size}x{config.frame_size} frame inside `step` (part of the simulator "
         f"figure). VecEnv: {config.vec_env} (clients.rl.train: subproc by default, dummy in the cpu preset). Services: default settings, each its own process on "
         "loopback, protobuf. `vs alone`: steps/s divided by the simulator-alone steps/s. The UR5e draws its frames from its "

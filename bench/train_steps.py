@@ -31,17 +31,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
-
 from bench.common import (
     ServiceProcess,
-    WindowTiming,
     bench_main,
     ensure_model,
     fmt,
-    in_process_rate,
     machine_info,
     markdown_table,
+    reference_line,
     report_header,
     write_report,
     write_song,
@@ -49,7 +46,6 @@ from bench.common import (
 
 PROG = "python -m bench.train_steps"
 SERVICE = {"websocket": "the reward service (/streams/ws)", "http": "the reward service (POST /streams)"}
-REFERENCE_BATCH = 8
 
 
 @dataclass(frozen=True)
@@ -66,21 +62,6 @@ class TrainStepsConfig:
     model_dir: str | None = None
     quick: bool = False
     services: bool = False
-
-
-def flow_encoder_reference(model: Path) -> float:
-    """Flows/s of the model's flow encoder in this process at batch 8 on one thread."""
-    from dance.reward.runtime import OnnxEncoders
-
-    encoders = OnnxEncoders(model, intra_op_threads=1)
-    size = encoders.info.input_size
-    batch = np.random.default_rng(0).normal(size=(REFERENCE_BATCH, 2, size, size)).astype(np.float32)
-
-    def work() -> int:
-        encoders.encode_flow(batch)
-        return REFERENCE_BATCH
-
-    return in_process_rate(work, WindowTiming()).rate
 
 
 def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int, overlap: bool,
@@ -139,7 +120,7 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
         music = folder / "music"
         music.mkdir()
         write_song(music, seconds=20.0)
-        reference = flow_encoder_reference(model)
+        reference = reference_line(model)
         rates: list[tuple[tuple[int, int | str, bool, int], float]] = []  # a list: a variant given twice is run and shown twice
         for torch_threads, reward_threads, overlap, update in config.variants:
             print(f"[train_steps] torch threads {torch_threads}, update threads {update or 'all'}, reward threads {reward_threads}, overlap {overlap} ...",
@@ -161,8 +142,7 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
     first = config.variants[0]
     table = markdown_table(["torch threads", "update threads", "reward threads", "each step's reward", "env steps/s",
                             f"vs {_variant_name(first)}"], rows)
-    reference_line = f"Flow encoder in this process, batch {REFERENCE_BATCH}, one thread: {reference:.0f} flows/s (the machine's reference figure).\n"
-    write_report("\n".join([report_header("CartPole PPO training speed, in-process reward, the demo's flags", command, config, machine), reference_line, table]), out, config, machine, command)
+    write_report("\n".join([report_header("CartPole PPO training speed, in-process reward, the demo's flags", command, config, machine), reference, table]), out, config, machine, command)
 
 
 def _variant_name(variant: tuple[int, int, bool, int]) -> str:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -145,12 +145,15 @@ class _ServiceClient:
     def _error_message(self, response: httpx.Response) -> str:
         return self._body(response, common_pb2.Error).get("message", "")
 
-    def _call(self, method: str, path: str, *, content: bytes | None = None, content_type: str | None = None, params: dict[str, Any] | None = None) -> httpx.Response:
+    def _call(self, method: str, path: str, *, content: bytes | None = None, content_type: str | None = None, params: dict[str, Any] | None = None,
+              content_after_drop: Callable[[], bytes] | None = None) -> httpx.Response:
         """One request, retried on RETRYABLE_ERRORS and RETRYABLE_STATUSES with jittered exponential
         backoff (or the server's Retry-After) until ``retries`` or ``retry_deadline_s`` runs out. A
         refusal's ticket is sent back with the retry, after exactly the wait it asked for: the
         service holds the room for it then, so the spread that keeps clients without tickets from
-        coming back together would only leave that room idle."""
+        coming back together would only leave that room idle. ``content_after_drop``: the body of
+        the tries after a transport error, for a request whose repeat must differ once the server
+        may have taken it unanswered (a frame stream's step)."""
         headers = {TICKET_HEADER: TICKET_ASK}
         if content_type:
             headers["Content-Type"] = content_type
@@ -162,6 +165,8 @@ class _ServiceClient:
             except RETRYABLE_ERRORS as exc:
                 failure, wait, ticket = f"unreachable ({type(exc).__name__}: {exc})", None, None
                 cause: Exception | None = exc
+                if content_after_drop is not None:
+                    content, content_after_drop = content_after_drop(), None
             else:
                 if response.status_code == 200:
                     return response
@@ -196,8 +201,10 @@ class _ServiceClient:
     def _retry_after(response: httpx.Response) -> float | None:
         return retry_after_seconds(response.headers)
 
-    def _post(self, path: str, values: dict[str, Any], request_cls: type[Message], reply_cls: type[Message]) -> dict[str, Any]:
-        response = self._call("POST", path, content=codec.encode(values, request_cls, self.media), content_type=self.media)
+    def _post(self, path: str, values: dict[str, Any], request_cls: type[Message], reply_cls: type[Message],
+              values_after_drop: dict[str, Any] | None = None) -> dict[str, Any]:
+        after_drop = (lambda: codec.encode(values_after_drop, request_cls, self.media)) if values_after_drop is not None else None
+        response = self._call("POST", path, content=codec.encode(values, request_cls, self.media), content_type=self.media, content_after_drop=after_drop)
         return self._decode(response, reply_cls)
 
     def _decode(self, response: httpx.Response, reply_cls: type[Message]) -> dict[str, Any]:
@@ -320,14 +327,20 @@ class RewardClient(_ServiceClient):
         windows: np.ndarray | None = None,
         track_ids: list[str] | None = None,
         track_frames: np.ndarray | list[int] | None = None,
+        every_previous: np.ndarray | None = None,
     ) -> RewardResult:
         """One step of N frame streams (POST /streams): ``frames`` uint8 (N, H, W, 3), the new frame
         of each of ``stream_ids``; ``previous`` (M, H, W, 3) the frames before it for the rows
         ``previous_rows``, where the service may not hold them. Music as for `reward`. A stream the
         service does not hold raises ServiceError 409; `flowdance_client.streams.FrameStreams`
-        handles that (and the bookkeeping)."""
+        handles that (and the bookkeeping). ``every_previous``: each stream's frame before
+        ``frames`` (N, H, W, 3), sent with a try after a dropped connection, since the service may
+        have taken the step, and kept its frames, before the answer was lost."""
         values = stream_values(stream_ids, frames, previous, previous_rows, windows, track_ids, track_frames)
-        reply = self._track_call(list(track_ids or []), lambda: self._post("/streams", values, reward_pb2.StreamRequest, reward_pb2.RewardResponse))
+        after_drop = None
+        if every_previous is not None:
+            after_drop = stream_values(stream_ids, frames, every_previous, list(range(len(stream_ids))), windows, track_ids, track_frames)
+        reply = self._track_call(list(track_ids or []), lambda: self._post("/streams", values, reward_pb2.StreamRequest, reward_pb2.RewardResponse, after_drop))
         return RewardResult(similarity=reply["similarity"])
 
     def auth_headers(self) -> dict[str, str]:

@@ -12,7 +12,7 @@ new episode, or a service that restarted or forgot it: answered 409) it sends th
 and the caller never sees the difference from frame pairs.
 
 The steps go over one WebSocket (the service's ``/streams/ws``, `StreamSocket`): a message each
-way instead of an HTTP request, which costs both ends several times less CPU per step. A service
+way instead of an HTTP request, which costs both ends less CPU per step (bench.env_steps). A service
 or proxy without that endpoint gets POST /streams instead (``transport="auto"``).
 """
 
@@ -244,4 +244,4 @@ class FrameStreams:
                     raise
                 warnings.warn(f"{exc}; sending frame streams over POST /streams instead", RuntimeWarning, stacklevel=3)
                 self.socket = None
-        return self.client.stream_step(self.ids, frames, previous=previous, previous_rows=rows, **music)
+        return self.client.stream_step(self.ids, frames, previous=previous, previous_rows=rows, every_previous=self._last, **music)

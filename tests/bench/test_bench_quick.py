@@ -250,6 +250,7 @@ def test_env_steps_quick(model_dir, tmp_path):
     for row in rows[1:]:
         # Adding a reward to every step can only cost time.
         assert 0 < float(row["env steps/s"]) < alone
+    assert "flows/s (the machine's reference figure)" in (tmp_path / "env_steps.md").read_text()
 
 
 @pytest.mark.slow

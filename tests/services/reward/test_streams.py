@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import re
+import socket
+import threading
 
 import httpx
 import numpy as np
@@ -270,3 +272,80 @@ def test_auto_falls_back_to_post_streams_where_the_service_has_no_socket(model_d
             got = streams.reward(frames[1], **_music(track, 1, 0)).similarity
         assert streams.socket is None
         np.testing.assert_allclose(got, client.reward(frames=np.stack([frames[0], frames[1]], 1), **_music(track, 1, 0)).similarity, atol=1e-6)
+
+
+def _read_message(conn: socket.socket, pending: bytes) -> tuple[bytes, bytes]:
+    """One HTTP/1.1 message (head and Content-Length body) off ``conn``, and what followed it."""
+    while b"\r\n\r\n" not in pending:
+        chunk = conn.recv(65536)
+        if not chunk:
+            raise ConnectionError("closed")
+        pending += chunk
+    head, rest = pending.split(b"\r\n\r\n", 1)
+    length = next((int(line.split(b":", 1)[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:")), 0)
+    while len(rest) < length:
+        chunk = conn.recv(65536)
+        if not chunk:
+            raise ConnectionError("closed")
+        rest += chunk
+    return head + b"\r\n\r\n" + rest[:length], rest[length:]
+
+
+class AnswerLostOnce:
+    """A TCP proxy on loopback in front of ``upstream``: it passes requests and answers on, except
+    that it drops the connection instead of passing on the answer to the ``nth`` POST /streams,
+    which the service has already taken: what a network failure at the wrong moment does."""
+
+    def __init__(self, upstream_port: int, nth: int) -> None:
+        self.upstream_port = upstream_port
+        self.nth = nth
+        self.steps = 0
+        self.dropped = 0
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self._listener.getsockname()[1]}"
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self._listener.accept()
+            except OSError:
+                return
+            threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
+
+    def _serve(self, conn: socket.socket) -> None:
+        with conn, socket.create_connection(("127.0.0.1", self.upstream_port)) as upstream:
+            pending, upstream_pending = b"", b""
+            try:
+                while True:
+                    request, pending = _read_message(conn, pending)
+                    upstream.sendall(request)
+                    answer, upstream_pending = _read_message(upstream, upstream_pending)
+                    if request.startswith(b"POST /streams "):
+                        self.steps += 1
+                        if self.steps == self.nth:
+                            self.dropped += 1
+                            return
+                    conn.sendall(answer)
+            except (ConnectionError, OSError):
+                return
+
+    def close(self) -> None:
+        self._listener.close()
+
+
+def test_a_post_streams_step_retried_after_a_lost_answer_sends_every_previous_frame(server, track):
+    frames = _moving(3, 2)
+    # The second step's answer: the first sends every previous frame anyway (the streams are new).
+    proxy = AnswerLostOnce(server.port, nth=2)
+    try:
+        with RewardClient(proxy.url) as client, FrameStreams(client, 2, transport="http") as streams:
+            streams.start(range(2), frames[0])
+            streams.reward(frames[1], **_music(track, 2, 1))
+            got = streams.reward(frames[2], **_music(track, 2, 2)).similarity  # answered on the retry
+    finally:
+        proxy.close()
+    assert proxy.dropped == 1
+    with RewardClient(server.url) as client:
+        expected = client.reward(frames=np.stack([frames[1], frames[2]], 1), **_music(track, 2, 2)).similarity
+    np.testing.assert_allclose(got, expected, atol=1e-6)
