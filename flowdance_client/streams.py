@@ -36,9 +36,8 @@ from flowdance_client.proto import reward_pb2
 
 SOCKET_PATH = "/streams/ws"
 TRANSPORTS = ("auto", "websocket", "http")
-# A handshake refused with one of these means no WebSocket endpoint here (an older service, or a
-# proxy that does not pass WebSockets on): "auto" falls back to POST /streams.
-NO_SOCKET_STATUSES = (400, 403, 404, 405, 426)
+# The handshake refusal that is not about the WebSocket: a missing or wrong API key.
+UNAUTHORIZED = 401
 # Refusals worth another try: busy, or a proxy telling that what is behind it is down.
 RETRYABLE_STATUSES = (502, 503, 504)
 
@@ -101,7 +100,9 @@ class StreamSocket:
             status = exc.response.status_code
             detail = exc.response.body.decode(errors="replace")[:200] if exc.response.body else ""
             message = f"{self.client.service} at {self.url}: WebSocket refused with HTTP {status} {detail}".rstrip()
-            if status in NO_SOCKET_STATUSES:
+            if status != UNAUTHORIZED and not self._opened:
+                # Never opened: no such endpoint (an older service answers 403) or a proxy in front
+                # that does not pass WebSockets on (400, 404, 426, 502, ...).
                 raise NoStreamSocket(message, status) from None
             raise ServiceError(message, status) from None
         if self._opened:

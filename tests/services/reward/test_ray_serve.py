@@ -21,7 +21,7 @@ import yaml
 from ray import serve
 
 from dance.data.synth_music import synth_track
-from flowdance_client import RewardClient, codec
+from flowdance_client import FrameStreams, RewardClient, codec
 from flowdance_client.proto import reward_pb2
 from services.cluster.app import APP_NAME, REPLICA_HEADER
 from services.cluster.local import deploy, haproxy_found, local_cluster, replica_states, wait_for_replicas
@@ -150,6 +150,20 @@ def test_requests_spread_over_both_replicas(cluster):
     assert len(load.by_replica) == 2, load.by_replica
     # Serve's power-of-two-choices routing: neither replica is left idle.
     assert min(load.by_replica.values()) >= 0.2 * load.answered(), load.by_replica
+
+
+def test_frame_streams_go_over_serve_s_websocket_and_score_what_frame_pairs_score(cluster):
+    """One WebSocket keeps a trainer's steps on one replica, the one holding its streams' last frames."""
+    base = _frames(1, 3)[0, 0]
+    steps = [np.stack([np.roll(base, 2 * (t + i), axis=1) for i in range(2)]) for t in range(4)]
+    windows = _windows(2, 5)
+    with RewardClient(cluster) as client, FrameStreams(client, 2, transport="websocket") as streams:
+        streams.start(range(2), steps[0])
+        for t in range(1, 4):
+            got = streams.reward(steps[t], windows=windows).similarity
+            expected = client.reward(frames=np.stack([steps[t - 1], steps[t]], 1), windows=windows).similarity
+            np.testing.assert_allclose(got, expected, atol=1e-6)
+        assert streams.resent_steps == 0 and streams.socket.reconnects == 0
 
 
 def test_a_track_registered_once_is_scored_on_every_replica(cluster, tmp_path):
