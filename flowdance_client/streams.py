@@ -38,6 +38,8 @@ SOCKET_PATH = "/streams/ws"
 TRANSPORTS = ("auto", "websocket", "http")
 # The handshake refusal that is not about the WebSocket: a missing or wrong API key.
 UNAUTHORIZED = 401
+# The close code of a message over the server's bound (RFC 6455).
+MESSAGE_TOO_BIG = 1009
 # Refusals worth another try: busy, or a proxy telling that what is behind it is down.
 RETRYABLE_STATUSES = (502, 503, 504)
 
@@ -127,8 +129,11 @@ class StreamSocket:
                     raise
                 failure, wait = str(exc), None
             except (ConnectionClosed, InvalidHandshake, OSError, TimeoutError) as exc:
-                # Closed, refused, reset, or no answer in time: a new connection, and the step again.
                 self.close()
+                if isinstance(exc, ConnectionClosed) and exc.rcvd is not None and exc.rcvd.code == MESSAGE_TOO_BIG:
+                    raise ServiceError(f"{self.client.service} at {self.url}: a step of {len(message)} bytes is over the service's limit "
+                                       "(its --max-body-bytes): send fewer or smaller frames per step", 413) from None
+                # Closed, refused, reset, or no answer in time: a new connection, and the step again.
                 dropped = True
                 failure, wait, cause = f"unreachable ({type(exc).__name__}: {exc})", None, exc
             else:

@@ -78,7 +78,8 @@ def serve(app, settings: ServiceSettings) -> None:
     readiness = getattr(getattr(app, "state", None), "readiness", None)
     if readiness is not None:
         readiness.before_ready(freeze_heap)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level)
+    # A WebSocket message may be as large as a request body (uvicorn's own bound is 16 MiB).
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, ws_max_size=settings.max_body_bytes)
 
 
 def freeze_heap() -> None:

@@ -17,13 +17,14 @@ class ServerThread:
     """``with ServerThread(app) as server: server.url`` serves ``app`` on 127.0.0.1 (a free port
     unless ``port`` is given) until the block ends."""
 
-    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 0, log_level: str = "warning") -> None:
+    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 0, log_level: str = "warning", ws_max_size: int = 16 * 2**20) -> None:
+        """``ws_max_size``: the largest WebSocket message, bytes (a larger one closes the connection with 1009)."""
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._socket.bind((host, port))
         self.host, self.port = self._socket.getsockname()[:2]
         self.url = f"http://{self.host}:{self.port}"
-        self._server = uvicorn.Server(uvicorn.Config(app, log_level=log_level, lifespan="on"))
+        self._server = uvicorn.Server(uvicorn.Config(app, log_level=log_level, lifespan="on", ws_max_size=ws_max_size))
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self._socket]}, name=f"uvicorn-{self.port}", daemon=True)
 
     def start(self) -> "ServerThread":

@@ -15,7 +15,7 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from flowdance_client import FrameStreams, RewardClient, ServiceError, codec
+from flowdance_client import FrameStreams, RewardClient, ServiceError, ServiceUnavailable, codec
 from flowdance_client.proto import common_pb2, reward_pb2
 from flowdance_client.streams import SOCKET_PATH, NoStreamSocket
 from services.common.server import ServerThread
@@ -349,3 +349,13 @@ def test_a_post_streams_step_retried_after_a_lost_answer_sends_every_previous_fr
     with RewardClient(server.url) as client:
         expected = client.reward(frames=np.stack([frames[1], frames[2]], 1), **_music(track, 2, 2)).similarity
     np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+def test_a_step_over_the_servers_message_bound_is_a_413_not_a_retried_connection(model_dir):
+    big = np.zeros((1, 600, 600, 3), np.uint8)  # 1.08 MB, over the 1 MiB bound below
+    with ServerThread(create_app(settings_for(model_dir)), ws_max_size=BODY_LIMIT) as running, RewardClient(running.url) as client:
+        client.wait_ready(60)
+        with FrameStreams(client, 1, transport="websocket") as streams, pytest.raises(ServiceError, match="over the service's limit") as refused:
+            streams.start([0], big)
+            streams.reward(big, windows=np.zeros((1, 121, 35), np.float32))
+    assert refused.value.status == 413 and not isinstance(refused.value, ServiceUnavailable)
