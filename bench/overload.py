@@ -38,6 +38,7 @@ from bench.common import (
     machine_info,
     markdown_table,
     moving_frames,
+    reference_line,
     report_header,
     scrape,
     write_report,
@@ -166,6 +167,7 @@ def run(config: OverloadConfig, out: Path | None, command: str) -> None:
     with tempfile.TemporaryDirectory(prefix="flowdance-overload-") as work:
         folder = Path(work)
         model = ensure_model(Path(config.model_dir) if config.model_dir else None, folder)
+        reference = reference_line(model)
         settings = {"model_dir": str(model), "ort_intra_op_threads": 1}
         if config.max_delay_ms is not None:
             settings["max_delay_ms"] = config.max_delay_ms
@@ -213,7 +215,7 @@ def run(config: OverloadConfig, out: Path | None, command: str) -> None:
             ("/healthz within 100 ms", f"max {max(max(v) for v in health.values()) * 1e3:.1f} ms", "met" if max(max(v) for v in health.values()) <= 0.1 else "missed"),
         ],
     )
-    write_report("\n".join([report_header("Overload shed at the door", command, config, machine), "### Phases\n", table, "### Targets (issue 20)\n", verdict]), out, config, machine, command)
+    write_report("\n".join([report_header("Overload shed at the door", command, config, machine), reference, "### Phases\n", table, "### Targets (issue 20)\n", verdict]), out, config, machine, command)
 
 
 def parse_args(argv: Sequence[str] | None) -> tuple[OverloadConfig, Path | None]:

@@ -44,6 +44,7 @@ from bench.common import (
     free_port,
     machine_info,
     markdown_table,
+    reference_line,
     report_header,
     run_closed_loop,
     timing_from_args,
@@ -160,6 +161,7 @@ def run(config: Config, out: Path | None, command: str) -> None:
     machine = machine_info()
     with tempfile.TemporaryDirectory(prefix="flowdance-bench-ray-") as workdir:
         model_dir = ensure_model(Path(config.model_dir) if config.model_dir else None, Path(workdir))
+        reference = reference_line(model_dir)
         # Its defaults (onnxruntime threads across all cores), and the replicas' one thread per
         # operator: the better of the two is what Ray is measured against.
         plains = {}
@@ -195,6 +197,7 @@ def run(config: Config, out: Path | None, command: str) -> None:
     replaced = f"{kill.replaced_after_s:.1f} s" if kill.replaced_after_s is not None else f"not within the run's last {config.kill_run_s * 2 / 3:.0f} s"
     text = "\n".join([
         report_header("Reward service on Ray Serve vs one plain service", command, config, machine),
+        reference,
         f"{config.clients} clients x {config.items} items per request (flows {FLOW_SIDE}x{FLOW_SIDE} against music windows), closed loop.",
         "",
         markdown_table(["configuration", "items/s", "requests/s", "p50 / p90 / p99 ms", "errors", "windows"], rows),

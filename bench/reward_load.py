@@ -42,6 +42,7 @@ from bench.common import (
     markdown_table,
     moving_frames,
     positive_ints,
+    reference_line,
     report_header,
     run_closed_loop,
     server_ms_per_request,
@@ -386,6 +387,7 @@ def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measur
     with tempfile.TemporaryDirectory(prefix="flowdance-bench-") as tmp:
         workdir = Path(tmp)
         model_dir = ensure_model(Path(config.model_dir) if config.model_dir else None, workdir)
+        reference = reference_line(model_dir)
         song = write_song(workdir)
         limit = InProcessLimit(model_dir, config.flow_preset, config.timing)
         inputs = Inputs(limit.encoders.info.window)
@@ -409,6 +411,7 @@ def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measur
     variants = [m for m in results if m.case.variant != "sweep"]
     parts = [
         report_header("Reward service under closed-loop load vs its in-process limit", command, config, machine),
+        reference,
         "Load generator: one thread per client, each with its own keep-alive httpx client (flowdance_client.clients, "
         + ("retrying a 503 as told" if config.client_retries else "no retries") + "), in this process; the service runs as its own process (`python -m services.reward`). "
         "`client CPU ms/req` is this process's CPU time per request: the generator shares the cores with the service. "

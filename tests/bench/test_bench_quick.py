@@ -220,6 +220,7 @@ def test_reward_load_quick(model_dir, tmp_path):
     assert float(by_case[("frames input", "16", "4")]["flow ms/req"]) > 0.0
     assert {r["models"].split(" (")[0] for r in limits} >= {"flow encoder", "flow encoder + music encoder", "DIS + flow encoder"}
     assert {r["flow size"] for r in preprocessing} == {"64px", "128px"}
+    assert "flows/s (the machine's reference figure)" in (tmp_path / "reward_load.md").read_text()
 
 
 @pytest.mark.slow
