@@ -71,7 +71,12 @@ def service_app(
 
 async def require_ready(request: Request) -> None:
     """Dependency of the work endpoints: 503 with Retry-After until the service is warmed up."""
-    readiness: Readiness = request.app.state.readiness
+    check_ready(request.app)
+
+
+def check_ready(app: FastAPI) -> None:
+    """ApiError 503 with Retry-After unless the service is warmed up."""
+    readiness: Readiness = app.state.readiness
     if not readiness.serving:
-        retry = str(request.app.state.settings.retry_after_s)
+        retry = str(app.state.settings.retry_after_s)
         raise ApiError(503, f"service is not ready ({readiness.status}) {readiness.detail}".strip(), {"Retry-After": retry})

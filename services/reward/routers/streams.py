@@ -8,14 +8,14 @@ import time
 from typing import Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Request, WebSocket
+from fastapi import APIRouter, Depends, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response
 
 from flowdance_client import codec
 from flowdance_client.proto import reward_pb2
 from services.common import openapi
 from services.common.admission import retry_after_ms
-from services.common.app import require_ready
+from services.common.app import check_ready, require_ready
 from services.common.batcher import QueueFull
 from services.common.errors import ApiError, log, read_body
 from services.common.metrics import ServiceMetrics
@@ -106,8 +106,8 @@ async def stream_socket(websocket: WebSocket) -> None:
     have answered; the connection stays open after an error. Messages are answered in order."""
     await websocket.accept()
     app = websocket.app
-    settings, readiness, metrics = app.state.settings, app.state.readiness, app.state.metrics
-    clock = _SocketClock(metrics)
+    settings = app.state.settings
+    clock = _SocketClock(app.state.metrics)
     while True:
         message = await websocket.receive()
         if message["type"] == "websocket.disconnect":
@@ -115,8 +115,7 @@ async def stream_socket(websocket: WebSocket) -> None:
         started = time.perf_counter()
         body, media = (message["bytes"], codec.PROTOBUF) if message.get("bytes") is not None else (message.get("text", "").encode(), codec.JSON)
         try:
-            if not readiness.serving:
-                raise ApiError(503, f"service is not ready ({readiness.status}) {readiness.detail}".strip())
+            check_ready(app)
             if len(body) > settings.max_body_bytes:
                 raise ApiError(413, f"message of {len(body)} bytes is over the limit of {settings.max_body_bytes} bytes")
             reply = await _step(app, body, media)
@@ -134,13 +133,17 @@ async def stream_socket(websocket: WebSocket) -> None:
             status, error = 500, {"status": 500, "message": "internal error (the service log has the details); please report it"}
         else:
             status, error = 200, None
-        if error is not None:
-            await websocket.send_text(json.dumps({"error": error}))
-        elif media == codec.PROTOBUF:
-            await websocket.send_bytes(reply)
-        else:
-            await websocket.send_text(reply.decode())
-        clock.answered(status, time.perf_counter() - started)
+        try:
+            if error is not None:
+                await websocket.send_text(json.dumps({"error": error}))
+            elif media == codec.PROTOBUF:
+                await websocket.send_bytes(reply)
+            else:
+                await websocket.send_text(reply.decode())
+        except WebSocketDisconnect:
+            return  # the client left before its answer (a trainer stopped): nothing to tell anyone
+        finally:
+            clock.answered(status, time.perf_counter() - started)
 
 
 class _SocketClock:

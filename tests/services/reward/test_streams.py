@@ -359,3 +359,18 @@ def test_a_step_over_the_servers_message_bound_is_a_413_not_a_retried_connection
             streams.start([0], big)
             streams.reward(big, windows=np.zeros((1, 121, 35), np.float32))
     assert refused.value.status == 413 and not isinstance(refused.value, ServiceUnavailable)
+
+
+def test_a_client_that_leaves_before_its_answer_leaves_no_error_and_the_service_serving(server, track, caplog):
+    frames = _moving(2, 8)
+    step = _step_message({"stream_ids": [f"gone-{i}" for i in range(8)], "frames": frames[1], "previous": frames[0], "previous_rows": np.arange(8), **_music(track, 8, 0)})
+    with caplog.at_level("ERROR"):
+        for _ in range(3):
+            socket = connect(_socket_url(server), compression=None)
+            socket.send(step)
+            socket.close()  # before the answer
+        with RewardClient(server.url) as client, FrameStreams(client, 8, transport="websocket") as streams:
+            streams.start(range(8), frames[0])
+            got = streams.reward(frames[1], **_music(track, 8, 0)).similarity
+            np.testing.assert_allclose(got, client.reward(frames=np.stack([frames[0], frames[1]], 1), **_music(track, 8, 0)).similarity, atol=1e-6)
+    assert [r.getMessage() for r in caplog.records if r.levelname == "ERROR"] == []
