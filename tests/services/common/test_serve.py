@@ -12,7 +12,8 @@ def test_serve_sets_the_service_processes_torch_threads(monkeypatch):
     before = torch.get_num_threads()
     try:
         cli.serve(object(), ServiceSettings(port=8123, torch_threads=1))
-        assert seen == {"host": "127.0.0.1", "port": 8123, "log_level": "info", "threads": 1}
+        # WebSocket messages (/streams/ws) are bounded like bodies: max_body_bytes, 64 MiB by default.
+        assert seen == {"host": "127.0.0.1", "port": 8123, "log_level": "info", "ws_max_size": 64 * 2**20, "threads": 1}
         assert ServiceSettings().torch_threads == 1
         # The objects of the imports are frozen out of the collector (no full-collection stalls).
         assert gc.get_freeze_count() > 10_000

@@ -145,11 +145,19 @@ def test_no_haproxy_binary_is_said_before_any_cluster_starts(monkeypatch, tmp_pa
 
 def test_requests_spread_over_both_replicas(cluster):
     with Load(cluster, clients=8) as load:
-        _wait(lambda: load.answered() >= 80, 60, "80 answers")
+        # The first answers after the deployment starts are not counted: a replica still running its
+        # first batches is slower, and HAProxy's leastconn sends less to it (89 of 91 answers went to
+        # one replica in a run that counted from the start).
+        _wait(lambda: load.answered() >= 40, 60, "40 answers")
+        with load._lock:
+            warm = collections.Counter(load.by_replica)
+        _wait(lambda: load.answered() >= 40 + 160, 120, "160 more answers")
+        with load._lock:
+            counted = load.by_replica - warm
     assert load.failures == []
-    assert len(load.by_replica) == 2, load.by_replica
-    # Serve's power-of-two-choices routing: neither replica is left idle.
-    assert min(load.by_replica.values()) >= 0.2 * load.answered(), load.by_replica
+    assert len(counted) == 2, counted
+    # Neither replica is left idle.
+    assert min(counted.values()) >= 0.2 * sum(counted.values()), counted
 
 
 def test_frame_streams_go_over_serve_s_websocket_and_score_what_frame_pairs_score(cluster):
