@@ -106,7 +106,12 @@ class Case:
 
     @property
     def pipeline(self) -> tuple[str, str, int]:
-        return self.motion, self.music, self.frame_size
+        # A frame stream's step is a frame pair's work in the service: DIS, then the encoders.
+        return "frames" if self.motion == "streams" else self.motion, self.music, self.frame_size
+
+    @property
+    def endpoint(self) -> str:
+        return "/streams/ws" if self.motion == "streams" else "/reward"
 
 
 def plan(config: RewardLoadConfig) -> list[Case]:
@@ -117,6 +122,7 @@ def plan(config: RewardLoadConfig) -> list[Case]:
         return cases
     c, n = config.variant_concurrency, config.variant_items
     cases += [replace(base, variant="batching off", concurrency=c, items=k, batching=False) for k in config.batching_off_items]
+    cases += [replace(base, variant="frame streams over a WebSocket", concurrency=c, items=k, motion="streams") for k in config.items]
     cases += [
         replace(base, variant="frames input", concurrency=c, items=n, motion="frames"),
         replace(base, variant="window reference", concurrency=c, items=n, music="window"),
@@ -156,7 +162,7 @@ class Inputs:
         self.rng = np.random.default_rng(seed)
 
     def motion(self, kind: str, items: int, size: int) -> dict[str, np.ndarray]:
-        if kind == "frames":
+        if kind in ("frames", "streams"):
             frames_a, frames_b = moving_frames(items, size)
             return {"frames": np.stack([frames_a, frames_b], axis=1)}
         return {"flows": (FLOW_SCALE * self.rng.standard_normal((items, 2, size, size))).astype(np.float32)}
@@ -223,6 +229,29 @@ class InProcessLimit:
                     torch.set_num_threads(default)
 
 
+class StreamLoad:
+    """One simulator's frame streams over the service's WebSocket: each step sends the next frame of
+    each of its streams, the two frames of a pair (``frames`` (N, 2, H, W, 3)) in turn."""
+
+    def __init__(self, client, frames: np.ndarray) -> None:
+        from flowdance_client import FrameStreams
+
+        self.client = client
+        self.frames = frames
+        self.streams = FrameStreams(client, len(frames), transport="websocket")
+        self.streams.start(range(len(frames)), frames[:, 0])
+        self._next = 1
+
+    def step(self, music: dict):
+        result = self.streams.reward(self.frames[:, self._next], **music)
+        self._next = 1 - self._next
+        return result
+
+    def close(self) -> None:
+        self.streams.close()
+        self.client.close()
+
+
 @dataclass(frozen=True)
 class Measured:
     case: Case
@@ -257,10 +286,18 @@ def measure_case(case: Case, url: str, track: tuple[str, int], inputs: Inputs, l
         payload["track_ids"] = [track_id] * case.items
         payload["track_frames"] = inputs.rng.integers(0, frames, case.items)
 
-    level = run_closed_loop(
+    def make_client() -> RewardClient:
         # No retries by default: a 503 must show up as an error, not as a slow request.
-        lambda: RewardClient(url, protocol=case.protocol, retries=None if config.client_retries else 0, timeout=120.0),
-        lambda client: client.reward(**payload),
+        return RewardClient(url, protocol=case.protocol, retries=None if config.client_retries else 0, timeout=120.0)
+
+    if case.motion == "streams":
+        music = {name: payload[name] for name in ("windows", "track_ids", "track_frames") if name in payload}
+        connect, request = (lambda: StreamLoad(make_client(), payload["frames"])), (lambda load: load.step(music))
+    else:
+        connect, request = make_client, (lambda client: client.reward(**payload))
+    level = run_closed_loop(
+        connect,
+        request,
         concurrency=case.concurrency,
         items_per_request=case.items,
         timing=config.timing,
@@ -288,13 +325,13 @@ LEVEL_HEADERS = (
 
 def level_row(m: Measured) -> list[str]:
     lvl, c = m.level, m.case
-    motion = f"frames {c.frame_size}px" if c.motion == "frames" else f"flow {c.frame_size}px"
+    motion = f"{c.motion} {c.frame_size}px"
     return [
         c.variant, c.protocol, motion, c.music, str(c.concurrency), str(c.items), fmt(lvl.requests_per_s), fmt(lvl.items_per_s),
         *(fmt(x) for x in lvl.latency_ms), str(lvl.errors), lvl.stability.describe(), fmt(m.flow_encoder.items_per_execution),
-        fmt(m.limit.rate), fmt(m.ratio, 2), fmt(server_ms_per_request(lvl.server, "/reward")), fmt(m.flow_encoder.queue_ms_per_job),
+        fmt(m.limit.rate), fmt(m.ratio, 2), fmt(server_ms_per_request(lvl.server, c.endpoint)), fmt(m.flow_encoder.queue_ms_per_job),
         fmt(m.flow_encoder.compute_ms_per_execution), fmt(m.music_ms_per_request, 2), fmt(m.flow_ms_per_request, 2),
-        *(fmt(x, 2) for x in service_cpu_ms_per_request(lvl.server, "/reward")), fmt(lvl.client_cpu_ms_per_request, 2),
+        *(fmt(x, 2) for x in service_cpu_ms_per_request(lvl.server, c.endpoint)), fmt(lvl.client_cpu_ms_per_request, 2),
     ]
 
 

@@ -200,6 +200,8 @@ def test_reward_load_quick(model_dir, tmp_path):
     assert [(r["clients"], r["items/req"]) for r in sweep] == [("1", "1"), ("16", "1"), ("1", "8"), ("16", "8")]
     assert [(r["variant"], r["wire"], r["clients"]) for r in variants] == [
         ("batching off", "protobuf", "16"),
+        ("frame streams over a WebSocket", "protobuf", "16"),
+        ("frame streams over a WebSocket", "protobuf", "16"),
         ("frames input", "protobuf", "16"),
         ("window reference", "protobuf", "16"),
         ("protobuf frames 128px", "protobuf", "1"),
@@ -218,6 +220,11 @@ def test_reward_load_quick(model_dir, tmp_path):
     assert float(by_case[("sweep", "16", "8")]["music enc ms/req"]) == 0.0
     assert float(by_case[("window reference", "16", "4")]["music enc ms/req"]) > 0.0
     assert float(by_case[("frames input", "16", "4")]["flow ms/req"]) > 0.0
+    # A stream's step runs DIS in the service too, and its server clock is the WebSocket's.
+    for items in ("1", "8"):
+        streamed = by_case[("frame streams over a WebSocket", "16", items)]
+        assert streamed["motion"] == "streams 64px" and float(streamed["flow ms/req"]) > 0.0
+        _positive(streamed["server ms/req"])
     assert {r["models"].split(" (")[0] for r in limits} >= {"flow encoder", "flow encoder + music encoder", "DIS + flow encoder"}
     assert {r["flow size"] for r in preprocessing} == {"64px", "128px"}
     assert "flows/s (the machine's reference figure)" in (tmp_path / "reward_load.md").read_text()
