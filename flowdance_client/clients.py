@@ -177,20 +177,24 @@ class _ServiceClient:
                 if ticket:
                     headers[TICKET_HEADER] = ticket
             attempt += 1
-            backoff = backoff_s(attempt)
             if wait is None:
-                delay = backoff
+                delay = backoff_s(attempt)
             else:
                 delay = wait if ticket else spread_retry_after(wait)
-            elapsed = time.monotonic() - started
-            if (self.retries is not None and attempt > self.retries) or elapsed >= self.retry_deadline_s:
-                status = None if cause is not None else response.status_code
-                cls = ServiceUnavailable if status in (None, PROXY_FAILURE_STATUS, *RETRYABLE_STATUSES) else ServiceError
-                hint = f"; {self.start_hint}" if cause is not None else ""
-                raise cls(
-                    f"{self.service} at {self.url}: {method} {path} {failure} after {attempt} tries in {elapsed:.1f} s{hint}", status
-                ) from cause
-            time.sleep(min(delay, self.retry_deadline_s - elapsed))
+            status = None if cause is not None else response.status_code
+            cls = ServiceUnavailable if status in (None, PROXY_FAILURE_STATUS, *RETRYABLE_STATUSES) else ServiceError
+            self._pause_before_retry(started, attempt, delay, cause, lambda message: cls(message, status), f"{self.url}: {method} {path} {failure}")
+
+    def _pause_before_retry(self, started: float, attempt: int, delay: float, cause: Exception | None,
+                            give_up: Callable[[str], ServiceError], failure: str) -> None:
+        """Sleeps ``delay`` s (at most until ``retry_deadline_s``) before try ``attempt + 1``; raises
+        ``give_up(message)`` from ``cause`` once ``retries`` or the deadline has run out, the message
+        naming ``failure`` (where it happened and what), the tries and the time they took."""
+        elapsed = time.monotonic() - started
+        if (self.retries is not None and attempt > self.retries) or elapsed >= self.retry_deadline_s:
+            hint = f"; {self.start_hint}" if cause is not None else ""
+            raise give_up(f"{self.service} at {failure} after {attempt} tries in {elapsed:.1f} s{hint}") from cause
+        time.sleep(min(delay, self.retry_deadline_s - elapsed))
 
     @staticmethod
     def _proxy_failure(response: httpx.Response) -> bool:

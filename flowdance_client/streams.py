@@ -149,12 +149,7 @@ class StreamSocket:
                 wait = float(error["retry_after_ms"]) / 1000 if isinstance(error.get("retry_after_ms"), (int, float)) else None
             attempt += 1
             delay = backoff_s(attempt) if wait is None else spread_retry_after(wait)
-            elapsed = time.monotonic() - started
-            retries = self.client.retries
-            if (retries is not None and attempt > retries) or elapsed >= self.client.retry_deadline_s:
-                hint = f"; {self.client.start_hint}" if cause is not None else ""
-                raise ServiceUnavailable(f"{self.client.service} at {self.url}: {failure} after {attempt} tries in {elapsed:.1f} s{hint}") from cause
-            time.sleep(min(delay, self.client.retry_deadline_s - elapsed))
+            self.client._pause_before_retry(started, attempt, delay, cause, ServiceUnavailable, f"{self.url}: {failure}")
 
 
 def _error_of(text: str) -> dict[str, Any] | None:

@@ -47,6 +47,21 @@ class ServiceMetrics:
         self.cache_bytes = Gauge("flowdance_cache_bytes", "Bytes held by a cache (memory: array bytes; disk: file sizes).", ["cache"], registry=r)
         # process_cpu_seconds_total, resident memory, open files: what a request costs the machine.
         ProcessCollector(registry=r)
+        # (endpoint, method, status) -> its bound series; labels() locks and validates every call.
+        self._series: dict[tuple[str, str, int], tuple] = {}
+
+    def answered(self, endpoint: str, method: str, status: int, seconds: float) -> None:
+        """Counts one answer of ``endpoint`` (a route template) to ``method`` with ``status``."""
+        key = (endpoint, method, status)
+        series = self._series.get(key)
+        if series is None:
+            failures = self.failures.labels(endpoint, str(status)) if status >= 400 else None
+            series = self._series[key] = (self.requests.labels(endpoint, method, str(status)), failures, self.request_seconds.labels(endpoint))
+        requests, failures, request_seconds = series
+        requests.inc()
+        if failures is not None:
+            failures.inc()
+        request_seconds.observe(seconds)
 
     def response(self) -> Response:
         return Response(generate_latest(self.registry), media_type=CONTENT_TYPE_LATEST)
@@ -62,8 +77,6 @@ class _RequestMetrics:
     def __init__(self, app: ASGIApp, metrics: ServiceMetrics) -> None:
         self.app = app
         self.metrics = metrics
-        # (endpoint, method, status) -> its bound series; labels() locks and validates every call.
-        self._series: dict[tuple[str, str, int], tuple] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -88,15 +101,4 @@ class _RequestMetrics:
             if not started:
                 await error_response(Request(scope), 500, "internal error (the service log has the details); please report it")(scope, receive, send)
         # The router writes the matched route into this same scope.
-        endpoint = getattr(scope.get("route"), "path", "unmatched")
-        key = (endpoint, scope["method"], status)
-        series = self._series.get(key)
-        if series is None:
-            m = self.metrics
-            failures = m.failures.labels(endpoint, str(status)) if status >= 400 else None
-            series = self._series[key] = (m.requests.labels(endpoint, scope["method"], str(status)), failures, m.request_seconds.labels(endpoint))
-        requests, failures, seconds = series
-        requests.inc()
-        if failures is not None:
-            failures.inc()
-        seconds.observe(time.perf_counter() - start)
+        self.metrics.answered(getattr(scope.get("route"), "path", "unmatched"), scope["method"], status, time.perf_counter() - start)

@@ -18,7 +18,6 @@ from services.common.admission import retry_after_ms
 from services.common.app import check_ready, require_ready
 from services.common.batcher import QueueFull
 from services.common.errors import ApiError, log, read_body
-from services.common.metrics import ServiceMetrics
 from services.common.validation import unprocessable
 from services.reward.query import parse_reward_query
 from services.reward.streams import MAX_STREAM_ID_CHARS, UnknownStreams
@@ -107,7 +106,7 @@ async def stream_socket(websocket: WebSocket) -> None:
     await websocket.accept()
     app = websocket.app
     settings = app.state.settings
-    clock = _SocketClock(app.state.metrics)
+    metrics = app.state.metrics
     while True:
         message = await websocket.receive()
         if message["type"] == "websocket.disconnect":
@@ -143,24 +142,5 @@ async def stream_socket(websocket: WebSocket) -> None:
         except WebSocketDisconnect:
             return  # the client left before its answer (a trainer stopped): nothing to tell anyone
         finally:
-            clock.answered(status, time.perf_counter() - started)
-
-
-class _SocketClock:
-    """Counts each message of a /streams/ws connection as a request of that endpoint (method WS) in
-    the service's request metrics, as the HTTP middleware counts a POST."""
-
-    def __init__(self, metrics: ServiceMetrics) -> None:
-        self._metrics = metrics
-        self._seconds = metrics.request_seconds.labels(SOCKET_PATH)
-        self._series: dict[int, tuple] = {}
-
-    def answered(self, status: int, seconds: float) -> None:
-        series = self._series.get(status)
-        if series is None:
-            failures = self._metrics.failures.labels(SOCKET_PATH, str(status)) if status >= 400 else None
-            series = self._series[status] = (self._metrics.requests.labels(SOCKET_PATH, "WS", str(status)), failures)
-        series[0].inc()
-        if series[1] is not None:
-            series[1].inc()
-        self._seconds.observe(seconds)
+            # Each message is counted as a request of this endpoint (method WS), as the HTTP middleware counts a POST.
+            metrics.answered(SOCKET_PATH, "WS", status, time.perf_counter() - started)
