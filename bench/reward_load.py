@@ -103,6 +103,8 @@ class Case:
     music: str = "track"
     frame_size: int = 64
     torch_threads: int | None = None
+    # "http": a request each; "websocket": a message each on one connection per client.
+    transport: str = "http"
 
     @property
     def pipeline(self) -> tuple[str, str, int]:
@@ -111,7 +113,9 @@ class Case:
 
     @property
     def endpoint(self) -> str:
-        return "/streams/ws" if self.motion == "streams" else "/reward"
+        if self.motion == "streams":
+            return "/streams/ws"
+        return "/reward/ws" if self.transport == "websocket" else "/reward"
 
 
 def plan(config: RewardLoadConfig) -> list[Case]:
@@ -122,6 +126,7 @@ def plan(config: RewardLoadConfig) -> list[Case]:
         return cases
     c, n = config.variant_concurrency, config.variant_items
     cases += [replace(base, variant="batching off", concurrency=c, items=k, batching=False) for k in config.batching_off_items]
+    cases += [replace(base, variant="flows over a WebSocket", concurrency=c, items=k, transport="websocket") for k in config.items]
     cases += [replace(base, variant="frame streams over a WebSocket", concurrency=c, items=k, motion="streams") for k in config.items]
     cases += [
         replace(base, variant="frames input", concurrency=c, items=n, motion="frames"),
@@ -252,6 +257,21 @@ class StreamLoad:
         self.client.close()
 
 
+class SocketLoad:
+    """One simulator's /reward calls over its own WebSocket (`flowdance_client.RewardSocket`)."""
+
+    def __init__(self, client) -> None:
+        from flowdance_client import RewardSocket
+
+        self.client = client
+        self.socket = RewardSocket(client, transport="websocket")
+        self.reward = self.socket.reward
+
+    def close(self) -> None:
+        self.socket.close()
+        self.client.close()
+
+
 @dataclass(frozen=True)
 class Measured:
     case: Case
@@ -293,6 +313,8 @@ def measure_case(case: Case, url: str, track: tuple[str, int], inputs: Inputs, l
     if case.motion == "streams":
         music = {name: payload[name] for name in ("windows", "track_ids", "track_frames") if name in payload}
         connect, request = (lambda: StreamLoad(make_client(), payload["frames"])), (lambda load: load.step(music))
+    elif case.transport == "websocket":
+        connect, request = (lambda: SocketLoad(make_client())), (lambda load: load.reward(**payload))
     else:
         connect, request = make_client, (lambda client: client.reward(**payload))
     level = run_closed_loop(
@@ -350,20 +372,23 @@ def targets(results: Sequence[Measured], config: RewardLoadConfig) -> list[str]:
     """Issue 9's and issue 18's targets, each with the figures it was judged on."""
     c, n = config.variant_concurrency, config.variant_items
     lines = []
-    for items in config.items:
-        m = _find(results, variant="sweep", concurrency=c, items=items)
+    for variant, over in (("sweep", "POST /reward"), ("flows over a WebSocket", "/reward/ws")):
+        for items in config.items:
+            m = _find(results, variant=variant, concurrency=c, items=items)
+            if m:
+                lines.append(
+                    f"- {c} clients x {items} item(s) over {over}: service {fmt(m.level.items_per_s)} items/s vs limit {fmt(m.limit.rate)} at the "
+                    f"formed batch {m.formed_batch}: ratio {fmt(m.ratio, 2)} (target >= {RATIO_TARGET}) {_verdict(m.ratio >= RATIO_TARGET)}"
+                )
+        m = _find(results, variant=variant, concurrency=c, items=1)
         if m:
+            cpu, outside = service_cpu_ms_per_request(m.level.server, m.case.endpoint)
             lines.append(
-                f"- {c} clients x {items} item(s): service {fmt(m.level.items_per_s)} items/s vs limit {fmt(m.limit.rate)} at the "
-                f"formed batch {m.formed_batch}: ratio {fmt(m.ratio, 2)} (target >= {RATIO_TARGET}) {_verdict(m.ratio >= RATIO_TARGET)}"
+                f"- {c} clients x 1 item over {over}: service CPU {fmt(cpu, 2)} ms per request, {fmt(outside, 2)} ms of it outside the models "
+                f"(target <= {CPU_TARGET_MS:g} ms outside the models) {_verdict(outside <= CPU_TARGET_MS)}; the client's "
+                f"{fmt(m.level.client_cpu_ms_per_request, 2)} ms"
             )
     on, off = _find(results, variant="sweep", concurrency=c, items=1), _find(results, variant="batching off", concurrency=c, items=1)
-    if on:
-        cpu, outside = service_cpu_ms_per_request(on.level.server, "/reward")
-        lines.append(
-            f"- {c} clients x 1 item: service CPU {fmt(cpu, 2)} ms per request, {fmt(outside, 2)} ms of it outside the models "
-            f"(target <= {CPU_TARGET_MS:g} ms outside the models) {_verdict(outside <= CPU_TARGET_MS)}"
-        )
     if on and off:
         p99_on, p99_off = on.level.latency_ms[2], off.level.latency_ms[2]
         lines.append(

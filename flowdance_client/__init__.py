@@ -6,6 +6,7 @@ generated protobuf messages. Needs only httpx, numpy and protobuf (``pip install
 
 from flowdance_client.api import RewardModelInfo, RewardResult, RewardScorer, ServiceError, ServiceUnavailable, TrackInfo
 from flowdance_client.clients import FlowClient, RewardClient
+from flowdance_client.sockets import RewardSocket
 from flowdance_client.streams import FrameStreams
 
-__all__ = ["FlowClient", "FrameStreams", "RewardClient", "RewardModelInfo", "RewardResult", "RewardScorer", "ServiceError", "ServiceUnavailable", "TrackInfo"]
+__all__ = ["FlowClient", "FrameStreams", "RewardClient", "RewardModelInfo", "RewardResult", "RewardScorer", "RewardSocket", "ServiceError", "ServiceUnavailable", "TrackInfo"]

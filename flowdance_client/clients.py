@@ -308,18 +308,9 @@ class RewardClient(_ServiceClient):
         """Scores N steps. Motion: ``frames`` uint8 (N, 2, H, W, 3) (previous, current) or ``flows``
         float32 (N, 2, H, W). Music: ``windows`` (N, 2w+1, 35) or ``track_ids`` (N) with
         ``track_frames`` (N,)."""
-        values: dict[str, Any] = {"return_embeddings": return_embeddings}
-        if frames is not None:
-            frames = np.asarray(frames)
-            if frames.ndim != 5 or frames.shape[1] != 2:
-                raise ValueError(f"frames must be (N, 2, H, W, 3), got shape {frames.shape}")
-            values["frames_a"] = np.ascontiguousarray(frames[:, 0])
-            values["frames_b"] = np.ascontiguousarray(frames[:, 1])
-        if flows is not None:
-            values["flows"] = np.asarray(flows, dtype=np.float32)
-        values.update(_music_values(windows, track_ids, track_frames))
+        values = reward_values(frames, flows, windows, track_ids, track_frames, return_embeddings)
         reply = self._track_call(list(track_ids or []), lambda: self._post("/reward", values, reward_pb2.RewardRequest, reward_pb2.RewardResponse))
-        return RewardResult(**{name: reply.get(name) for name in ("similarity", "z_flow", "z_music", "h_flow", "h_music")})
+        return reward_result(reply)
 
     def stream_step(
         self,
@@ -351,6 +342,29 @@ class RewardClient(_ServiceClient):
         """The Authorization header this client sends, if it has an API key."""
         key = self._http.headers.get("Authorization")
         return {"Authorization": key} if key else {}
+
+
+def reward_values(
+    frames: np.ndarray | None, flows: np.ndarray | None, windows: np.ndarray | None, track_ids: list[str] | None,
+    track_frames: np.ndarray | list[int] | None, return_embeddings: bool,
+) -> dict[str, Any]:
+    """The fields of a RewardRequest (see `RewardClient.reward`)."""
+    values: dict[str, Any] = {"return_embeddings": return_embeddings}
+    if frames is not None:
+        frames = np.asarray(frames)
+        if frames.ndim != 5 or frames.shape[1] != 2:
+            raise ValueError(f"frames must be (N, 2, H, W, 3), got shape {frames.shape}")
+        values["frames_a"] = np.ascontiguousarray(frames[:, 0])
+        values["frames_b"] = np.ascontiguousarray(frames[:, 1])
+    if flows is not None:
+        values["flows"] = np.asarray(flows, dtype=np.float32)
+    values.update(_music_values(windows, track_ids, track_frames))
+    return values
+
+
+def reward_result(reply: dict[str, Any]) -> RewardResult:
+    """A decoded RewardResponse as the clients return it."""
+    return RewardResult(**{name: reply.get(name) for name in ("similarity", "z_flow", "z_music", "h_flow", "h_music")})
 
 
 def stream_values(

@@ -18,55 +18,28 @@ or proxy without that endpoint gets POST /streams instead (``transport="auto"``)
 
 from __future__ import annotations
 
-import json
-import time
 import uuid
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
-from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
-from websockets.sync.client import ClientConnection, connect
 
 from flowdance_client import codec
-from flowdance_client.api import RewardResult, ServiceError, ServiceUnavailable
-from flowdance_client.clients import RewardClient, backoff_s, spread_retry_after, stream_values
+from flowdance_client.api import RewardResult, ServiceError
+from flowdance_client.clients import RewardClient, stream_values
 from flowdance_client.proto import reward_pb2
+from flowdance_client.sockets import TRANSPORTS, NoSocketEndpoint, ServiceSocket
 
 SOCKET_PATH = "/streams/ws"
-TRANSPORTS = ("auto", "websocket", "http")
-# The handshake refusal that is not about the WebSocket: a missing or wrong API key.
-UNAUTHORIZED = 401
-# The close code of a message over the server's bound (RFC 6455).
-MESSAGE_TOO_BIG = 1009
-# Refusals worth another try: busy, or a proxy telling that what is behind it is down.
-RETRYABLE_STATUSES = (502, 503, 504)
 
 
-class NoStreamSocket(ServiceError):
-    """The service (or a proxy in front of it) has no /streams/ws WebSocket."""
-
-
-class StreamSocket:
-    """`RewardClient.stream_step` over one WebSocket to the service's /streams/ws. It retries as
-    the client does (``retries``, ``retry_deadline_s``): a dropped connection is opened again and
-    the step sent again, a busy service's 503 is waited out as its ``retry_after_ms`` says. Not
-    for several threads at once (the steps of one connection are answered in order)."""
+class StreamSocket(ServiceSocket):
+    """`RewardClient.stream_step` over one WebSocket to the service's /streams/ws
+    (`flowdance_client.sockets.ServiceSocket`: retried as the client retries)."""
 
     def __init__(self, client: RewardClient, open_timeout: float = 10.0) -> None:
-        self.client = client
-        scheme, rest = client.url.split("://", 1)
-        self.url = f"{'wss' if scheme == 'https' else 'ws'}://{rest}{SOCKET_PATH}"
-        self.open_timeout = open_timeout
-        self.reconnects = 0
-        self._socket: ClientConnection | None = None
-        self._opened = False
-
-    def close(self) -> None:
-        if self._socket is not None:
-            self._socket.close()
-            self._socket = None
+        super().__init__(client, SOCKET_PATH, open_timeout)
 
     def step(
         self,
@@ -92,74 +65,8 @@ class StreamSocket:
                 values = stream_values(stream_ids, frames, previous, previous_rows, windows, track_ids, track_frames)
             return codec.encode(values, reward_pb2.StreamRequest, media)
 
-        reply = self.client._track_call(list(track_ids or []), lambda: self._exchange(body))
+        reply = self.client._track_call(list(track_ids or []), lambda: self.exchange(body, reward_pb2.RewardResponse))
         return RewardResult(similarity=reply["similarity"])
-
-    def _connect(self) -> ClientConnection:
-        try:
-            socket = connect(self.url, additional_headers=self.client.auth_headers(), compression=None, open_timeout=self.open_timeout, max_size=None)
-        except InvalidStatus as exc:
-            status = exc.response.status_code
-            detail = exc.response.body.decode(errors="replace")[:200] if exc.response.body else ""
-            message = f"{self.client.service} at {self.url}: WebSocket refused with HTTP {status} {detail}".rstrip()
-            if status != UNAUTHORIZED and not self._opened:
-                # Never opened: no such endpoint (an older service answers 403) or a proxy in front
-                # that does not pass WebSockets on (400, 404, 426, 502, ...).
-                raise NoStreamSocket(message, status) from None
-            raise ServiceError(message, status) from None
-        if self._opened:
-            self.reconnects += 1
-        self._opened = True
-        return socket
-
-    def _exchange(self, body: Callable[[bool], bytes]) -> dict[str, Any]:
-        started = time.monotonic()
-        attempt = 0
-        dropped = False
-        while True:
-            cause: Exception | None = None
-            try:
-                if self._socket is None:
-                    self._socket = self._connect()
-                message = body(dropped)
-                self._socket.send(message if self.client.media == codec.PROTOBUF else message.decode())
-                answer = self._socket.recv(timeout=self.client.timeout)
-            except ServiceError as exc:
-                if exc.status not in RETRYABLE_STATUSES:
-                    raise
-                failure, wait = str(exc), None
-            except (ConnectionClosed, InvalidHandshake, OSError, TimeoutError) as exc:
-                self.close()
-                if isinstance(exc, ConnectionClosed) and exc.rcvd is not None and exc.rcvd.code == MESSAGE_TOO_BIG:
-                    raise ServiceError(f"{self.client.service} at {self.url}: a step of {len(message)} bytes is over the service's limit "
-                                       "(its --max-body-bytes): send fewer or smaller frames per step", 413) from None
-                # Closed, refused, reset, or no answer in time: a new connection, and the step again.
-                dropped = True
-                failure, wait, cause = f"unreachable ({type(exc).__name__}: {exc})", None, exc
-            else:
-                if isinstance(answer, bytes):
-                    return codec.decode(answer, reward_pb2.RewardResponse, codec.PROTOBUF)
-                error = _error_of(answer)
-                if error is None:
-                    return codec.decode(answer.encode(), reward_pb2.RewardResponse, codec.JSON)
-                status, text = int(error.get("status", 500)), str(error.get("message", ""))
-                if status not in RETRYABLE_STATUSES:
-                    raise ServiceError(f"{self.client.service} {SOCKET_PATH}: {status}: {text}", status)
-                failure = f"{status}: {text}"
-                wait = float(error["retry_after_ms"]) / 1000 if isinstance(error.get("retry_after_ms"), (int, float)) else None
-            attempt += 1
-            delay = backoff_s(attempt) if wait is None else spread_retry_after(wait)
-            self.client._pause_before_retry(started, attempt, delay, cause, ServiceUnavailable, f"{self.url}: {failure}")
-
-
-def _error_of(text: str) -> dict[str, Any] | None:
-    """The error object of a text answer, None when it is a JSON RewardResponse."""
-    try:
-        parsed = json.loads(text)
-    except ValueError:
-        return {"status": 502, "message": f"not an answer of the reward service: {text[:200]!r}"}
-    error = parsed.get("error") if isinstance(parsed, dict) else None
-    return error if isinstance(error, dict) else None
 
 
 class FrameStreams:
@@ -240,7 +147,7 @@ class FrameStreams:
         if self.socket is not None:
             try:
                 return self.socket.step(self.ids, frames, previous=previous, previous_rows=rows, every_previous=self._last, **music)
-            except NoStreamSocket as exc:
+            except NoSocketEndpoint as exc:
                 if self.transport == "websocket":
                     raise
                 warnings.warn(f"{exc}; sending frame streams over POST /streams instead", RuntimeWarning, stacklevel=3)

@@ -18,7 +18,7 @@ import yaml
 
 from clients.rl.envs import UR5E_ID, resolve_env_id
 from dance.data.store import SPLITS
-from flowdance_client.streams import TRANSPORTS
+from flowdance_client.sockets import TRANSPORTS
 
 ALGORITHMS = ("auto", "ppo", "sac")
 PRESETS: dict[str, dict[str, Any]] = {

@@ -200,6 +200,8 @@ def test_reward_load_quick(model_dir, tmp_path):
     assert [(r["clients"], r["items/req"]) for r in sweep] == [("1", "1"), ("16", "1"), ("1", "8"), ("16", "8")]
     assert [(r["variant"], r["wire"], r["clients"]) for r in variants] == [
         ("batching off", "protobuf", "16"),
+        ("flows over a WebSocket", "protobuf", "16"),
+        ("flows over a WebSocket", "protobuf", "16"),
         ("frame streams over a WebSocket", "protobuf", "16"),
         ("frame streams over a WebSocket", "protobuf", "16"),
         ("frames input", "protobuf", "16"),
@@ -225,6 +227,10 @@ def test_reward_load_quick(model_dir, tmp_path):
         streamed = by_case[("frame streams over a WebSocket", "16", items)]
         assert streamed["motion"] == "streams 64px" and float(streamed["flow ms/req"]) > 0.0
         _positive(streamed["server ms/req"])
+        # Flows over /reward/ws: no DIS, and the server clock is that WebSocket's.
+        socket = by_case[("flows over a WebSocket", "16", items)]
+        assert socket["motion"] == "flow 64px" and float(socket["flow ms/req"]) == 0.0
+        _positive(socket["server ms/req"])
     assert {r["models"].split(" (")[0] for r in limits} >= {"flow encoder", "flow encoder + music encoder", "DIS + flow encoder"}
     assert {r["flow size"] for r in preprocessing} == {"64px", "128px"}
     assert "flows/s (the machine's reference figure)" in (tmp_path / "reward_load.md").read_text()

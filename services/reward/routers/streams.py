@@ -3,22 +3,18 @@ rewards of (last frame, frame)."""
 
 from __future__ import annotations
 
-import json
-import time
 from typing import Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, Request, WebSocket
 from fastapi.responses import Response
 
-from flowdance_client import codec
 from flowdance_client.proto import reward_pb2
 from services.common import openapi
-from services.common.admission import retry_after_ms
-from services.common.app import check_ready, require_ready
-from services.common.batcher import QueueFull
-from services.common.errors import ApiError, log, read_body
+from services.common.app import require_ready
+from services.common.errors import ApiError, read_body
 from services.common.validation import unprocessable
+from services.common.websocket import serve_messages
 from services.reward.query import parse_reward_query
 from services.reward.streams import MAX_STREAM_ID_CHARS, UnknownStreams
 
@@ -103,44 +99,4 @@ async def stream_socket(websocket: WebSocket) -> None:
     JSON), each answer its RewardResponse in the same form, or a text message
     ``{"error": {"status", "message"[, "retry_after_ms"]}}`` with the status POST /streams would
     have answered; the connection stays open after an error. Messages are answered in order."""
-    await websocket.accept()
-    app = websocket.app
-    settings = app.state.settings
-    metrics = app.state.metrics
-    while True:
-        message = await websocket.receive()
-        if message["type"] == "websocket.disconnect":
-            return
-        started = time.perf_counter()
-        body, media = (message["bytes"], codec.PROTOBUF) if message.get("bytes") is not None else (message.get("text", "").encode(), codec.JSON)
-        try:
-            check_ready(app)
-            if len(body) > settings.max_body_bytes:
-                raise ApiError(413, f"message of {len(body)} bytes is over the limit of {settings.max_body_bytes} bytes")
-            reply = await _step(app, body, media)
-        except ApiError as exc:
-            status, error = exc.status, {"status": exc.status, "message": exc.message}
-            if exc.status == 503:
-                error["retry_after_ms"] = 1000 * settings.retry_after_s
-        except QueueFull as exc:
-            status, error = 503, {"status": 503, "message": f"busy, retry later: {exc}"}
-            error["retry_after_ms"] = retry_after_ms(exc.retry_after_s, settings.retry_after_s) if exc.retry_after_s is not None else 1000 * settings.retry_after_s
-        except Exception:
-            # As services.common.metrics answers an HTTP request that raised: a logged 500, and the
-            # connection stays usable.
-            log.exception("unhandled error on a /streams/ws message")
-            status, error = 500, {"status": 500, "message": "internal error (the service log has the details); please report it"}
-        else:
-            status, error = 200, None
-        try:
-            if error is not None:
-                await websocket.send_text(json.dumps({"error": error}))
-            elif media == codec.PROTOBUF:
-                await websocket.send_bytes(reply)
-            else:
-                await websocket.send_text(reply.decode())
-        except WebSocketDisconnect:
-            return  # the client left before its answer (a trainer stopped): nothing to tell anyone
-        finally:
-            # Each message is counted as a request of this endpoint (method WS), as the HTTP middleware counts a POST.
-            metrics.answered(SOCKET_PATH, "WS", status, time.perf_counter() - started)
+    await serve_messages(websocket, SOCKET_PATH, _step)

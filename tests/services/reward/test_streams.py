@@ -17,7 +17,8 @@ from websockets.sync.client import connect
 
 from flowdance_client import FrameStreams, RewardClient, ServiceError, ServiceUnavailable, codec
 from flowdance_client.proto import common_pb2, reward_pb2
-from flowdance_client.streams import SOCKET_PATH, NoStreamSocket
+from flowdance_client.sockets import NoSocketEndpoint
+from flowdance_client.streams import SOCKET_PATH
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.streams import StreamStore, UnknownStreams
@@ -239,7 +240,7 @@ def test_the_socket_needs_the_api_key(model_dir, wav):
         with RewardClient(running.url, api_key="guess") as client:
             with pytest.raises(ServiceError, match="HTTP 401.*wrong API key") as wrong:
                 FrameStreams(client, 1, transport="auto").socket.step(["k"], frames[1], previous=frames[0], previous_rows=[0], windows=np.zeros((1, 1, 35), np.float32))
-            assert wrong.value.status == 401 and not isinstance(wrong.value, NoStreamSocket)
+            assert wrong.value.status == 401 and not isinstance(wrong.value, NoSocketEndpoint)
         with RewardClient(running.url, api_key="s3cret") as client:
             client.wait_ready(60)
             track = client.register_track(wav)
@@ -264,7 +265,7 @@ def test_auto_falls_back_to_post_streams_where_the_service_has_no_socket(model_d
     with ServerThread(older_service) as running, RewardClient(running.url) as client:
         client.wait_ready(60)
         track = client.register_track(wav)
-        with FrameStreams(client, 1, transport="websocket") as streams, pytest.raises(NoStreamSocket, match="WebSocket refused with HTTP 403"):
+        with FrameStreams(client, 1, transport="websocket") as streams, pytest.raises(NoSocketEndpoint, match="WebSocket refused with HTTP 403"):
             streams.start([0], frames[0])
             streams.reward(frames[1], **_music(track, 1, 0))
         with FrameStreams(client, 1) as streams, pytest.warns(RuntimeWarning, match="over POST /streams instead"):
