@@ -13,8 +13,9 @@ simulate and draw their frame inside ``step``) is stepped with random actions:
   track's cached z, in this process);
 - services: the same wrapper with `RewardClient` (the reward service computes the flow), sending
   each frame once over the /streams/ws WebSocket (as training does) or POST /streams, or frame
-  pairs over POST /reward, and
-  with `FlowClient` + `RewardClient` (flow service, then flows to the reward service).
+  pairs over POST /reward (the streams' baseline), and
+  with `FlowClient` + `RewardClient` (flow service, then flows to the reward service over its
+  /reward/ws WebSocket, as training does).
 """
 
 from __future__ import annotations
@@ -125,9 +126,9 @@ def agent_rows(agent: str, config: EnvStepsConfig, urls: tuple[str, str], local:
         wrappers = {
             "simulator alone": lambda: venv,
             "in-process reward": lambda: DanceRewardVecEnv(venv, local, local_library),
-            "services: reward, frame streams over a WebSocket": lambda: DanceRewardVecEnv(venv, client, library, stream_transport="websocket"),
-            "services: reward, frame streams over HTTP": lambda: DanceRewardVecEnv(venv, client, library, stream_transport="http"),
-            "services: reward, frame pairs": lambda: DanceRewardVecEnv(venv, client, library, streams=False),
+            "services: reward, frame streams over a WebSocket": lambda: DanceRewardVecEnv(venv, client, library, transport="websocket"),
+            "services: reward, frame streams over HTTP": lambda: DanceRewardVecEnv(venv, client, library, transport="http"),
+            "services: reward, frame pairs": lambda: DanceRewardVecEnv(venv, client, library, streams=False, transport="http"),
             "services: flow + reward": lambda: DanceRewardVecEnv(venv, client, library, flow_client=flow_client),
         }
         rows, alone = [], None

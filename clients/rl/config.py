@@ -70,7 +70,7 @@ class TrainConfig:
     reward_url: str = field(default="http://127.0.0.1:8000", metadata=_help("reward service URL"))
     reward_model: str | None = field(default=None, metadata=_help("exported reward model folder (flow_encoder.onnx, music_encoder.onnx): score in this process, as the service would, instead of calling --reward-url; no services needed"))
     flow_url: str | None = field(default=None, metadata=_help("flow service URL; when set, flows are computed there and sent to the reward service instead of frames"))
-    stream_transport: str = field(default="auto", metadata=_help("how each step's frames reach the reward service (--reward-url, no --flow-url): websocket (one connection per trainer to its /streams/ws, cheaper per step than HTTP), http (POST /streams), or auto: the WebSocket, else HTTP where the service or a proxy has none"))
+    stream_transport: str = field(default="auto", metadata=_help("how each step reaches the reward service (--reward-url): websocket (one connection per trainer: to its /streams/ws for the frames, or /reward/ws for the flows of --flow-url; cheaper per step than HTTP), http (a POST /streams or POST /reward per step), or auto: the WebSocket, else HTTP where the service or a proxy has none"))
     api_key: str | None = field(default=None, metadata=_help("API key of the services (default: $FLOWDANCE_API_KEY); never written to config.yaml"))
     ready_timeout: float = field(default=60.0, metadata=_help("seconds to wait for the services to be ready before giving up"))
     out: str | None = field(default=None, metadata=_help("output folder: config, checkpoints, TensorBoard logs, final model (default: runs/<env>)"))

@@ -32,7 +32,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from clients.rl.deferred_rewards import DeferredRewards
 from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import MusicLibrary
-from flowdance_client import FlowClient, FrameStreams, RewardClient, RewardScorer
+from flowdance_client import FlowClient, FrameStreams, RewardClient, RewardScorer, RewardSocket
 
 
 def dance_reward(similarity: np.ndarray, reward_scale: np.ndarray, penalty: np.ndarray) -> np.ndarray:
@@ -86,10 +86,13 @@ class DanceRewardVecEnv(DancerVecEnv):
     """
 
     def __init__(self, venv: VecEnv, client: RewardScorer, library: MusicLibrary, flow_client: FlowClient | None = None, streams: bool = True,
-                 overlap: bool = False, stream_transport: str = "auto"):
+                 overlap: bool = False, transport: str = "auto"):
         """``streams``: with a `RewardClient` (and no flow client), send each frame once as frame
-        streams instead of frame pairs over POST /reward (half the bytes per step), over
-        ``stream_transport`` (`flowdance_client.FrameStreams`: the service's WebSocket by default).
+        streams instead of frame pairs (half the bytes per step). ``transport``: how each step
+        reaches a `RewardClient`'s service: ``websocket`` (a message on one connection: /streams/ws
+        for frame streams, /reward/ws for frame pairs and flows), ``http`` (a request each), or
+        ``auto``, the WebSocket where the service has one (`flowdance_client.FrameStreams`,
+        `flowdance_client.RewardSocket`).
         ``overlap``: score each step on worker threads while the next one is made, and answer it
         with zero rewards (`clients.rl.deferred_rewards`: for PPO with `use_deferred_rewards`,
         and instead of `VecMonitor`, whose episode returns would be the zeros)."""
@@ -97,7 +100,10 @@ class DanceRewardVecEnv(DancerVecEnv):
         self.client = client
         self.flow_client = flow_client
         self.library = library
-        self.streams = FrameStreams(client, venv.num_envs, transport=stream_transport) if streams and isinstance(client, RewardClient) and flow_client is None else None
+        self.streams = FrameStreams(client, venv.num_envs, transport=transport) if streams and isinstance(client, RewardClient) and flow_client is None else None
+        # Each step's POST /reward, where frames are not streamed; one thread at a time calls it
+        # (the main thread, or with overlap the one worker of its stage).
+        self._scorer = RewardSocket(client, transport=transport) if isinstance(client, RewardClient) and self.streams is None else client
         self.deferred = DeferredRewards(venv.num_envs, dance_reward) if overlap else None
         # Where the frames' flow is computed apart from their reward, scoring takes two stages.
         self._flow = flow_client.flow if flow_client is not None else client.flow if isinstance(client, LocalRewardModel) else None
@@ -165,12 +171,12 @@ class DanceRewardVecEnv(DancerVecEnv):
 
     def _pairs_similarity(self, previous: np.ndarray, frames: np.ndarray, track_ids: list[str], music_frames: list[int]) -> np.ndarray:
         """The similarities ``(N,)`` of the frame pairs (``previous``, ``frames``), both uint8 ``(N, H, W, 3)``: one request."""
-        result = self.client.reward(frames=np.stack([previous, frames], axis=1), track_ids=track_ids, track_frames=music_frames)
+        result = self._scorer.reward(frames=np.stack([previous, frames], axis=1), track_ids=track_ids, track_frames=music_frames)
         return np.asarray(result.similarity, dtype=np.float64)
 
     def _flow_similarity(self, track_ids: list[str], music_frames: list[int], flows: np.ndarray) -> np.ndarray:
         """The similarities ``(N,)`` of ``flows`` float32 ``(N, 2, H, W)``."""
-        return np.asarray(self.client.reward(flows=flows, track_ids=track_ids, track_frames=music_frames).similarity, dtype=np.float64)
+        return np.asarray(self._scorer.reward(flows=flows, track_ids=track_ids, track_frames=music_frames).similarity, dtype=np.float64)
 
     def close(self) -> None:
         try:
@@ -178,6 +184,8 @@ class DanceRewardVecEnv(DancerVecEnv):
                 self.deferred.close()
             if self.streams is not None:
                 self.streams.close()
+            if isinstance(self._scorer, RewardSocket):
+                self._scorer.close()
         finally:
             super().close()
 

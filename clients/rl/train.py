@@ -125,8 +125,8 @@ def make_vec_env(config: TrainConfig, library: MusicLibrary, client: RewardScore
             venv.close()
             raise TrainError(f"--reward l1-flow: {exc}") from exc
     if overlap:  # the wrapper books the episode returns when they are scored (VecMonitor would see the placeholders)
-        return DanceRewardVecEnv(venv, client, library, flow_client=flow, overlap=True, stream_transport=config.stream_transport)
-    return VecMonitor(DanceRewardVecEnv(venv, client, library, flow_client=flow, stream_transport=config.stream_transport))
+        return DanceRewardVecEnv(venv, client, library, flow_client=flow, overlap=True, transport=config.stream_transport)
+    return VecMonitor(DanceRewardVecEnv(venv, client, library, flow_client=flow, transport=config.stream_transport))
 
 
 def take_deferred_rewards(model: BaseAlgorithm, venv: VecEnv) -> BaseAlgorithm:

@@ -55,12 +55,12 @@ def test_library_refuses_a_folder_without_audio(tmp_path):
 @pytest.mark.parametrize("streams", [True, False], ids=["frame streams", "frame pairs"])
 def test_one_request_per_step_and_rewards_are_the_service_answer_plus_penalties(library, reward_url, reward_client, streams):
     venv = DanceRewardVecEnv(make_venv(library), reward_client, library, streams=streams)
-    # Frame streams go over the service's WebSocket, a message per step.
-    route, method = ("/streams/ws", "WS") if streams else ("/reward", "POST")
+    # A message per step on the service's WebSocket: frame streams to /streams/ws, frame pairs to /reward/ws.
+    route = "/streams/ws" if streams else "/reward/ws"
     obs = venv.reset()
     assert obs.shape == (N_ENVS, 512 + 5) and obs.dtype == np.float32
     previous = np.stack([info["frame"] for info in venv.venv.reset_infos])
-    before = requests_served(reward_url, route, method)
+    before = requests_served(reward_url, route, "WS")
     steps = 6
     for step in range(steps):
         actions = np.array([step % 2, 1, 0])
@@ -78,8 +78,8 @@ def test_one_request_per_step_and_rewards_are_the_service_answer_plus_penalties(
             np.testing.assert_array_equal(obs[i, :512], library.tracks[track_ids[i]].embeddings[music_frames[i]])
             np.testing.assert_array_equal(obs[i, 512:], venv.venv.envs[i].unwrapped._observation())
         previous = frames
-    # The wrapper's requests (with frame pairs, plus the test's own second opinions).
-    assert requests_served(reward_url, route, method) - before == (steps if streams else 2 * steps)
+    # The wrapper's messages (the test's own second opinions went over POST /reward).
+    assert requests_served(reward_url, route, "WS") - before == steps
 
 
 def test_leaving_the_view_costs_one_and_the_next_episode_starts_with_its_own_music(library, reward_client):
@@ -122,10 +122,10 @@ def test_with_a_flow_client_the_flow_service_computes_flow_once_per_step(library
         venv = DanceRewardVecEnv(make_venv(library, n_envs=2), reward_client, library, flow_client=flow_client)
         venv.reset()
         previous = np.stack([info["frame"] for info in venv.venv.reset_infos])
-        flows_before, rewards_before = requests_served(flow_url, "/flow"), requests_served(reward_url, "/reward")
+        flows_before, rewards_before = requests_served(flow_url, "/flow"), requests_served(reward_url, "/reward/ws", "WS")
         obs, rewards, dones, infos = venv.step(np.array([0, 1]))
         assert requests_served(flow_url, "/flow") - flows_before == 1
-        assert requests_served(reward_url, "/reward") - rewards_before == 1
+        assert requests_served(reward_url, "/reward/ws", "WS") - rewards_before == 1
         frames = np.stack([info["frame"] for info in infos])
         flows = flow_client.flow(previous, frames)
         answer = reward_client.reward(
