@@ -62,10 +62,12 @@ class TrainStepsConfig:
     model_dir: str | None = None
     quick: bool = False
     services: bool = False
+    # The policy and value MLPs' hidden layers, each run with every variant; (): train's default.
+    net_archs: tuple[tuple[int, ...], ...] = ((),)
 
 
 def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path, torch_threads: int, reward_threads: int, overlap: bool,
-                   update: int = 0, reward_url: str | None = None, stream_transport: str = "auto") -> float:
+                   update: int = 0, reward_url: str | None = None, stream_transport: str = "auto", net_arch: tuple[int, ...] = ()) -> float:
     """Env steps/s of the last rollout plus its PPO update, for one variant: the reward model in
     this process, or, with ``reward_url``, the reward service there (frame streams over
     ``stream_transport``)."""
@@ -81,7 +83,7 @@ def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path
         **({"reward_url": reward_url, "stream_transport": stream_transport} if reward_url else {"reward_model": str(model)}),
         vec_env="dummy", total_steps=steps * config.rollouts, ppo_n_steps=config.n_steps, batch_size=config.batch_size,
         frame_size=config.frame_size, seed=0, torch_threads=torch_threads, reward_threads=reward_threads, overlap_reward=overlap,
-        update_threads=update,
+        update_threads=update, net_arch=list(net_arch),
     )
     starts: list[float] = []
 
@@ -121,28 +123,52 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
         music.mkdir()
         write_song(music, seconds=20.0)
         reference = reference_line(model)
-        rates: list[tuple[tuple[int, int | str, bool, int], float]] = []  # a list: a variant given twice is run and shown twice
-        for torch_threads, reward_threads, overlap, update in config.variants:
-            print(f"[train_steps] torch threads {torch_threads}, update threads {update or 'all'}, reward threads {reward_threads}, overlap {overlap} ...",
-                  file=sys.stderr, flush=True)
-            run_dir = folder / f"run-{len(rates)}"
-            rates.append(((torch_threads, reward_threads, overlap, update), timed_training(config, music, model, run_dir, torch_threads, reward_threads, overlap, update)))
+        # A list: a variant given twice is run and shown twice.
+        rates: list[tuple[tuple[int, int | str, bool, int], tuple[int, ...], float]] = []
+        for net_arch in config.net_archs:
+            for torch_threads, reward_threads, overlap, update in config.variants:
+                print(f"[train_steps] torch threads {torch_threads}, update threads {update or 'all'}, reward threads {reward_threads}, overlap {overlap}, "
+                      f"MLP {_arch_name(net_arch)} ...", file=sys.stderr, flush=True)
+                run_dir = folder / f"run-{len(rates)}"
+                rate = timed_training(config, music, model, run_dir, torch_threads, reward_threads, overlap, update, net_arch=net_arch)
+                rates.append(((torch_threads, reward_threads, overlap, update), net_arch, rate))
         if config.services:
             # The service as `make demo` starts it (its default threads) on the same cores.
             with ServiceProcess("services.reward", {"model_dir": str(model)}, folder / "reward.log") as url:
                 for transport in SERVICE:
                     for overlap in (False, True):
                         print(f"[train_steps] torch threads 1, the reward service over {transport}, overlap {overlap} ...", file=sys.stderr, flush=True)
-                        rates.append(((1, SERVICE[transport], overlap, 0), timed_training(config, music, model, folder / f"run-service-{transport}-{overlap}", 1, 1, overlap,
-                                                                                          reward_url=url, stream_transport=transport)))
+                        rate = timed_training(config, music, model, folder / f"run-service-{transport}-{overlap}", 1, 1, overlap,
+                                              reward_url=url, stream_transport=transport, net_arch=config.net_archs[0])
+                        rates.append(((1, SERVICE[transport], overlap, 0), config.net_archs[0], rate))
     torch.set_num_threads(threads_before)
-    base = rates[0][1]
+    base = rates[0][2]
     cores = usable_cores()
-    rows = [(t, u or f"{cores} (default)", r, "overlapped" if o else "waited for", fmt(rate), fmt(rate / base, 2)) for (t, r, o, u), rate in rates]
+    rows = [(t, u or f"{cores} (default)", r, "overlapped" if o else "waited for", _arch_name(arch), fmt(rate), fmt(rate / base, 2))
+            for (t, r, o, u), arch, rate in rates]
     first = config.variants[0]
-    table = markdown_table(["torch threads", "update threads", "reward threads", "each step's reward", "env steps/s",
-                            f"vs {_variant_name(first)}"], rows)
+    table = markdown_table(["torch threads", "update threads", "reward threads", "each step's reward", "policy MLP", "env steps/s",
+                            f"vs {_variant_name(first)}, {_arch_name(config.net_archs[0])}"], rows)
     write_report("\n".join([report_header("CartPole PPO training speed, in-process reward, the demo's flags", command, config, machine), reference, table]), out, config, machine, command)
+
+
+def _arch_name(net_arch: tuple[int, ...]) -> str:
+    return "x".join(map(str, net_arch)) if net_arch else "64x64 (PPO's default)"
+
+
+def _net_archs(text: str) -> tuple[tuple[int, ...], ...]:
+    """Hidden layer sizes joined by x, comma-separated: ``64x64,256x256``; ``default``: train's."""
+    archs = []
+    for part in text.split(","):
+        part = part.strip()
+        try:
+            sizes = () if part == "default" else tuple(int(x) for x in part.split("x"))
+        except ValueError:
+            sizes = (0,)
+        if any(size < 1 for size in sizes):
+            raise argparse.ArgumentTypeError(f"expected hidden layer sizes joined by x, comma-separated (such as 64x64,256x256, or default), got {text!r}")
+        archs.append(sizes)
+    return tuple(archs)
 
 
 def _variant_name(variant: tuple[int, int, bool, int]) -> str:
@@ -180,12 +206,15 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainStepsConfig, Path | Non
     parser.add_argument("--rollouts", type=int, default=defaults.rollouts, help="rollouts per variant; the last one is timed (default %(default)s)")
     parser.add_argument("--model-dir", help="exported model (default: an untrained small export in a temp dir)")
     parser.add_argument("--services", action="store_true", help="also train through a reward service started on loopback (RewardClient, frame streams over its WebSocket and over POST /streams), torch threads 1, each reward waited for and overlapped")
+    parser.add_argument("--net-archs", type=_net_archs, default=defaults.net_archs,
+                        help="policy and value MLPs to train, each with every variant: hidden layer sizes joined by x, comma-separated "
+                             "(such as 64x64,256x256; default: train's own, PPO's 64x64); the first is the ratios' baseline, and the services runs use it")
     parser.add_argument("--quick", action="store_true", help="2 envs, rollouts of 64 steps: checks the bench runs, not a figure")
     parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")
     args = parser.parse_args(argv)
     if args.rollouts < 2:
         parser.error("--rollouts must be >= 2: the first one warms up")
-    config = TrainStepsConfig(variants=args.variants, rollouts=args.rollouts, model_dir=args.model_dir, services=args.services)
+    config = TrainStepsConfig(variants=args.variants, rollouts=args.rollouts, model_dir=args.model_dir, services=args.services, net_archs=args.net_archs)
     if args.quick:
         config = replace(config, n_envs=2, n_steps=64, batch_size=64, frame_size=32, quick=True)
     return config, args.out

@@ -149,6 +149,7 @@ def test_help_documents_every_flag(module):
     ("bench.train_steps", ["--variants", "1x1x"], "--variants"),
     ("bench.train_steps", ["--variants", "1x1o/0"], "--variants"),
     ("bench.train_steps", ["--rollouts", "1"], "--rollouts"),
+    ("bench.train_steps", ["--net-archs", "64x0"], "--net-archs"),
     ("bench.ray_serve", ["--replicas", "0"], "--replicas"),
     ("bench.ray_serve", ["--ingress", "nginx"], "--ingress"),
 ])
@@ -270,17 +271,19 @@ def test_env_steps_quick(model_dir, tmp_path):
 @pytest.mark.slow
 @pytest.mark.e2e
 def test_train_steps_quick(model_dir, tmp_path):
-    (rows,), record = _quick("bench.train_steps", model_dir, tmp_path / "train_steps.md", "--services")
+    (rows,), record = _quick("bench.train_steps", model_dir, tmp_path / "train_steps.md", "--services", "--net-archs", "default,16x16")
     socket, http, waited, overlapped = "the reward service (/streams/ws)", "the reward service (POST /streams)", "waited for", "overlapped"
     from clients.rl.train import usable_cores
 
     cores = f"{usable_cores()} (default)"
-    assert [(r["torch threads"], r["update threads"], r["reward threads"], r["each step's reward"]) for r in rows] == [
-        ("1", "1", "1", waited), ("1", "1", "1", overlapped), ("1", cores, "1", waited), ("1", cores, "1", overlapped), ("1", cores, "2", overlapped),
-        ("1", cores, socket, waited), ("1", cores, socket, overlapped), ("1", cores, http, waited), ("1", cores, http, overlapped)]
+    variants = [("1", "1", "1", waited), ("1", "1", "1", overlapped), ("1", cores, "1", waited), ("1", cores, "1", overlapped), ("1", cores, "2", overlapped)]
+    default, small = "64x64 (PPO's default)", "16x16"
+    assert [(r["torch threads"], r["update threads"], r["reward threads"], r["each step's reward"], r["policy MLP"]) for r in rows] == [
+        *((*v, default) for v in variants), *((*v, small) for v in variants),
+        ("1", cores, socket, waited, default), ("1", cores, socket, overlapped, default), ("1", cores, http, waited, default), ("1", cores, http, overlapped, default)]
     base = _positive(rows[0]["env steps/s"])
     for row in rows:
-        assert float(row["vs torch 1 / update 1 / reward 1 / waited for"]) == pytest.approx(_positive(row["env steps/s"]) / base, abs=0.01)
+        assert float(row[f"vs torch 1 / update 1 / reward 1 / waited for, {default}"]) == pytest.approx(_positive(row["env steps/s"]) / base, abs=0.01)
     assert "flows/s (the machine's reference figure)" in (tmp_path / "train_steps.md").read_text()
 
 
