@@ -83,7 +83,7 @@ def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path
         **({"reward_url": reward_url, "stream_transport": stream_transport} if reward_url else {"reward_model": str(model)}),
         vec_env="dummy", total_steps=steps * config.rollouts, ppo_n_steps=config.n_steps, batch_size=config.batch_size,
         frame_size=config.frame_size, seed=0, torch_threads=torch_threads, reward_threads=reward_threads, overlap_reward=overlap,
-        update_threads=update, net_arch=list(net_arch),
+        update_threads=update, **({"net_arch": list(net_arch)} if net_arch else {}),
     )
     starts: list[float] = []
 
@@ -153,7 +153,9 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
 
 
 def _arch_name(net_arch: tuple[int, ...]) -> str:
-    return "x".join(map(str, net_arch)) if net_arch else "64x64 (PPO's default)"
+    from clients.rl.config import TrainConfig
+
+    return "x".join(map(str, net_arch)) if net_arch else "x".join(map(str, TrainConfig().net_arch)) + " (train's default)"
 
 
 def _net_archs(text: str) -> tuple[tuple[int, ...], ...]:
@@ -208,7 +210,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainStepsConfig, Path | Non
     parser.add_argument("--services", action="store_true", help="also train through a reward service started on loopback (RewardClient, frame streams over its WebSocket and over POST /streams), torch threads 1, each reward waited for and overlapped")
     parser.add_argument("--net-archs", type=_net_archs, default=defaults.net_archs,
                         help="policy and value MLPs to train, each with every variant: hidden layer sizes joined by x, comma-separated "
-                             "(such as 64x64,256x256; default: train's own, PPO's 64x64); the first is the ratios' baseline, and the services runs use it")
+                             "(such as 64x64,256x256; default: train's own); the first is the ratios' baseline, and the services runs use it")
     parser.add_argument("--quick", action="store_true", help="2 envs, rollouts of 64 steps: checks the bench runs, not a figure")
     parser.add_argument("--out", type=Path, help="also write the report here (and its config as .json)")
     args = parser.parse_args(argv)

@@ -8,8 +8,6 @@ from stable_baselines3 import PPO, SAC
 from clients.rl.config import TrainConfig
 
 ALGORITHM_CLASSES = {"ppo": PPO, "sac": SAC}
-# SB3's MlpPolicy hidden layers for each (the paper's "two hidden layers", sizes left at the defaults).
-DEFAULT_NET_ARCH = {"ppo": [64, 64], "sac": [256, 256]}
 
 
 def algorithm_for(config: TrainConfig, action_space: gym.Space) -> str:

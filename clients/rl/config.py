@@ -31,8 +31,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     # spent a fifth of its steps below the base (see the README's results).
     "cpu": dict(algo="ppo", n_envs=8, vec_env="dummy", ppo_n_steps=256, batch_size=256, learning_rate=3e-4,
                 total_steps=300_000,
-                # SAC's MLP, not PPO's 64 x 64: what trained the README's UR5e dances.
-                net_arch=[256, 256],
                 # For a run that asks for --algo sac: a buffer the run fits in (1.3 GB), not 3M (13 GB).
                 sac_buffer_size=300_000, sac_learning_starts=5_000,
                 # Checkpoints of one run differ by 0.07 BeatAlign on training songs: keep the best one.
@@ -83,8 +81,7 @@ class TrainConfig:
     frame_size: int = field(default=64, metadata=_help("side in pixels of the square frames the agent is seen in"))
     max_episode_steps: int = field(default=1000, metadata=_help("longest episode"))
     checkpoint_every: int = field(default=50_000, metadata=_help("env steps between checkpoints"))
-    net_arch: list[int] = field(default_factory=list, metadata=_help(
-        "hidden layer sizes of the policy and value MLPs, e.g. 256,256; none: SB3's for the algorithm, as the paper keeps (64,64 for PPO, 256,256 for SAC)"))
+    net_arch: list[int] = field(default_factory=lambda: [256, 256], metadata=_help("hidden layer sizes of the policy and value MLPs, e.g. 256,256"))
     activation: str = field(default="gelu", metadata=_help("hidden activation: gelu, relu or tanh"))
     learning_rate: float = field(default=1e-4, metadata=_help("learning rate"))
     batch_size: int = field(default=2048, metadata=_help("minibatch size"))
@@ -152,7 +149,7 @@ class TrainConfig:
             raise ConfigError(f"ready_timeout must be > 0, got {self.ready_timeout}")
         if self.sac_learning_starts < 0:
             raise ConfigError(f"sac_learning_starts must be >= 0, got {self.sac_learning_starts}")
-        if any(size < 1 for size in self.net_arch):
+        if not self.net_arch or any(size < 1 for size in self.net_arch):
             raise ConfigError(f"net_arch needs positive layer sizes, got {self.net_arch}")
         if not (self.learning_rate > 0 and 0 < self.gamma <= 1):
             raise ConfigError(f"learning_rate must be > 0 and gamma in (0, 1], got {self.learning_rate} and {self.gamma}")

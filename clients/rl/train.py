@@ -34,7 +34,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 from tqdm import tqdm
 
-from clients.rl.algorithms import ALGORITHM_CLASSES, DEFAULT_NET_ARCH, algorithm_for
+from clients.rl.algorithms import ALGORITHM_CLASSES, algorithm_for
 from clients.rl.config import CONFIG_FILE, PRESETS, UR5E_RECOVERY_STARTS, ConfigError, TrainConfig, load_yaml, resolve_preset, service_api_key
 from clients.rl.deferred_rewards import use_deferred_rewards
 from clients.rl.envs import SHORT_NAMES, UR5E_ID, make_dance_env, resolve_env_id
@@ -146,7 +146,7 @@ def make_model(config: TrainConfig, venv: VecEnv, algo: str) -> BaseAlgorithm:
         learning_rate=config.learning_rate,
         batch_size=config.batch_size,
         gamma=config.gamma,
-        policy_kwargs=dict(net_arch=list(config.net_arch or DEFAULT_NET_ARCH[algo]), activation_fn=ACTIVATIONS[config.activation]),
+        policy_kwargs=dict(net_arch=list(config.net_arch), activation_fn=ACTIVATIONS[config.activation]),
         tensorboard_log=str(config.out_dir / "tb"),
         seed=config.seed,
         device=config.device,
@@ -311,8 +311,6 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         validation_library, library = load_validation_library(config, client, library)
         venv = make_vec_env(config, library, client, flow)
         algo = algorithm_for(config, venv.action_space)
-        if not config.net_arch:
-            config.net_arch = list(DEFAULT_NET_ARCH[algo])  # saved with the run as what it trained
         if checkpoint is not None:
             model = take_deferred_rewards(ALGORITHM_CLASSES[algo].load(checkpoint, env=venv, device=config.device, tensorboard_log=str(out / "tb")), venv)
             buffer = checkpoint.with_name(checkpoint.name.replace("model_", "model_replay_buffer_").replace(".zip", ".pkl"))
@@ -385,8 +383,8 @@ def parse_hyperparam(text: str) -> tuple[str, Any]:
 
 def _flag_type(annotation: Any):
     """argparse ``type`` for a config field annotation (``list[int]`` takes ``256,256``)."""
-    if typing.get_origin(annotation) is list:  # "none": the empty list
-        return lambda text: [] if text.strip().lower() == "none" else [int(part) for part in text.split(",") if part.strip()]
+    if typing.get_origin(annotation) is list:
+        return lambda text: [int(part) for part in text.split(",") if part.strip()]
     if typing.get_origin(annotation) in (typing.Union, types.UnionType):  # ``str | None``: "none" clears it
         return lambda text: None if text.lower() == "none" else text
     return {"int": int, "float": float, "str": str}[annotation if isinstance(annotation, str) else annotation.__name__]
@@ -406,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        shown = (",".join(map(str, default)) or "none") if isinstance(default, list) else default
+        shown = ",".join(map(str, default)) if isinstance(default, list) else default
         if hints[f.name] is bool:
             kind = dict(type=parse_bool, metavar="BOOL")
         elif typing.get_origin(hints[f.name]) is dict:

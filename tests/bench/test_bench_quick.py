@@ -277,7 +277,7 @@ def test_train_steps_quick(model_dir, tmp_path):
 
     cores = f"{usable_cores()} (default)"
     variants = [("1", "1", "1", waited), ("1", "1", "1", overlapped), ("1", cores, "1", waited), ("1", cores, "1", overlapped), ("1", cores, "2", overlapped)]
-    default, small = "64x64 (PPO's default)", "16x16"
+    default, small = "256x256 (train's default)", "16x16"
     assert [(r["torch threads"], r["update threads"], r["reward threads"], r["each step's reward"], r["policy MLP"]) for r in rows] == [
         *((*v, default) for v in variants), *((*v, small) for v in variants),
         ("1", cores, socket, waited, default), ("1", cores, socket, overlapped, default), ("1", cores, http, waited, default), ("1", cores, http, overlapped, default)]

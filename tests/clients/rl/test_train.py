@@ -40,8 +40,7 @@ def test_help_documents_every_config_field(capsys):
 
 def test_paper_defaults():
     config = TrainConfig()
-    # Two hidden layers with GELU, their sizes left at SB3's default for the algorithm (none given).
-    assert (config.batch_size, config.learning_rate, config.net_arch, config.activation) == (2048, 1e-4, [], "gelu")
+    assert (config.batch_size, config.learning_rate, config.net_arch, config.activation) == (2048, 1e-4, [256, 256], "gelu")
     assert (config.sac_buffer_size, config.sac_learning_starts, config.sac_train_freq, config.sac_gradient_steps) == (3_000_000, 30_000, 1, 1)
     assert config.max_episode_steps == 1000
 
@@ -70,8 +69,6 @@ def test_continuous_agents_take_the_cpu_preset_without_a_gpu_and_flags_win():
     assert (config.validate_every, config.validate_songs, config.validate_penalty_limit) == (25_000, 5, 0.05)
     flagged = _config("ur5", "--batch-size", "512", "--n-envs", "2")
     assert (flagged.batch_size, flagged.n_envs, flagged.ppo_n_steps) == (512, 2, 256)
-    # The UR5e's PPO keeps the 256 x 256 MLP that trained its dances; CartPole gets PPO's own.
-    assert config.net_arch == [256, 256] and _config("cartpole").net_arch == []
     # SAC asked for on a CPU: the preset's small buffer, not the paper's 3M transitions (13 GB).
     sac = _config("ur5", "--algo", "sac")
     assert (sac.algo, sac.sac_buffer_size, sac.sac_learning_starts) == ("sac", 300_000, 5_000)
@@ -136,17 +133,6 @@ def test_unreachable_reward_service_gives_a_clear_message(capsys, music_dir, tmp
     assert "Traceback" not in err
 
 
-def test_the_default_mlps_are_sb3s_own():
-    """DEFAULT_NET_ARCH against the MlpPolicy that SB3 builds when given no net_arch."""
-    from clients.rl.algorithms import ALGORITHM_CLASSES, DEFAULT_NET_ARCH
-
-    envs = {"ppo": gym.make("CartPole-v1"), "sac": gym.make("Pendulum-v1")}
-    for algo, env in envs.items():
-        policy = ALGORITHM_CLASSES[algo]("MlpPolicy", env, device="cpu").policy
-        actor = policy.mlp_extractor.policy_net if algo == "ppo" else policy.actor.latent_pi
-        assert [layer.out_features for layer in actor if isinstance(layer, torch.nn.Linear)] == DEFAULT_NET_ARCH[algo], algo
-
-
 def test_algorithm_follows_the_action_space():
     auto = TrainConfig()
     assert algorithm_for(auto, gym.spaces.Discrete(2)) == "ppo"
@@ -183,15 +169,11 @@ def test_reward_model_in_process_trains_without_any_service(model_dir, music_dir
     out = tmp_path / "local"
     # A reward URL where nothing listens: the run must not need it.
     args = ["cartpole", "--reward-model", str(model_dir), "--reward-url", f"http://127.0.0.1:{unused_port}",
-            "--music", str(music_dir), "--out", str(out), *SHORT_PPO, "--net-arch", "none", "--total-steps", "512"]
+            "--music", str(music_dir), "--out", str(out), *SHORT_PPO, "--total-steps", "512"]
     assert train.main(args) == 0
     model = PPO.load(out / "model.zip")
     assert model.num_timesteps == 512 and model.observation_space.shape == (512 + 5,)
-    saved = TrainConfig.load(out / "config.yaml")
-    assert saved.reward_model == str(model_dir)
-    # No --net-arch: PPO's default MLP, recorded in the run's config as what it trained.
-    assert saved.net_arch == [64, 64]
-    assert [layer.out_features for layer in model.policy.mlp_extractor.policy_net if isinstance(layer, torch.nn.Linear)] == [64, 64]
+    assert TrainConfig.load(out / "config.yaml").reward_model == str(model_dir)
     assert "dance/similarity" in tensorboard_tags(out / "tb")
 
     assert train.main(["cartpole", "--reward-model", str(tmp_path / "missing"), "--music", str(music_dir), "--out", str(tmp_path / "other")]) == 1
