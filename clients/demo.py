@@ -124,6 +124,8 @@ class Pipeline:
             return
         print(f"[demo] {name}: {shlex.join(['python', '-m', *args, *service_args])}", flush=True)
         started, code = time.monotonic(), code_version(args[0])  # the code that runs, not what it is when done
+        # What was started, so that a run stopped part-way is continued only by the same command and code.
+        self._started_marker(name).write_text(json.dumps({"command": args, "code": code}))
         # Progress bars go straight to the terminal; the exit code decides.
         result = subprocess.run(command)
         if result.returncode != 0:
@@ -142,13 +144,21 @@ class Pipeline:
         ran = json.loads(marker.read_text())
         return ran.get("command") == args and ran.get("code") == code_version(args[0])
 
+    def _started_marker(self, name: str) -> Path:
+        return self.stages_dir / f"{name}.started.json"
+
     def continue_training(self, name: str, args: list[str], run: Path) -> tuple[str, ...]:
         """Extra arguments for training stage ``name`` into ``run``: train refuses to start over an
-        earlier run, so one stopped part-way continues from its checkpoint (``--resume``) and one
-        that left no checkpoint is removed to start afresh. A finished stage is left alone."""
+        earlier run, so one that the same command and code started and stopped part-way continues
+        from its checkpoint (``--resume``); any other (no checkpoint, other arguments, other code,
+        or finished by other code: its policy is not what today's code would train) is removed to
+        start afresh. A finished stage is left alone."""
         if self.done(name, args, [run / "model.zip"]):
             return ()
-        if any((run / "checkpoints").glob("model_*_steps.zip")):
+        marker = self._started_marker(name)
+        started = json.loads(marker.read_text()) if marker.exists() else {}
+        same = started.get("command") == args and started.get("code") == code_version(args[0])
+        if same and any((run / "checkpoints").glob("model_*_steps.zip")):
             return ("--resume",)
         if run.exists():
             shutil.rmtree(run)

@@ -14,14 +14,37 @@ def _pipeline(tmp_path) -> Pipeline:
     return pipeline
 
 
-def test_a_run_stopped_after_a_checkpoint_resumes(tmp_path):
-    pipeline = _pipeline(tmp_path)
-    run = tmp_path / "demo" / "cartpole"
+def _stopped_run(pipeline, run, started_args, code=None) -> None:
+    """A training run stage() started with ``started_args`` (and ``code``: today's unless given) that stopped after a checkpoint."""
     (run / "checkpoints").mkdir(parents=True)
     (run / "checkpoints" / "model_64_steps.zip").write_bytes(b"zip")
     (run / "config.yaml").write_text("env: cartpole\n")
+    started = {"command": started_args, "code": code or code_version(started_args[0])}
+    (pipeline.stages_dir / "rl-train.started.json").write_text(json.dumps(started))
+
+
+def test_a_run_stopped_after_a_checkpoint_resumes(tmp_path):
+    pipeline = _pipeline(tmp_path)
+    run = tmp_path / "demo" / "cartpole"
+    _stopped_run(pipeline, run, ARGS)
     assert pipeline.continue_training("rl-train", ARGS, run) == ("--resume",)
     assert (run / "checkpoints" / "model_64_steps.zip").exists()
+
+
+def test_a_run_that_other_code_or_arguments_started_is_not_resumed(tmp_path):
+    """Its checkpoints hold what other code trained (a run that even finished, with a policy
+    today's code would not make): resuming would keep that policy."""
+    pipeline = _pipeline(tmp_path)
+    run = tmp_path / "demo" / "cartpole"
+    for started_args, code in ((ARGS, "0" * 64), ([*ARGS, "--seed", "1"], None)):
+        _stopped_run(pipeline, run, started_args, code)
+        assert pipeline.continue_training("rl-train", ARGS, run) == ()
+        assert not run.exists()
+    # A stopped run from before the demo kept what it started: afresh too.
+    _stopped_run(pipeline, run, ARGS)
+    (pipeline.stages_dir / "rl-train.started.json").unlink()
+    assert pipeline.continue_training("rl-train", ARGS, run) == ()
+    assert not run.exists()
 
 
 def test_a_run_stopped_before_any_checkpoint_starts_afresh(tmp_path):
