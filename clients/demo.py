@@ -135,6 +135,7 @@ class Pipeline:
         if missing:
             raise DemoError(f"stage '{name}' finished but did not write {', '.join(missing)}")
         marker.write_text(json.dumps({"command": args, "code": code, "seconds": round(time.monotonic() - started, 1)}))
+        self._started_marker(name).unlink()  # finished: nothing left to continue
 
     def done(self, name: str, args: list[str], outputs: list[Path]) -> bool:
         """Whether stage ``name`` already ran ``args`` with today's code and its outputs are still there."""
