@@ -12,6 +12,9 @@ from __future__ import annotations
 import asyncio
 import importlib
 import multiprocessing
+import os
+import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -25,6 +28,21 @@ from services.common.errors import ApiError
 INLINE_BYTES = 64 * 2**10
 # Rows of a tensor answer above which JSON encoding goes to the worker process.
 INLINE_VALUES = 16 * 2**10
+# How often the worker checks that the service that started it is still there.
+PARENT_POLL_S = 0.5
+
+
+def _exit_with(parent: int) -> None:
+    """The worker's initializer: it ends once ``parent`` (the service) is gone. A service killed
+    with SIGKILL never tells its pool to stop, and the worker (and its resource tracker) would live
+    on, holding memory, through every restart."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="exit-with-service", daemon=True).start()
 
 
 def _message(ref: tuple[str, str]) -> type[Message]:
@@ -58,7 +76,7 @@ class Offload:
     def start(self) -> None:
         """The pool; its process starts with the first large JSON body (~1 s, once)."""
         # spawn, not fork: the service process already runs threads (batchers, onnxruntime).
-        self._pool = ProcessPoolExecutor(self._workers, mp_context=multiprocessing.get_context("spawn"))
+        self._pool = ProcessPoolExecutor(self._workers, mp_context=multiprocessing.get_context("spawn"), initializer=_exit_with, initargs=(os.getpid(),))
 
     def stop(self) -> None:
         if self._pool is not None:
