@@ -1,7 +1,9 @@
-"""The flowdance client SDK: HTTP clients of the reward and flow services, the wire codec and the
-generated protobuf messages. Needs only httpx, numpy and protobuf (``pip install 'flowdance[client]'``).
+"""The flowdance client SDK: HTTP clients of the reward and flow services, their WebSocket
+endpoints (`RewardSocket` for POST /reward, `FrameStreams` for frame streams), the wire codec and
+the generated protobuf messages. Needs only httpx, websockets, numpy and protobuf
+(``pip install 'flowdance[client]'``).
 
-    from flowdance_client import RewardClient
+    from flowdance_client import RewardClient, RewardSocket
 """
 
 from flowdance_client.api import RewardModelInfo, RewardResult, RewardScorer, ServiceError, ServiceUnavailable, TrackInfo
