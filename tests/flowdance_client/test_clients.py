@@ -10,6 +10,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -74,9 +76,13 @@ def _wait_until_admitted(url: str, rows: int, timeout: float = 30.0) -> None:
     raise AssertionError(f"{rows} rows were never admitted")
 
 
-def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
+@contextmanager
+def one_request_held(model_dir, retry_after_s: float) -> Iterator[tuple[ServerThread, HeldEncoders]]:
+    """A reward service with room for one request (every other one is refused 503 with
+    ``Retry-After: retry_after_s``), that one request admitted and held in its flow encoder until
+    the caller sets ``encoders.hold``; yields (server, encoders)."""
     encoders = HeldEncoders(model_dir, intra_op_threads=1)
-    settings = RewardSettings(model_dir=model_dir, max_batch=1, queue_size=1, max_wait_ms=0.0, retry_after_s=2, log_level="warning")
+    settings = RewardSettings(model_dir=model_dir, max_batch=1, queue_size=1, max_wait_ms=0.0, retry_after_s=retry_after_s, log_level="warning")
     with ServerThread(create_app(settings, encoders)) as server:
         with RewardClient(server.url) as client:
             client.wait_ready(30)
@@ -84,6 +90,15 @@ def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
         blocker = threading.Thread(target=lambda: RewardClient(server.url).reward(flows=inputs(0)[0], windows=inputs(0)[1]))
         blocker.start()
         _wait_until_admitted(server.url, 1)
+        try:
+            yield server, encoders
+        finally:
+            encoders.hold.set()
+            blocker.join(60)
+
+
+def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
+    with one_request_held(model_dir, retry_after_s=2) as (server, encoders):
         with RewardClient(server.url, retries=0) as impatient:
             with pytest.raises(ServiceUnavailable, match="HTTP 503: busy, retry later") as busy:
                 impatient.reward(flows=inputs(2)[0], windows=inputs(2)[1])
@@ -113,7 +128,6 @@ def test_client_retries_503_honouring_retry_after_until_its_deadline(model_dir):
             time.sleep(0.02)
         encoders.hold.set()
         waiter.join()
-        blocker.join()
     np.testing.assert_allclose(results[1], expected(model_dir, *inputs(1)), atol=1e-5)
     # Its first try was refused with Retry-After: 2, so it succeeded no sooner than 2 s later.
     assert elapsed[1] >= 2.0, elapsed

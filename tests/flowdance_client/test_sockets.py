@@ -18,9 +18,8 @@ from flowdance_client.proto import reward_pb2
 from flowdance_client.sockets import NoSocketEndpoint
 from services.common.server import ServerThread
 from services.reward.app import create_app
-from services.reward.settings import RewardSettings
-from tests.flowdance_client.test_clients import HeldEncoders, _wait_until_admitted, expected, inputs
-from tests.services.reward.support import BODY_LIMIT, metric, ready_server, settings_for
+from tests.flowdance_client.test_clients import expected, inputs, one_request_held
+from tests.services.reward.support import BODY_LIMIT, metric, ready_server, settings_for, without_websockets
 
 PATH = RewardSocket.SOCKET_PATH
 
@@ -107,15 +106,7 @@ def test_a_dropped_connection_is_opened_again_and_the_call_sent_again(server, mo
 
 
 def test_a_busy_service_is_waited_out_as_its_refusal_asks(model_dir):
-    encoders = HeldEncoders(model_dir, intra_op_threads=1)
-    settings = RewardSettings(model_dir=model_dir, max_batch=1, queue_size=1, max_wait_ms=0.0, retry_after_s=1, log_level="warning")
-    with ServerThread(create_app(settings, encoders)) as server:
-        with RewardClient(server.url) as client:
-            client.wait_ready(30)
-        encoders.hold.clear()
-        blocker = threading.Thread(target=lambda: RewardClient(server.url).reward(flows=inputs(0)[0], windows=inputs(0)[1]))
-        blocker.start()
-        _wait_until_admitted(server.url, 1)
+    with one_request_held(model_dir, retry_after_s=1) as (server, encoders):
         with RewardClient(server.url, retries=0) as impatient, RewardSocket(impatient, transport="websocket") as socket:
             with pytest.raises(ServiceUnavailable, match="503: busy, retry later") as busy:
                 socket.reward(flows=inputs(2)[0], windows=inputs(2)[1])
@@ -133,23 +124,13 @@ def test_a_busy_service_is_waited_out_as_its_refusal_asks(model_dir):
             waiter.join(0.02)
         encoders.hold.set()
         waiter.join(60)
-        blocker.join(60)
     np.testing.assert_allclose(results[1], expected(model_dir, *inputs(1)), atol=1e-5)
 
 
 def test_auto_goes_on_over_post_reward_where_the_service_has_no_socket(model_dir):
-    service = create_app(settings_for(model_dir))
     flows, windows = inputs(7)
 
-    async def older_service(scope, receive, send):
-        # Closing a handshake unaccepted, as Starlette does for a WebSocket path it has no route for
-        # (a service from before /reward/ws); uvicorn answers it 403.
-        if scope["type"] == "websocket":
-            await receive()
-            return await send({"type": "websocket.close", "code": 1000})
-        return await service(scope, receive, send)
-
-    with ServerThread(older_service) as running, RewardClient(running.url) as client:
+    with ServerThread(without_websockets(create_app(settings_for(model_dir)))) as running, RewardClient(running.url) as client:
         client.wait_ready(60)
         with RewardSocket(client, transport="websocket") as socket, pytest.raises(NoSocketEndpoint, match="WebSocket refused with HTTP 403"):
             socket.reward(flows=flows, windows=windows)

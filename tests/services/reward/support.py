@@ -40,3 +40,16 @@ def metric(url: str, name: str, **labels: str) -> float:
     pattern = rf"^{re.escape(name)}\{{{re.escape(selector)}\}} ([0-9.e+-]+)$" if labels else rf"^{re.escape(name)} ([0-9.e+-]+)$"
     match = re.search(pattern, text, re.MULTILINE)
     return float(match.group(1)) if match else 0.0
+
+
+def without_websockets(app):
+    """``app`` as a service from before its WebSocket endpoints: a handshake is closed unaccepted,
+    as Starlette does for a WebSocket path it has no route for, and uvicorn answers it 403."""
+
+    async def older_service(scope, receive, send):
+        if scope["type"] == "websocket":
+            await receive()
+            return await send({"type": "websocket.close", "code": 1000})
+        return await app(scope, receive, send)
+
+    return older_service

@@ -22,7 +22,7 @@ from flowdance_client.streams import SOCKET_PATH
 from services.common.server import ServerThread
 from services.reward.app import create_app
 from services.reward.streams import StreamStore, UnknownStreams
-from tests.services.reward.support import BODY_LIMIT, metric, ready_server, settings_for
+from tests.services.reward.support import BODY_LIMIT, metric, ready_server, settings_for, without_websockets
 
 SIZE = 32
 
@@ -252,17 +252,7 @@ def test_the_socket_needs_the_api_key(model_dir, wav):
 
 def test_auto_falls_back_to_post_streams_where_the_service_has_no_socket(model_dir, wav):
     frames = _moving(2, 1)
-    service = create_app(settings_for(model_dir))
-
-    async def older_service(scope, receive, send):
-        # Closing a handshake unaccepted, as Starlette does for a WebSocket path it has no route for
-        # (a service from before /streams/ws); uvicorn answers it 403.
-        if scope["type"] == "websocket":
-            await receive()
-            return await send({"type": "websocket.close", "code": 1000})
-        return await service(scope, receive, send)
-
-    with ServerThread(older_service) as running, RewardClient(running.url) as client:
+    with ServerThread(without_websockets(create_app(settings_for(model_dir)))) as running, RewardClient(running.url) as client:
         client.wait_ready(60)
         track = client.register_track(wav)
         with FrameStreams(client, 1, transport="websocket") as streams, pytest.raises(NoSocketEndpoint, match="WebSocket refused with HTTP 403"):
