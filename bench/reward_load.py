@@ -126,6 +126,8 @@ def plan(config: RewardLoadConfig) -> list[Case]:
         return cases
     c, n = config.variant_concurrency, config.variant_items
     cases += [replace(base, variant="batching off", concurrency=c, items=k, batching=False) for k in config.batching_off_items]
+    cases += [replace(base, variant="batching off over a WebSocket", concurrency=c, items=k, batching=False, transport="websocket")
+              for k in config.batching_off_items]
     cases += [replace(base, variant="flows over a WebSocket", concurrency=c, items=k, transport="websocket") for k in config.items]
     cases += [replace(base, variant="frame streams over a WebSocket", concurrency=c, items=k, motion="streams") for k in config.items]
     cases += [
@@ -388,13 +390,15 @@ def targets(results: Sequence[Measured], config: RewardLoadConfig) -> list[str]:
                 f"(target <= {CPU_TARGET_MS:g} ms outside the models) {_verdict(outside <= CPU_TARGET_MS)}; the client's "
                 f"{fmt(m.level.client_cpu_ms_per_request, 2)} ms"
             )
-    on, off = _find(results, variant="sweep", concurrency=c, items=1), _find(results, variant="batching off", concurrency=c, items=1)
-    if on and off:
-        p99_on, p99_off = on.level.latency_ms[2], off.level.latency_ms[2]
-        lines.append(
-            f"- {c} clients x 1 item, batching on vs off: p99 {fmt(p99_on)} ms vs {fmt(p99_off)} ms (target: on <= off) "
-            f"{_verdict(p99_on <= p99_off)}; throughput {fmt(on.level.items_per_s)} vs {fmt(off.level.items_per_s)} items/s"
-        )
+    for on_variant, off_variant, over in (("sweep", "batching off", "POST /reward"),
+                                          ("flows over a WebSocket", "batching off over a WebSocket", "/reward/ws")):
+        on, off = _find(results, variant=on_variant, concurrency=c, items=1), _find(results, variant=off_variant, concurrency=c, items=1)
+        if on and off:
+            p99_on, p99_off = on.level.latency_ms[2], off.level.latency_ms[2]
+            lines.append(
+                f"- {c} clients x 1 item over {over}, batching on vs off: p99 {fmt(p99_on)} ms vs {fmt(p99_off)} ms (target: on <= off) "
+                f"{_verdict(p99_on <= p99_off)}; throughput {fmt(on.level.items_per_s)} vs {fmt(off.level.items_per_s)} items/s"
+            )
     size = config.protocol_frame_size
     for clients in config.protocol_concurrency:
         pb = _find(results, variant=f"protobuf frames {size}px", concurrency=clients)

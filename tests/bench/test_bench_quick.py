@@ -201,6 +201,7 @@ def test_reward_load_quick(model_dir, tmp_path):
     assert [(r["clients"], r["items/req"]) for r in sweep] == [("1", "1"), ("16", "1"), ("1", "8"), ("16", "8")]
     assert [(r["variant"], r["wire"], r["clients"]) for r in variants] == [
         ("batching off", "protobuf", "16"),
+        ("batching off over a WebSocket", "protobuf", "16"),
         ("flows over a WebSocket", "protobuf", "16"),
         ("flows over a WebSocket", "protobuf", "16"),
         ("frame streams over a WebSocket", "protobuf", "16"),
@@ -218,7 +219,8 @@ def test_reward_load_quick(model_dir, tmp_path):
     by_case = {(r["variant"], r["clients"], r["items/req"]): r for r in sweep + variants}
     # One client with one item at a time: the batcher can only ever form batches of one.
     assert float(by_case[("sweep", "1", "1")]["formed batch"]) == 1.0
-    assert float(by_case[("batching off", "16", "1")]["formed batch"]) == 1.0
+    for variant in ("batching off", "batching off over a WebSocket"):
+        assert float(by_case[(variant, "16", "1")]["formed batch"]) == 1.0
     # Track references never run the music encoder; windows always do.
     assert float(by_case[("sweep", "16", "8")]["music enc ms/req"]) == 0.0
     assert float(by_case[("window reference", "16", "4")]["music enc ms/req"]) > 0.0
