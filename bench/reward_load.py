@@ -58,7 +58,9 @@ QUICK_TIMING = WindowTiming(window_s=0.25, warmup_s=0.2, max_windows=3)
 FLOW_SCALE = 2.0
 # prepare_flow is a side figure of the report: short windows keep it from doubling the run time.
 DIAGNOSTIC_TIMING = WindowTiming(window_s=0.15, warmup_s=0.05, max_windows=3)
-RATIO_TARGET = 0.8
+# Issue 18's service/limit targets at 16 clients, by items per request: one item per request carries
+# the whole per-request cost, so its bar is lower than a batch's.
+RATIO_TARGETS = {1: 0.5, 8: 0.9}
 PROTOBUF_TARGET = 2.0
 # Issue 18: what a 1-item request may cost the service beyond the model runs themselves.
 CPU_TARGET_MS = 1.0
@@ -371,16 +373,18 @@ def _verdict(met: bool) -> str:
 
 
 def targets(results: Sequence[Measured], config: RewardLoadConfig) -> list[str]:
-    """Issue 9's and issue 18's targets, each with the figures it was judged on."""
+    """Issue 18's targets (and issue 9's protobuf and track ones), each with the figures it was judged on."""
     c, n = config.variant_concurrency, config.variant_items
     lines = []
     for variant, over in (("sweep", "POST /reward"), ("flows over a WebSocket", "/reward/ws")):
         for items in config.items:
             m = _find(results, variant=variant, concurrency=c, items=items)
             if m:
+                target = RATIO_TARGETS.get(items)
+                judged = f"(target >= {target:g}) {_verdict(m.ratio >= target)}" if target is not None else "(no target at this size)"
                 lines.append(
                     f"- {c} clients x {items} item(s) over {over}: service {fmt(m.level.items_per_s)} items/s vs limit {fmt(m.limit.rate)} at the "
-                    f"formed batch {m.formed_batch}: ratio {fmt(m.ratio, 2)} (target >= {RATIO_TARGET}) {_verdict(m.ratio >= RATIO_TARGET)}"
+                    f"formed batch {m.formed_batch}: ratio {fmt(m.ratio, 2)} {judged}"
                 )
         m = _find(results, variant=variant, concurrency=c, items=1)
         if m:
@@ -498,7 +502,7 @@ def run(config: RewardLoadConfig, out: Path | None, command: str) -> list[Measur
         limit_table(limit),
         "### prepare_flow, the service's preprocessing before the flow encoder (not in the limit)\n",
         preprocessing_table(limit),
-        "### Targets (issue 9)\n",
+        "### Targets (issue 18; protobuf and track: issue 9)\n",
         "\n".join(targets(results, config)) + "\n",
     ]
     write_report("\n".join(parts), out, config, machine, command)

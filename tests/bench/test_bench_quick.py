@@ -236,7 +236,12 @@ def test_reward_load_quick(model_dir, tmp_path):
         _positive(socket["server ms/req"])
     assert {r["models"].split(" (")[0] for r in limits} >= {"flow encoder", "flow encoder + music encoder", "DIS + flow encoder"}
     assert {r["flow size"] for r in preprocessing} == {"64px", "128px"}
-    assert "flows/s (the machine's reference figure)" in (tmp_path / "reward_load.md").read_text()
+    report = (tmp_path / "reward_load.md").read_text()
+    assert "flows/s (the machine's reference figure)" in report
+    # Issue 18's bars: one item per request >= 0.5 of the limit, eight >= 0.9, on both transports.
+    for over in ("POST /reward", "/reward/ws"):
+        assert re.search(rf"16 clients x 1 item\(s\) over {over}: .* ratio [0-9.]+ \(target >= 0\.5\) \*\*(met|missed)", report)
+        assert re.search(rf"16 clients x 8 item\(s\) over {over}: .* ratio [0-9.]+ \(target >= 0\.9\) \*\*(met|missed)", report)
 
 
 @pytest.mark.slow
