@@ -76,7 +76,10 @@ def _decode_with_ffmpeg(audio: bytes, filename: str, max_seconds: float, error: 
         path.write_bytes(audio)
         samples = ffmpeg_decode(path, max_seconds=max_seconds + 1.0)
     if samples is None or not len(samples):
-        raise ApiError(422, f"cannot read the uploaded audio {filename!r}: not a wav, flac, ogg, mp3 or m4a file it can decode ({error})"[:400])
+        # libsndfile's own reason ("Format not recognised."), not its message, which names the
+        # in-memory buffer it was handed (a Python repr with an address) rather than the upload.
+        reason = getattr(error, "error_string", None) or str(error)
+        raise ApiError(422, f"cannot read the uploaded audio {filename!r}: not a wav, flac, ogg, mp3 or m4a file it can decode ({reason})"[:400])
     if len(samples) > max_seconds * SR:
         raise ApiError(422, _too_long(filename, None, max_seconds))
     return samples, SR

@@ -238,6 +238,8 @@ def test_track_errors_unknown_id_out_of_range_frame_and_corrupt_audio(server, tr
     assert out_of_range.status_code == 422 and f"outside track {track.track_id}" in out_of_range.json()["message"]
     corrupt = httpx.post(f"{server.url}/tracks", params={"filename": "song.wav"}, content=b"RIFF\x00\x00garbage" * 50, headers={"Content-Type": "audio/wav"})
     assert corrupt.status_code == 422 and "cannot read the uploaded audio 'song.wav'" in corrupt.json()["message"]
+    # The reason is the decoder's, without the repr of the buffer it was handed.
+    assert "object at 0x" not in corrupt.json()["message"]
     _assert_still_serving(server.url)
 
 
