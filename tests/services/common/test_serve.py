@@ -31,12 +31,19 @@ def test_serve_freezes_what_warm_up_made_before_the_service_says_it_is_ready(mon
     app = SimpleNamespace(state=SimpleNamespace(readiness=Readiness()))
     try:
         cli.serve(app, ServiceSettings())
-        frozen = gc.get_freeze_count()
-        warm_up_objects = [[i] for i in range(50_000)]  # long-lived objects made during warm-up
+        warm_up_objects = [[i] for i in range(1_000)]  # long-lived objects made during warm-up
+
+        def collected() -> set[int]:
+            # gc.get_objects() lists what the collector still walks; frozen objects are not in it.
+            # (Not the freeze count: frozen objects that other tests' garbage frees leave it.)
+            return {id(o) for o in gc.get_objects()}
+
+        assert all(id(o) in collected() for o in warm_up_objects[:10])
         seen = []
         app.state.readiness.before_ready(lambda: seen.append(app.state.readiness.serving))
         app.state.readiness.set_ready("warmed up")
-        assert gc.get_freeze_count() >= frozen + 50_000 and seen == [False]  # frozen, then ready
+        walked = collected()
+        assert not any(id(o) in walked for o in warm_up_objects) and seen == [False]  # frozen, then ready
         assert app.state.readiness.serving
         del warm_up_objects
     finally:
