@@ -70,12 +70,27 @@ def connect(config: TrainConfig) -> tuple[RewardScorer, FlowClient | None]:
     return reward, flow
 
 
-def load_library(config: TrainConfig, client: RewardScorer) -> MusicLibrary:
-    """Register the configured songs (the train split when the store says which those are)."""
+def training_songs(config: TrainConfig) -> list[Path]:
+    """The audio files of ``--music`` (the train split when the store says which those are)."""
     files = audio_files(config.music)
     if config.music_split is not None:
         files = keep_split(files, config.store, config.music_split)
-    return MusicLibrary.register(client, files)
+    return files
+
+
+def validation_songs(config: TrainConfig) -> list[Path] | None:
+    """The audio files of ``--validate-music`` when the run has validation rounds that dance them."""
+    if not config.validate_music or not config.validate_every or config.reward == "l1-flow":
+        return None
+    try:
+        return audio_files(config.validate_music)
+    except MusicLibraryError as exc:
+        raise MusicLibraryError(f"--validate-music: {exc}") from exc
+
+
+def load_library(config: TrainConfig, client: RewardScorer) -> MusicLibrary:
+    """Register the configured songs (the train split when the store says which those are)."""
+    return MusicLibrary.register(client, training_songs(config))
 
 
 def load_validation_library(config: TrainConfig, client: RewardScorer, library: MusicLibrary) -> tuple[MusicLibrary, MusicLibrary]:
@@ -90,8 +105,9 @@ def load_validation_library(config: TrainConfig, client: RewardScorer, library: 
     if not config.validate_every or config.reward == "l1-flow":
         tqdm.write("note: --validate-music has no effect: this run has no validation rounds")
         return library, library
+    files = validation_songs(config)
     try:
-        held_out = MusicLibrary.register(client, audio_files(config.validate_music))
+        held_out = MusicLibrary.register(client, files)
     except MusicLibraryError as exc:
         raise MusicLibraryError(f"--validate-music: {exc}") from exc
     shared = library.tracks.keys() & held_out.tracks.keys()
@@ -299,6 +315,9 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     if resume and checkpoint is None:
         raise TrainError(f"nothing to resume: no checkpoints in {out / 'checkpoints'}")
     torch.set_num_threads(config.torch_threads)
+    # A mistyped music folder fails now, not after waiting for the services to come up.
+    training_songs(config)
+    validation_songs(config)
     client, flow = connect(config)
     venv = None
     try:
@@ -464,6 +483,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     # SIGTERM (a scheduler or `kill`) stops like Ctrl-C: with a checkpoint to --resume from.
     previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    config = None
     try:
         config = config_from_args(args)
         final = train(config, resume=args.resume)
@@ -474,7 +494,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("interrupted; continue with --resume (the same --out)", file=sys.stderr)
+        if config is not None and latest_checkpoint(config.out_dir) is not None:
+            print("interrupted; continue with --resume (the same --out)", file=sys.stderr)
+        else:
+            print("interrupted before training began: no checkpoint to resume from", file=sys.stderr)
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)

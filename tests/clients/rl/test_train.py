@@ -133,6 +133,29 @@ def test_unreachable_reward_service_gives_a_clear_message(capsys, music_dir, tmp
     assert "Traceback" not in err
 
 
+def test_a_missing_music_folder_is_reported_before_waiting_for_the_services(capsys, music_dir, tmp_path, unused_port):
+    # The service is down and would be waited for 30 s: the folder's error must come first.
+    url = f"http://127.0.0.1:{unused_port}"
+    common = ["cartpole", "--reward-url", url, "--ready-timeout", "30", "--out", str(tmp_path / "run")]
+    assert train.main([*common, "--music", str(tmp_path / "no-such-folder")]) == 1
+    err = capsys.readouterr().err
+    assert f"music folder {tmp_path / 'no-such-folder'} does not exist" in err and "unreachable" not in err
+    (tmp_path / "empty").mkdir()
+    assert train.main([*common, "--music", str(music_dir), "--validate-every", "100", "--validate-music", str(tmp_path / "empty")]) == 1
+    err = capsys.readouterr().err
+    assert err.count("--validate-music: no audio files") == 1 and "unreachable" not in err
+
+
+def test_an_interrupt_before_the_first_checkpoint_does_not_suggest_resuming(monkeypatch, capsys, music_dir, tmp_path):
+    def interrupted(config):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "connect", interrupted)
+    assert train.main(["cartpole", "--music", str(music_dir), "--out", str(tmp_path / "run")]) == 130
+    err = capsys.readouterr().err
+    assert "no checkpoint to resume from" in err and "--resume" not in err
+
+
 def test_algorithm_follows_the_action_space():
     auto = TrainConfig()
     assert algorithm_for(auto, gym.spaces.Discrete(2)) == "ppo"
