@@ -159,7 +159,12 @@ def parse_policies(specs: Sequence[str]) -> list[Method]:
             raise EvaluateError(f"--policy takes METHOD=CKPT (e.g. rm=runs/cartpole/model.zip), got {spec!r}")
         if name.strip() in BUILTIN_METHODS:
             raise EvaluateError(f"--policy {spec!r}: {name!r} is a built-in baseline and needs no checkpoint")
-        methods.append(Method(name.strip(), Path(path.strip())))
+        checkpoint = Path(path.strip())
+        # A checkpoint that is there but will not load is a row of the table; a path that names
+        # nothing is a typo, said before anything is danced. (SB3 loads "model" as "model.zip".)
+        if not (checkpoint.is_file() or Path(f"{checkpoint}.zip").is_file()):
+            raise EvaluateError(f"--policy {spec!r}: there is no file {checkpoint}")
+        methods.append(Method(name.strip(), checkpoint))
     return methods
 
 
@@ -423,6 +428,7 @@ def check_policy_models(methods: Sequence[Method], info: RewardModelInfo) -> Non
 def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     """Perform, score and write ``table.md`` / ``table.json`` (and videos); returns the JSON table."""
     methods = ordered_methods(parse_policies(config.policies))
+    held_out_audio(config)  # a wrong --data or --music fails now, not after waiting for the services
     out = config.out_dir
     out.mkdir(parents=True, exist_ok=True)
     # The API key is a secret: never written into evaluate_config.json.

@@ -281,9 +281,18 @@ def test_cli_help_errors_and_settings_mismatch(evaluated, capsys, unused_port):
         assert flag in text
     assert main(["--policy", "no-equals-sign", "--out", str(config.out_dir.parent / "bad")]) == 2
     assert "METHOD=CKPT" in capsys.readouterr().err
-    assert main(["--reward-url", f"http://127.0.0.1:{unused_port}", "--ready-timeout", "0.3", "--out", str(config.out_dir.parent / "down")]) == 1
+    songs = ["--music", config.music, "--data", config.data]
+    assert main(["--reward-url", f"http://127.0.0.1:{unused_port}", "--ready-timeout", "0.3", *songs, "--out", str(config.out_dir.parent / "down")]) == 1
     err = capsys.readouterr().err
     assert "reward service" in err and "Traceback" not in err
+    # Mistyped paths are said at once, before waiting 30 s for a service that is down.
+    down = ["--reward-url", f"http://127.0.0.1:{unused_port}", "--ready-timeout", "30", "--out", str(config.out_dir.parent / "typo")]
+    missing = config.out_dir.parent / "no-such-run" / "model.zip"
+    assert main([*down, *songs, "--policy", f"rm={missing}"]) == 2
+    assert f"there is no file {missing}" in capsys.readouterr().err
+    assert main([*down, "--music", str(config.out_dir.parent / "no-such-songs"), "--data", config.data]) == 1
+    err = capsys.readouterr().err
+    assert "no-such-songs does not exist" in err and "unreachable" not in err
     assert main(["--max-seconds", "2", "--out", str(config.out_dir), "--reward-url", config.reward_url, "--music", config.music, "--data", config.data]) == 1
     assert "max_seconds" in capsys.readouterr().err
 
