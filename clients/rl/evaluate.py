@@ -218,10 +218,10 @@ class Evaluation:
         self._loaded: dict[Path, Any] = {}
         self.failures: dict[str, str] = {}
 
-    def songs(self) -> list[Song]:
-        """The held-out songs cut to ``max_seconds``, with their features (computed once, cached on disk)."""
+    def songs(self, files: Sequence[Path]) -> list[Song]:
+        """``files`` (`held_out_audio`) cut to ``max_seconds``, with their features (computed once, cached on disk)."""
         songs = []
-        for audio in held_out_audio(self.config):
+        for audio in files:
             try:
                 cut = cut_song(audio, self.out / "songs", self.config.max_seconds)
             except MusicError as exc:
@@ -428,7 +428,7 @@ def check_policy_models(methods: Sequence[Method], info: RewardModelInfo) -> Non
 def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
     """Perform, score and write ``table.md`` / ``table.json`` (and videos); returns the JSON table."""
     methods = ordered_methods(parse_policies(config.policies))
-    held_out_audio(config)  # a wrong --data or --music fails now, not after waiting for the services
+    audio = held_out_audio(config)  # a wrong --data or --music fails now, not after waiting for the services
     out = config.out_dir
     out.mkdir(parents=True, exist_ok=True)
     # The API key is a secret: never written into evaluate_config.json.
@@ -442,7 +442,7 @@ def evaluate(config: EvaluateConfig, progress: bool = True) -> dict[str, Any]:
                 flow_client.wait_ready(timeout=config.ready_timeout)
             check_policy_models(methods, client.model_info())
             evaluation = Evaluation(config, client, flow_client, progress=progress)
-            songs = evaluation.songs()
+            songs = evaluation.songs(audio)
             results = evaluation.run(methods, songs)
     finally:
         if flow_client is not None:

@@ -100,12 +100,11 @@ def load_validation_library(config: TrainConfig, client: RewardScorer, library: 
     with it, the held-out folder's songs, and a song in both folders (the same audio: the same
     track id) is not trained on, so that the rounds measure songs the policy never heard.
     """
-    if not config.validate_music:
-        return library, library
-    if not config.validate_every or config.reward == "l1-flow":
-        tqdm.write("note: --validate-music has no effect: this run has no validation rounds")
-        return library, library
     files = validation_songs(config)
+    if files is None:
+        if config.validate_music:
+            tqdm.write("note: --validate-music has no effect: this run has no validation rounds")
+        return library, library
     try:
         held_out = MusicLibrary.register(client, files)
     except MusicLibraryError as exc:
