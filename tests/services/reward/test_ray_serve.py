@@ -46,11 +46,13 @@ def _free_port() -> int:
 def _args(model_dir, **scaling) -> dict:
     """deploy/ray/serve.yaml's args for this machine: the test model, and fractions of the 2 CPUs so
     that 2 reward replicas (3 while one is replaced), the flow replica, Serve's controller and proxy
-    all fit. Admission is not under test: no delay bound or row limit that would turn clients away."""
+    all fit. Admission is not under test: no delay bound or row limit, on the reward replicas or on
+    the flow replica behind them, that would turn clients away (the bare POSTs below do not retry a
+    503; a CI run once got one from a flow row limit learnt at 5 rows while 4 clients sent 3 each)."""
     (app,) = yaml.safe_load(SERVE_CONFIG.read_text())["applications"]
     args = app["args"]
     args["reward"] = {**args["reward"], "model_dir": str(model_dir), "max_batch": 16, "log_level": "warning", "max_delay_ms": 600_000.0, "adaptive_limit": False}
-    args["flow"] = {**args["flow"], "max_batch": 16, "log_level": "warning"}
+    args["flow"] = {**args["flow"], "max_batch": 16, "log_level": "warning", "max_delay_ms": 600_000.0, "adaptive_limit": False}
     return {**args, "cpus_per_replica": 0.5, "flow_cpus_per_replica": 0.25, "max_ongoing_requests": 32, **scaling}
 
 
