@@ -63,6 +63,14 @@ def default_out(policy: Path, audio: Path) -> Path:
 def dance(config: DanceConfig) -> dict[str, Any]:
     """Perform, then write the video, plot, metrics and config into ``config.out``; returns the metrics."""
     policy_path = Path(config.policy)
+    # A typo is said at once, not after waiting (up to --ready-timeout) for the reward service.
+    # SB3 loads "model" as "model.zip".
+    if not (policy_path.is_file() or Path(f"{policy_path}.zip").is_file()):
+        raise DanceError(f"--policy {policy_path}: there is no such file (a model zip written by python -m clients.rl.train)")
+    if not Path(config.audio).is_file():
+        raise DanceError(f"--audio {config.audio}: there is no such file")
+    if not policy_path.is_file():
+        policy_path = Path(f"{policy_path}.zip")
     run = find_run_config(policy_path) if policy_path.is_file() else None
     env_id = config.env or (run.env if run else None)
     if env_id is None:

@@ -2,6 +2,7 @@ import dataclasses
 import json
 import re
 import subprocess
+import time
 
 import imageio_ffmpeg
 import matplotlib.image
@@ -56,10 +57,19 @@ def test_dance_writes_a_playable_mp4_with_sound_a_plot_and_metrics(policy, rewar
         assert (image.n_frames, image.size, image.info["duration"], image.info["loop"]) == (40, (96, 96), 50, 0)
 
 
-def test_bad_inputs_are_reported_without_a_traceback(policy, reward_url, tmp_path, capsys):
-    assert dance.main(["--policy", str(tmp_path / "none.zip"), "--audio", "x.wav", "--out", str(tmp_path), "--env", "cartpole",
-                       "--reward-url", reward_url]) == 1
-    assert "does not exist" in capsys.readouterr().err
+def test_bad_inputs_are_reported_without_a_traceback(policy, reward_url, music_dir, tmp_path, capsys, unused_port):
+    # A missing file is said at once: the service named here is down, and waiting for it (30 s)
+    # would answer with the unreachable service instead of the typo.
+    down = ["--reward-url", f"http://127.0.0.1:{unused_port}", "--ready-timeout", "30"]
+    song = str(music_dir / "mBR0.wav")
+    for args, named in ((["--policy", str(tmp_path / "none.zip"), "--audio", song], "none.zip"),
+                        (["--policy", str(tmp_path / "none"), "--audio", song, "--env", "cartpole"], "none"),
+                        (["--policy", str(policy), "--audio", str(tmp_path / "x.wav")], "x.wav")):
+        started = time.monotonic()
+        assert dance.main([*args, "--out", str(tmp_path), *down]) == 1
+        err = capsys.readouterr().err
+        assert f"{named}: there is no such file" in err and "Traceback" not in err
+        assert time.monotonic() - started < 20
     not_audio = tmp_path / "song.wav"
     not_audio.write_text("not a wav")
     assert dance.main(["--policy", str(policy), "--audio", str(not_audio), "--out", str(tmp_path), "--reward-url", reward_url]) == 1
