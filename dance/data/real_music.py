@@ -138,6 +138,23 @@ def beats_file_for(audio: str | Path) -> Path | None:
     return next((audio.with_suffix(s) for s in BEATS_SUFFIXES if audio.with_suffix(s).is_file()), None)
 
 
+def song_ini(path: Path, default_name: str) -> tuple[float, str]:
+    """``(delay in seconds, song name)`` from a Frets on Fire ``song.ini`` (0 and ``default_name``
+    for what it does not say, or when there is none)."""
+    if not path.is_file():
+        return 0.0, default_name
+    ini = configparser.ConfigParser(interpolation=None)
+    try:
+        # Song packs are written in many encodings; only the name could suffer from a wrong guess.
+        ini.read_string(path.read_bytes().decode("utf-8", errors="replace"), source=str(path))
+        delay_ms = ini.get("song", "delay", fallback="0").strip() or "0"
+        return float(delay_ms) / 1000.0, ini.get("song", "name", fallback=default_name).strip() or default_name
+    except configparser.Error as exc:
+        raise RealMusicError(f"{path}: not a readable song.ini ({exc})") from exc
+    except ValueError as exc:
+        raise RealMusicError(f"{path}: delay must be a number of milliseconds, got {delay_ms!r}") from exc
+
+
 def fof_reference(folder: Path) -> Reference:
     """A Frets on Fire song folder: its stems mixed, its tempo map shifted by ``song.ini``'s delay."""
     stems = [folder / f"{stem}.ogg" for stem in STEMS if (folder / f"{stem}.ogg").is_file()]
@@ -155,10 +172,7 @@ def fof_reference(folder: Path) -> Reference:
     if peak > 1.0:  # stems summed can clip; scale the mix, as the game's mixer would
         mix /= peak
     sr = rates.pop()
-    ini = configparser.ConfigParser(interpolation=None)
-    ini.read(folder / "song.ini")
-    delay = float(ini.get("song", "delay", fallback="0") or 0) / 1000.0
-    name = ini.get("song", "name", fallback=folder.name)
+    delay, name = song_ini(folder / "song.ini", folder.name)
     beats = tempo_map_beats(folder / "notes.mid", until=length / sr) + delay
     return Reference(name, mix, sr, beats[beats >= 0], "tempo map", str(folder.name))
 
@@ -224,14 +238,18 @@ def write_excerpt(reference: Reference, out: Path, start: float, seconds: float,
 
 def build(songs: Path, out: Path, start: float, seconds: float, align: str, max_shift_ms: float) -> list[Excerpt]:
     """Write every song's excerpt and beats into ``out`` and a ``manifest.json`` listing them."""
+    references = find_references(songs)
+    # Checked before anything is written: the second song would overwrite the first one's files.
+    names = [slug(r.name) for r in references]
+    if len(set(names)) != len(names):
+        shared = sorted({n for n in names if names.count(n) > 1})
+        sources = [r.source for r in references if slug(r.name) in shared]
+        raise RealMusicError(f"songs {sources} would all be written as {shared}: rename one (its song.ini name or its file)")
     out.mkdir(parents=True, exist_ok=True)
     excerpts = []
-    for reference in find_references(songs):
+    for reference in references:
         apply = align == "all" or (align == "tempo-maps" and reference.kind == "tempo map")
         excerpts.append(write_excerpt(reference, out, start, seconds, apply, max_shift_ms))
-    names = [e.name for e in excerpts]
-    if len(set(names)) != len(names):
-        raise RealMusicError(f"two songs share a file name: {sorted(n for n in names if names.count(n) > 1)}")
     save_json(out / "manifest.json", {"songs": [asdict(e) for e in excerpts], "start": start, "seconds": seconds,
                                       "align": align, "max_shift_ms": max_shift_ms})
     return excerpts
@@ -240,7 +258,7 @@ def build(songs: Path, out: Path, start: float, seconds: float, align: str, max_
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m dance.data.real_music", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="Songs: " + __doc__.split("\n\n")[1].split(":", 1)[1].strip())
+                                     epilog="Songs, in either form:\n" + __doc__.split("\n\n")[2])
     parser.add_argument("--songs", type=Path, required=True, help="folder of Frets on Fire song folders and/or audio files with beats files")
     parser.add_argument("--out", type=Path, required=True, help="folder for the excerpts, beats files and manifest.json")
     parser.add_argument("--start", type=float, default=30.0, help="second of each song the excerpt starts at, past most intros (default: 30; earlier for a short song)")
