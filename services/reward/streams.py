@@ -18,11 +18,13 @@ MAX_STREAM_ID_CHARS = 64
 
 
 class UnknownStreams(LookupError):
-    """Rows whose stream has no last frame here (new, expired, evicted, or the service restarted)."""
+    """Rows whose stream has no last frame here (new, expired, evicted, or the service restarted),
+    or one of another size than the new frame: ``resized`` maps those to the (H, W, 3) held."""
 
-    def __init__(self, stream_ids: list[str]) -> None:
+    def __init__(self, stream_ids: list[str], resized: dict[str, tuple[int, ...]] | None = None) -> None:
         super().__init__(", ".join(stream_ids))
         self.stream_ids = stream_ids
+        self.resized = resized or {}
 
 
 @dataclass
@@ -52,7 +54,7 @@ class StreamStore:
         self._expire(time.monotonic())
         missing = [sid for i, sid in enumerate(stream_ids) if i not in explicit and (sid not in self._streams or self._streams[sid].frame.shape != frames.shape[1:])]
         if missing:
-            raise UnknownStreams(missing)
+            raise UnknownStreams(missing, {sid: self._streams[sid].frame.shape for sid in missing if sid in self._streams})
         return np.stack([explicit[i] if i in explicit else self._streams[sid].frame for i, sid in enumerate(stream_ids)])
 
     def advance(self, stream_ids: list[str], frames: np.ndarray) -> None:

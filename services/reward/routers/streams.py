@@ -68,7 +68,13 @@ async def _step(app: Any, body: bytes, media: str) -> bytes:
         previous = service.streams.previous(ids, frames, explicit)
     except UnknownStreams as exc:
         shown = ", ".join(exc.stream_ids[:8]) + (f" and {len(exc.stream_ids) - 8} more" if len(exc.stream_ids) > 8 else "")
-        raise ApiError(409, f"unknown stream(s) {shown}: this service holds no last frame of theirs (new, expired or restarted); resend the step with their previous frame in previous + previous_rows") from None
+        why = "new, expired or restarted"
+        if exc.resized:
+            # A stream keeps one frame size: a pair of two sizes has no flow.
+            sid, shape = next(iter(exc.resized.items()))
+            others = f" (and {len(exc.resized) - 1} more)" if len(exc.resized) > 1 else ""
+            why += f"; or of another size: the last frame of {sid}{others} is {shape[1]}x{shape[0]}, the new one {frames.shape[2]}x{frames.shape[1]}"
+        raise ApiError(409, f"unknown stream(s) {shown}: this service holds no last frame of theirs ({why}); resend the step with their previous frame in previous + previous_rows") from None
     music = {name: values[name] for name in MUSIC_FIELDS if name in values}
     query = parse_reward_query({"frames_a": previous, "frames_b": frames, **music}, window=service.encoders.info.window, max_items=service.settings.queue_size, check_size=service.flow.check_size)
     reply = await service.score(query)

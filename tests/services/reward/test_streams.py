@@ -90,6 +90,18 @@ def test_an_unknown_stream_is_a_409_that_changes_nothing_and_the_previous_frame_
         np.testing.assert_allclose(still, client.reward(frames=np.stack([frames[1], frames[1]], 1), **_music(track, 1, 1)).similarity, atol=1e-6)
 
 
+def test_a_frame_of_another_size_is_a_409_that_says_so(server, track):
+    small, large = _frames(1, 3), np.random.default_rng(4).integers(0, 256, (1, 48, 40, 3), dtype=np.uint8)
+    with RewardClient(server.url) as client:
+        client.stream_step(["resized"], small, previous=small, previous_rows=[0], **_music(track, 1, 0))
+        with pytest.raises(ServiceError, match=r"unknown stream.*resized.*the last frame of resized is 32x32, the new one 40x48") as refused:
+            client.stream_step(["resized"], large, **_music(track, 1, 0))
+        assert refused.value.status == 409
+        # Refused, nothing changed: the stream still holds its 32 px frame.
+        still = client.stream_step(["resized"], small, **_music(track, 1, 1)).similarity
+        np.testing.assert_allclose(still, client.reward(frames=np.stack([small, small], 1), **_music(track, 1, 1)).similarity, atol=1e-6)
+
+
 def test_streams_survive_a_restarted_service(model_dir, wav):
     frames = _moving(3, 2)
     settings = settings_for(model_dir)
