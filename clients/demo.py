@@ -281,19 +281,32 @@ class Pipeline:
         }
 
 
+# The sizes a user may change from the command line, and what each sizes.
+OVERRIDES = {
+    "songs": "songs of the synthetic corpus the reward model learns from",
+    "dancers": "dancers per song in that corpus",
+    "seconds": "length of each corpus song in seconds",
+    "reward_steps": "training steps of the reward model",
+    "rl_steps": "env steps the CartPole dancer trains for",
+    "rl_envs": "CartPole envs stepped side by side",
+    "seed": "seed of the corpus, the held-out songs, the reward model and the dancer",
+}
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m clients.demo", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--out", type=Path, default=DemoConfig.out, help="folder everything is written to")
+    parser = argparse.ArgumentParser(prog="python -m clients.demo", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=DemoConfig.out, help="folder everything is written to (default: %(default)s)")
     parser.add_argument("--tiny", action="store_true", help="smallest sizes that exercise every stage (a smoke test)")
-    for field in ("songs", "dancers", "seconds", "reward_steps", "rl_steps", "rl_envs", "seed"):
+    for field, what in OVERRIDES.items():
         default = getattr(DemoConfig, field)
-        parser.add_argument(f"--{field.replace('_', '-')}", type=type(default), default=None,
-                            help=f"override the stage size (default {default})")
+        # default=None, so that only what was given overrides --tiny's sizes; the help says the full run's.
+        parser.add_argument(f"--{field.replace('_', '-')}", type=type(default), default=None, help=f"{what} (default: {default}; --tiny: {getattr(DemoConfig.tiny(Path()), field)})")
     args = parser.parse_args(argv)
     config = DemoConfig.tiny(args.out) if args.tiny else DemoConfig(out=args.out)
-    overrides = {f: getattr(args, f) for f in ("songs", "dancers", "seconds", "reward_steps", "rl_steps", "rl_envs", "seed")
-                 if getattr(args, f) is not None}
+    overrides = {f: getattr(args, f) for f in OVERRIDES if getattr(args, f) is not None}
+    small = [f"--{f.replace('_', '-')} {v:g}" for f, v in overrides.items() if f != "seed" and not v > 0]
+    if small:
+        parser.error(f"{', '.join(small)}: sizes must be above 0")
     config = DemoConfig(**{**asdict(config), **overrides})
 
     pipeline = Pipeline(config)

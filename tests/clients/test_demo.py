@@ -1,0 +1,54 @@
+"""`python -m clients.demo`'s command line: what each size flag means, sizes that cannot run
+refused before any stage starts, and flags that override --tiny's sizes one by one.
+
+The pipeline itself runs end to end in tests/e2e/test_demo.py; here a recorder stands in for it,
+since these tests are about which config the command line asks for, not about running it."""
+
+import pytest
+
+from clients import demo
+from clients.demo import DemoConfig
+
+
+class _Recorder:
+    configs: list[DemoConfig] = []
+
+    def __init__(self, config: DemoConfig) -> None:
+        self.configs.append(config)
+
+    def run(self) -> dict:
+        return {}
+
+    def stop_services(self) -> None:
+        pass
+
+
+def test_help_says_what_each_size_sizes_and_both_defaults(capsys):
+    with pytest.raises(SystemExit) as done:
+        demo.main(["--help"])
+    assert done.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "training steps of the reward model (default: 2000; --tiny: 20)" in text
+    assert "env steps the CartPole dancer trains for (default: 250000; --tiny: 256)" in text
+    assert "(default: None)" not in text and "override the stage size" not in text
+
+
+@pytest.mark.parametrize("args", [["--songs", "0"], ["--rl-steps", "-1"], ["--seconds", "0"]])
+def test_sizes_that_cannot_run_are_refused_before_any_stage(args, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(demo, "Pipeline", _Recorder)
+    _Recorder.configs = []
+    with pytest.raises(SystemExit) as done:
+        demo.main(["--out", str(tmp_path / "out"), *args])
+    assert done.value.code == 2
+    assert f"{args[0]} {args[1]}: sizes must be above 0" in capsys.readouterr().err
+    assert _Recorder.configs == [] and not (tmp_path / "out").exists()
+
+
+def test_a_flag_overrides_one_size_of_tiny_and_keeps_the_rest(tmp_path, monkeypatch):
+    monkeypatch.setattr(demo, "Pipeline", _Recorder)
+    _Recorder.configs = []
+    assert demo.main(["--tiny", "--out", str(tmp_path), "--rl-steps", "512", "--seed", "-3"]) == 0
+    (config,) = _Recorder.configs
+    tiny = DemoConfig.tiny(tmp_path)
+    assert (config.rl_steps, config.seed) == (512, -3)
+    assert (config.songs, config.reward_steps, config.rl_envs, config.out) == (tiny.songs, tiny.reward_steps, tiny.rl_envs, tmp_path)
