@@ -430,8 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
             shown = "none"
         else:
             kind = dict(type=_flag_type(hints[f.name]))
+        # Unset by default (None) says nothing; a help that names its own default keeps it.
+        said = "" if default is None or re.search(r"\bdefault[ :]", f.metadata["help"]) else f" (default: {shown})"
         # SUPPRESS: only flags actually given reach the namespace, so "--flow-url none" can clear a YAML value.
-        parser.add_argument(flag, default=argparse.SUPPRESS, help=f"{f.metadata['help']} (default: {shown})", **kind)
+        parser.add_argument(flag, default=argparse.SUPPRESS, help=f"{f.metadata['help']}{said}", **kind)
     return parser
 
 

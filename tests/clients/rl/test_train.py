@@ -36,6 +36,10 @@ def test_help_documents_every_config_field(capsys):
         assert "--" + f.name.replace("_", "-") in text
     for flag in ("--config", "--resume", "cartpole", "ur5"):
         assert flag in text
+    # Each flag states its default once: unset ones none, those whose help explains it no second one.
+    flat = " ".join(text.split())
+    assert "(default: None)" not in flat and "(default: 4)" in flat and "(default: auto)" in flat
+    assert "for other agents; validation, evaluate and dance always start standing) --" in flat
 
 
 def test_paper_defaults():
