@@ -71,7 +71,7 @@ def dance(config: DanceConfig) -> dict[str, Any]:
         raise DanceError(f"--audio {config.audio}: there is no such file")
     if not policy_path.is_file():
         policy_path = Path(f"{policy_path}.zip")
-    run = find_run_config(policy_path) if policy_path.is_file() else None
+    run = find_run_config(policy_path)
     env_id = config.env or (run.env if run else None)
     if env_id is None:
         raise DanceError(f"no training config.yaml next to {policy_path}: say which env it dances with --env")
