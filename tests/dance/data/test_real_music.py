@@ -90,22 +90,25 @@ def test_a_song_folder_and_a_beats_file_become_excerpts_with_the_beats_where_the
     (songs / "Other Song.beats").write_text("".join(f"{t - 0.020:.4f}\n" for t in other_clicks))
 
     excerpts = {e.name: e for e in build(songs, out, start=5.0, seconds=10.0, align="tempo-maps", max_shift_ms=80.0)}
+    # The onset envelope peaks a few ms into a click (4 ms here): 8 ms of slack, against the 20-30 ms
+    # that a missing or wrong shift would leave and the F-measure's +-70 ms window.
+    slack_s = 0.008
 
     assert set(excerpts) == {"rock_song", "other_song"}
     rock, other = excerpts["rock_song"], excerpts["other_song"]
     assert (rock.reference, rock.start, rock.seconds, rock.phase_applied) == ("tempo map", 5.0, 10.0, True)
-    assert rock.phase_shift_ms == pytest.approx(30.0, abs=6.0)
+    assert rock.phase_shift_ms == pytest.approx(30.0, abs=1000 * slack_s)
     audio, sr = sf.read(out / "rock_song.wav")
     assert sr == SR and len(audio) == 10 * SR
     expected = clicks[(clicks >= 5.0) & (clicks < 15.0)] - 5.0
     written = read_beats_file(out / "rock_song.beats")
     assert len(written) == len(expected) == rock.n_beats
-    np.testing.assert_allclose(written, expected, atol=0.006)
+    np.testing.assert_allclose(written, expected, atol=slack_s)
     assert rock.bpm == pytest.approx(100.0, abs=0.5)
 
     # 12 s of song: the excerpt starts at 2 s, so that 10 s of it fit.
     assert (other.reference, other.start, other.seconds, other.phase_applied) == ("beats file", 2.0, 10.0, False)
-    assert other.phase_shift_ms == pytest.approx(20.0, abs=6.0)
+    assert other.phase_shift_ms == pytest.approx(20.0, abs=1000 * slack_s)
     given = other_clicks - 0.020
     np.testing.assert_allclose(read_beats_file(out / "other_song.beats"), given[(given >= 2.0) & (given < 12.0)] - 2.0, atol=1e-4)
 
