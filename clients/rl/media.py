@@ -30,16 +30,31 @@ def write_video(performance: Performance, path: str | Path) -> Path:
     import imageio_ffmpeg
 
     path = Path(path)
-    height, width = performance.frames.shape[1:3]
+    frames = even_sized(performance.frames)
+    height, width = frames.shape[1:3]
     writer = imageio_ffmpeg.write_frames(
         str(path), (width, height), fps=performance.fps, audio_path=str(performance.audio), audio_codec="aac",
-        macro_block_size=1, output_params=["-t", f"{len(performance.frames) / performance.fps:.4f}"], ffmpeg_log_level="error",
+        macro_block_size=1, output_params=["-t", f"{len(frames) / performance.fps:.4f}"], ffmpeg_log_level="error",
     )
-    writer.send(None)
-    for frame in performance.frames:
-        writer.send(np.ascontiguousarray(frame))
-    writer.close()
+    try:
+        writer.send(None)
+        for frame in frames:
+            writer.send(np.ascontiguousarray(frame))
+        writer.close()
+    except OSError as exc:  # ffmpeg quit: its report is in the message
+        raise MediaError(f"ffmpeg could not write {path}: {str(exc)[-600:]}") from exc
+    if "Video" not in media_streams(path):
+        raise MediaError(f"ffmpeg wrote no video stream to {path}")
     return path
+
+
+def even_sized(frames: np.ndarray) -> np.ndarray:
+    """``frames`` (T, H, W, 3), with the last row and/or column repeated where H or W is odd:
+    H.264 in yuv420p, what players expect, needs even sides."""
+    pad_h, pad_w = frames.shape[1] % 2, frames.shape[2] % 2
+    if not (pad_h or pad_w):
+        return frames
+    return np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
 
 
 GIF_FPS = 20

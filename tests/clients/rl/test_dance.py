@@ -140,6 +140,23 @@ def test_video_and_plot_writers_on_a_known_performance(music_dir, tmp_path):
         write_gif(performance, tmp_path / "late.gif", start=5.0)
 
 
+@pytest.mark.parametrize(("height", "width"), [(17, 33), (33, 16)])
+def test_a_video_of_odd_sides_is_padded_to_even_ones_that_h264_takes(music_dir, tmp_path, height, width):
+    # yuv420p H.264 needs even sides: ffmpeg used to refuse odd ones (a broken pipe, or an mp4
+    # with no stream at all), so --video-size 33 gave a traceback or an empty file.
+    performance = _performance(np.zeros(60), [30], music_dir / "mPO1.wav")
+    frames = np.zeros((60, height, width, 3), np.uint8)
+    frames[:, :, -1] = 220  # the last column bright: the padding repeats it
+    video = write_video(dataclasses.replace(performance, frames=frames), tmp_path / "odd.mp4")
+    assert media_streams(video) == ["Video", "Audio"]
+    reader = imageio_ffmpeg.read_frames(str(video))
+    even = (height + height % 2, width + width % 2)
+    assert next(reader)["size"] == (even[1], even[0])
+    decoded = [np.frombuffer(f, np.uint8).reshape(*even, 3) for f in reader]
+    assert len(decoded) == 60
+    assert decoded[10][:, -1].mean() > 180 and decoded[10][:, 1:width // 2].mean() < 30
+
+
 def test_penalised_steps_are_the_steps_the_env_punished(reward_client, music_dir):
     class PushRight:
         """Always pushes the cart right: it leaves the view (-1, episode over) again and again."""
