@@ -125,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--reward-model", help="exported reward model folder to score with in this process instead of the reward service")
     parser.add_argument("--api-key", help="API key of the reward service (default: $FLOWDANCE_API_KEY); never written to a file")
     parser.add_argument("--frame-size", type=int, help="frame side the similarity is scored at (default: the training frame size)")
-    parser.add_argument("--video-size", type=int, default=DanceConfig.video_size, help="side in pixels of the video frames (default: %(default)s)")
+    parser.add_argument("--video-size", type=int, default=DanceConfig.video_size, help="side in pixels of the video frames; an odd one is padded by a pixel, as H.264 needs even sides (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the env's initial state (default: %(default)s)")
     parser.add_argument("--stochastic", action="store_true", help="sample actions from the policy instead of taking its most likely one")
     parser.add_argument("--ready-timeout", type=float, default=DanceConfig.ready_timeout, help="seconds to wait for the reward service (default: %(default)s)")

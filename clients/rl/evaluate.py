@@ -495,7 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", type=_int_list, default=default.seeds, help="comma-separated seeds; each song is danced once per seed (default: 0)")
     parser.add_argument("--max-seconds", type=float, default=default.max_seconds, help="dance to at most this many seconds of each song (default: %(default)s)")
     parser.add_argument("--frame-size", type=int, default=default.frame_size, help="frame side the reward model scores the dance at (default: %(default)s)")
-    parser.add_argument("--video-size", type=int, default=default.video_size, help="side in pixels of each dance in the videos (default: %(default)s)")
+    parser.add_argument("--video-size", type=int, default=default.video_size, help="side in pixels of each dance in the videos; an odd one is padded by a pixel, as H.264 needs even sides (default: %(default)s)")
     parser.add_argument("--out", help="output folder (default: demo-out/evaluate/<agent>)")
     parser.add_argument("--videos", action=argparse.BooleanOptionalAction, default=default.videos, help="write side-by-side videos with the music (default: on)")
     parser.add_argument("--ready-timeout", type=float, default=default.ready_timeout, help="seconds to wait for the reward service (default: %(default)s)")
