@@ -28,7 +28,7 @@ from clients.rl.l1_flow_reward import RawMusicPolicy
 from clients.rl.local_reward import reward_scorer
 from clients.rl.media import MediaError, marked, plot_speed, write_gif, write_video
 from clients.rl.model_identity import model_mismatch
-from clients.rl.rollouts import DanceError, find_run_config, load_policy, perform, run_folder
+from clients.rl.rollouts import DanceError, find_run_config, load_policy, perform, policy_file, run_folder
 from dance.music import MusicError, music_features
 from flowdance_client import ServiceError
 
@@ -62,15 +62,12 @@ def default_out(policy: Path, audio: Path) -> Path:
 
 def dance(config: DanceConfig) -> dict[str, Any]:
     """Perform, then write the video, plot, metrics and config into ``config.out``; returns the metrics."""
-    policy_path = Path(config.policy)
     # A typo is said at once, not after waiting (up to --ready-timeout) for the reward service.
-    # SB3 loads "model" as "model.zip".
-    if not (policy_path.is_file() or Path(f"{policy_path}.zip").is_file()):
-        raise DanceError(f"--policy {policy_path}: there is no such file (a model zip written by python -m clients.rl.train)")
+    policy_path = policy_file(Path(config.policy))
+    if policy_path is None:
+        raise DanceError(f"--policy {config.policy}: there is no such file (a model zip written by python -m clients.rl.train)")
     if not Path(config.audio).is_file():
         raise DanceError(f"--audio {config.audio}: there is no such file")
-    if not policy_path.is_file():
-        policy_path = Path(f"{policy_path}.zip")
     run = find_run_config(policy_path)
     env_id = config.env or (run.env if run else None)
     if env_id is None:

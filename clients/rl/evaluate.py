@@ -46,7 +46,7 @@ from clients.rl.local_reward import reward_scorer
 from clients.rl.media import MediaError, cut_song, hstack_videos, labelled, marked, write_video
 from clients.rl.model_identity import model_mismatch
 from clients.rl.music_library import MusicLibraryError, audio_files, keep_split
-from clients.rl.rollouts import DanceError, Performance, find_run_config, load_policy, perform, run_folder
+from clients.rl.rollouts import DanceError, Performance, find_run_config, load_policy, perform, policy_file, run_folder
 from clients.rl.table import METHOD_LABELS, TableRow, dataset_rows, html_table, markdown_table, paper_rows, row, score_record
 from dance.data.real_music import RealMusicError, beats_file_for, read_beats_file
 from dance.data.store import ConfigMismatch, Store, StoreError, claim_config, save_json
@@ -161,8 +161,8 @@ def parse_policies(specs: Sequence[str]) -> list[Method]:
             raise EvaluateError(f"--policy {spec!r}: {name!r} is a built-in baseline and needs no checkpoint")
         checkpoint = Path(path.strip())
         # A checkpoint that is there but will not load is a row of the table; a path that names
-        # nothing is a typo, said before anything is danced. (SB3 loads "model" as "model.zip".)
-        if not (checkpoint.is_file() or Path(f"{checkpoint}.zip").is_file()):
+        # nothing is a typo, said before anything is danced.
+        if policy_file(checkpoint) is None:
             raise EvaluateError(f"--policy {spec!r}: there is no file {checkpoint}")
         methods.append(Method(name.strip(), checkpoint))
     return methods

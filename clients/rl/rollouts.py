@@ -193,6 +193,12 @@ def run_folder(policy: Path) -> Path | None:
     return next((folder for folder in (policy.parent, policy.parent.parent) if (folder / CONFIG_FILE).is_file()), None)
 
 
+def policy_file(policy: Path) -> Path | None:
+    """The zip SB3 loads for ``policy``: the file itself, or ``policy.zip`` as SB3 completes a name
+    without the suffix; None when neither is a file."""
+    return next((path for path in (policy, Path(f"{policy}.zip")) if path.is_file()), None)
+
+
 def find_run_config(policy: Path) -> TrainConfig | None:
     """The training ``config.yaml`` of the policy's run (`run_folder`), if any."""
     folder = run_folder(policy)
