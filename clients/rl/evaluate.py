@@ -159,11 +159,11 @@ def parse_policies(specs: Sequence[str]) -> list[Method]:
             raise EvaluateError(f"--policy takes METHOD=CKPT (e.g. rm=runs/cartpole/model.zip), got {spec!r}")
         if name.strip() in BUILTIN_METHODS:
             raise EvaluateError(f"--policy {spec!r}: {name!r} is a built-in baseline and needs no checkpoint")
-        checkpoint = Path(path.strip())
         # A checkpoint that is there but will not load is a row of the table; a path that names
         # nothing is a typo, said before anything is danced.
-        if policy_file(checkpoint) is None:
-            raise EvaluateError(f"--policy {spec!r}: there is no file {checkpoint}")
+        checkpoint = policy_file(Path(path.strip()))
+        if checkpoint is None:
+            raise EvaluateError(f"--policy {spec!r}: there is no file {path.strip()}")
         methods.append(Method(name.strip(), checkpoint))
     return methods
 

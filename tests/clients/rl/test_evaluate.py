@@ -11,7 +11,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from clients.rl import evaluate as evaluate_module
 from clients.rl import train
 from clients.rl.envs import make_dance_env
-from clients.rl.evaluate import EvaluateConfig, evaluate, main
+from clients.rl.evaluate import EvaluateConfig, evaluate, main, parse_policies
 from clients.rl.l1_flow_reward import make_l1_flow_wrapper
 from clients.rl.media import media_streams
 from clients.rl.music_library import MusicLibrary, audio_files
@@ -318,6 +318,13 @@ def test_ur5_table_reports_the_bpm_control_scored_on_joint_velocities(store, mus
         assert 0 <= r["penalised_steps"] <= r["frames"] - 1
         assert r["penalised_fraction"] == pytest.approx(r["penalised_steps"] / (r["frames"] - 1))
     assert 0.0 <= own["penalised_fraction"] <= 1.0 and "% of steps" in own["note"]
+
+
+def test_a_policy_named_without_zip_is_the_zip_sb3_loads(tmp_path):
+    (tmp_path / "model.zip").write_bytes(b"zip")
+    (method,) = parse_policies([f"rm={tmp_path / 'model'}"])
+    # load_policy opens exactly this path: "model" itself is no file.
+    assert (method.name, method.checkpoint) == ("rm", tmp_path / "model.zip")
 
 
 def test_a_checkpoint_trained_further_at_the_same_path_is_danced_again(tmp_path):
