@@ -88,19 +88,20 @@ def validation_songs(config: TrainConfig) -> list[Path] | None:
         raise MusicLibraryError(f"--validate-music: {exc}") from exc
 
 
-def load_library(config: TrainConfig, client: RewardScorer) -> MusicLibrary:
-    """Register the configured songs (the train split when the store says which those are)."""
-    return MusicLibrary.register(client, training_songs(config))
+def load_library(config: TrainConfig, client: RewardScorer, songs: list[Path] | None = None) -> MusicLibrary:
+    """Register the configured songs (the train split when the store says which those are);
+    ``songs``: `training_songs` already listed."""
+    return MusicLibrary.register(client, training_songs(config) if songs is None else songs)
 
 
-def load_validation_library(config: TrainConfig, client: RewardScorer, library: MusicLibrary) -> tuple[MusicLibrary, MusicLibrary]:
-    """The songs the validation rounds dance and the training songs less any of them.
+def load_validation_library(config: TrainConfig, client: RewardScorer, library: MusicLibrary, files: list[Path] | None) -> tuple[MusicLibrary, MusicLibrary]:
+    """The songs the validation rounds dance and the training songs less any of them; ``files``:
+    `validation_songs` (None when the rounds dance no --validate-music).
 
-    Without ``validate_music`` those are ``library`` itself (the rounds dance training songs);
-    with it, the held-out folder's songs, and a song in both folders (the same audio: the same
-    track id) is not trained on, so that the rounds measure songs the policy never heard.
+    Without those the rounds dance ``library`` itself (the training songs); with them, the
+    held-out folder's songs, and a song in both folders (the same audio: the same track id) is
+    not trained on, so that the rounds measure songs the policy never heard.
     """
-    files = validation_songs(config)
     if files is None:
         if config.validate_music:
             tqdm.write("note: --validate-music has no effect: this run has no validation rounds")
@@ -315,8 +316,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         raise TrainError(f"nothing to resume: no checkpoints in {out / 'checkpoints'}")
     torch.set_num_threads(config.torch_threads)
     # A mistyped music folder fails now, not after waiting for the services to come up.
-    training_songs(config)
-    validation_songs(config)
+    songs, held_out = training_songs(config), validation_songs(config)
     client, flow = connect(config)
     venv = None
     try:
@@ -325,8 +325,8 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         if problem:
             raise TrainError(problem)
         record_model(out, model_info, config.reward_model or config.reward_url)
-        library = load_library(config, client)
-        validation_library, library = load_validation_library(config, client, library)
+        library = load_library(config, client, songs)
+        validation_library, library = load_validation_library(config, client, library, held_out)
         venv = make_vec_env(config, library, client, flow)
         algo = algorithm_for(config, venv.action_space)
         if checkpoint is not None:

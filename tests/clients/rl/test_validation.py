@@ -110,7 +110,7 @@ def test_held_out_validation_songs_are_danced_and_never_trained_on(model_dir, mu
     synth_track(held_out / "mHO2.wav", 120.0, "HO", 6.0, seed=3)
     config = TrainConfig(music=str(music_dir), store=str(tmp_path / "no-store"), validate_music=str(held_out), validate_every=256)
     with LocalRewardModel(model_dir) as client:
-        validation, training = train.load_validation_library(config, client, train.load_library(config, client))
+        validation, training = train.load_validation_library(config, client, train.load_library(config, client), train.validation_songs(config))
         assert sorted(t.path.name for t in validation.tracks.values()) == ["copy-of-mBR0.wav", "mHO2.wav"]
         assert [t.path.name for t in training.tracks.values()] == ["mPO1.wav"]  # mBR0 is held out by its content
         assert [track_id for track_id, _ in training.episodes()] == list(training.tracks)
@@ -128,9 +128,9 @@ def test_held_out_validation_songs_are_danced_and_never_trained_on(model_dir, mu
         shutil.copy(music_dir / "mPO1.wav", lone / "mPO1.wav")
         only_po = TrainConfig(music=str(lone), store=str(tmp_path / "no-store"), validate_music=str(music_dir), validate_every=256)
         with pytest.raises(train.TrainError, match="none is left to train on"):
-            train.load_validation_library(only_po, client, train.load_library(only_po, client))
+            train.load_validation_library(only_po, client, train.load_library(only_po, client), train.validation_songs(only_po))
         # Without validation rounds the folder changes nothing: every song is trained on.
         no_rounds = TrainConfig(music=str(music_dir), store=str(tmp_path / "no-store"), validate_music=str(held_out))
         library = train.load_library(no_rounds, client)
-        assert train.load_validation_library(no_rounds, client, library) == (library, library)
+        assert train.load_validation_library(no_rounds, client, library, train.validation_songs(no_rounds)) == (library, library)
     assert train.main([*args[:-4], "--validate-music", str(tmp_path / "missing"), "--total-steps", "256", "--out", str(tmp_path / "r2")]) == 1
