@@ -297,10 +297,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m clients.demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=DemoConfig.out, help="folder everything is written to (default: %(default)s)")
     parser.add_argument("--tiny", action="store_true", help="smallest sizes that exercise every stage (a smoke test)")
+    tiny = DemoConfig.tiny(Path())
     for field, what in OVERRIDES.items():
         default = getattr(DemoConfig, field)
         # default=None, so that only what was given overrides --tiny's sizes; the help says the full run's.
-        parser.add_argument(f"--{field.replace('_', '-')}", type=type(default), default=None, help=f"{what} (default: {default}; --tiny: {getattr(DemoConfig.tiny(Path()), field)})")
+        parser.add_argument(f"--{field.replace('_', '-')}", type=type(default), default=None, help=f"{what} (default: {default}; --tiny: {getattr(tiny, field)})")
     args = parser.parse_args(argv)
     config = DemoConfig.tiny(args.out) if args.tiny else DemoConfig(out=args.out)
     overrides = {f: getattr(args, f) for f in OVERRIDES if getattr(args, f) is not None}

@@ -243,7 +243,7 @@ def build(songs: Path, out: Path, start: float, seconds: float, align: str, max_
     names = [slug(r.name) for r in references]
     if len(set(names)) != len(names):
         shared = sorted({n for n in names if names.count(n) > 1})
-        sources = [r.source for r in references if slug(r.name) in shared]
+        sources = [r.source for r, name in zip(references, names) if name in shared]
         raise RealMusicError(f"songs {sources} would all be written as {shared}: rename one (its song.ini name or its file)")
     out.mkdir(parents=True, exist_ok=True)
     excerpts = []
