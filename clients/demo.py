@@ -225,9 +225,11 @@ class Pipeline:
         self.stage("reward-train", ["dance.reward.train", "--data", str(store), "--config", "small",
                                     "--out", str(reward_run), "--steps", str(c.reward_steps),
                                     "--batch-size", str(c.reward_batch), "--seed", str(c.seed),
-                                    # One torch thread: with two, a step took 3.5 s instead of 0.25 s
-                                    # as soon as anything else ran on the 2 cores.
-                                    "--threads", "1"],
+                                    # Two torch threads whose OpenMP waits are passive (see `dance`):
+                                    # 0.6x one thread's time on 2 idle cores, and no slower than one
+                                    # when something else runs. Spinning, they took 3.5 s a step
+                                    # instead of 0.25 s beside other work.
+                                    "--threads", "2"],
                    [reward_run / "last.pt"])
         self.stage("reward-export", ["dance.reward.export", "--checkpoint", str(reward_run / "last.pt"),
                                      "--out", str(models)],
