@@ -18,7 +18,10 @@ With ``--services`` the same training also runs through a reward service started
 does, and over POST /streams), waiting for each reward and overlapped.
 
 The report also gives the flow encoder's own in-process rate at batch 8 on one thread: machines
-of one kind differ by up to 3x, and that figure says which one a report came from.
+of one kind differ by up to 3x, and that figure says which one a report came from. And it gives
+the CPU that the reward alone costs an env step (DIS, the flow encoder, the cosine), and so the
+most env steps/s the cores could train at if nothing else ran; the last column is each rate
+over that bound.
 """
 
 from __future__ import annotations
@@ -121,8 +124,9 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
         model = ensure_model(Path(config.model_dir) if config.model_dir else None, folder)
         music = folder / "music"
         music.mkdir()
-        write_song(music, seconds=20.0)
+        song = write_song(music, seconds=20.0)
         reference = reference_line(model)
+        reward_ms = reward_ms_per_env_step(model, song, config)
         # A list: a variant given twice is run and shown twice.
         rates: list[tuple[tuple[int, int | str, bool, int], tuple[int, ...], float]] = []
         for net_arch in config.net_archs:
@@ -144,12 +148,52 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
     torch.set_num_threads(threads_before)
     base = rates[0][2]
     cores = usable_cores()
-    rows = [(t, u or f"{cores} (default)", r, "overlapped" if o else "waited for", _arch_name(arch), fmt(rate), fmt(rate / base, 2))
+    bound = cores * 1000.0 * config.n_envs / reward_ms  # env steps/s: reward_ms is a vectorised step's
+    reward_line = (f"The reward alone, scored in this process as `--reward-threads 1` scores it (DIS on {config.n_envs} pairs of {config.frame_size} px CartPole frames, "
+                   f"the flow encoder at batch {config.n_envs}, the cosine): {reward_ms / config.n_envs:.2f} ms of CPU an env step. With the "
+                   f"{cores} cores doing nothing else, training could make at most {fmt(bound)} env steps/s: the simulators, their drawing, the "
+                   "policy and PPO's update come on top.\n")
+    rows = [(t, u or f"{cores} (default)", r, "overlapped" if o else "waited for", _arch_name(arch), fmt(rate), fmt(rate / base, 2), fmt(rate / bound, 2))
             for (t, r, o, u), arch, rate in rates]
     first = config.variants[0]
     table = markdown_table(["torch threads", "update threads", "reward threads", "each step's reward", "policy MLP", "env steps/s",
-                            f"vs {_variant_name(first)}, {_arch_name(config.net_archs[0])}"], rows)
-    write_report("\n".join([report_header("CartPole PPO training speed, in-process reward, the demo's flags", command, config, machine), reference, table]), out, config, machine, command)
+                            f"vs {_variant_name(first)}, {_arch_name(config.net_archs[0])}", "vs the reward alone's bound"], rows)
+    write_report("\n".join([report_header("CartPole PPO training speed, in-process reward, the demo's flags", command, config, machine), reference, reward_line, table]),
+                 out, config, machine, command)
+
+
+def reward_ms_per_env_step(model: Path, song: Path, config: TrainStepsConfig) -> float:
+    """CPU milliseconds of one vectorised step's reward (``config.n_envs`` envs) scored in this
+    process with one thread per stage, as `--reward-model` with `--reward-threads 1` scores it: DIS flow of CartPole frame pairs, the
+    flow encoder and the cosine with the song's z^m. The 2 cores' CPU over this is a ceiling on
+    the in-process training rate that no overlap can lift."""
+    import numpy as np
+
+    from bench.common import WindowTiming, in_process_rate
+    from clients.rl.envs.cartpole import draw_cartpole
+    from clients.rl.local_reward import LocalRewardModel
+
+    size, n = config.frame_size, config.n_envs
+    # A cart nudged 0.02 m and its pole 0.01 rad between the two frames: the motion a step makes.
+    positions = np.linspace(-1.0, 1.0, n)
+    frames = np.stack([[draw_cartpole(x, 0.1, 0.5, size, size), draw_cartpole(x + 0.02, 0.11, 0.5, size, size)] for x in positions])
+    scorer = LocalRewardModel(model, threads=1)
+    track = scorer.register_track(song)
+    track_frames = np.arange(n) + 30
+
+    calls = 0
+
+    def work() -> int:
+        nonlocal calls
+        scorer.reward(frames=frames, track_ids=[track.track_id] * n, track_frames=track_frames)
+        calls += 1
+        return 1
+
+    # The process's CPU, not wall time: on shared cores a step waits for CPU it does not use, and
+    # OpenCV may spread one DIS call over more than one thread.
+    started_cpu = time.process_time()
+    in_process_rate(work, WindowTiming())
+    return 1000.0 * (time.process_time() - started_cpu) / calls
 
 
 def _arch_name(net_arch: tuple[int, ...]) -> str:

@@ -226,9 +226,8 @@ class Pipeline:
                                     "--out", str(reward_run), "--steps", str(c.reward_steps),
                                     "--batch-size", str(c.reward_batch), "--seed", str(c.seed),
                                     # Two torch threads whose OpenMP waits are passive (see `dance`):
-                                    # 0.6x one thread's time on 2 idle cores, and no slower than one
-                                    # when something else runs. Spinning, they took 3.5 s a step
-                                    # instead of 0.25 s beside other work.
+                                    # 0.6-0.95x one thread's time on 2 idle cores, and no slower than
+                                    # one beside other work, where spinning ones took twice as long.
                                     "--threads", "2"],
                    [reward_run / "last.pt"])
         self.stage("reward-export", ["dance.reward.export", "--checkpoint", str(reward_run / "last.pt"),

@@ -19,7 +19,7 @@ import pytest
 from bench.common import MetricsSnapshot, WindowTiming, agree, batcher_split, markdown_table, windows_until_stable
 
 REPO = Path(__file__).resolve().parents[2]
-BENCHES = ("bench.reward_load", "bench.flow", "bench.env_steps", "bench.train_steps", "bench.ray_serve")
+BENCHES = ("bench.reward_load", "bench.flow", "bench.env_steps", "bench.train_steps", "bench.reward_train", "bench.ray_serve")
 
 
 def _run(module: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -150,6 +150,8 @@ def test_help_documents_every_flag(module):
     ("bench.train_steps", ["--variants", "1x1o/0"], "--variants"),
     ("bench.train_steps", ["--rollouts", "1"], "--rollouts"),
     ("bench.train_steps", ["--net-archs", "64x0"], "--net-archs"),
+    ("bench.reward_train", ["--variants", "2x"], "--variants"),
+    ("bench.reward_train", ["--steps", "0"], "--steps"),
     ("bench.ray_serve", ["--replicas", "0"], "--replicas"),
     ("bench.ray_serve", ["--ingress", "nginx"], "--ingress"),
 ])
@@ -291,7 +293,39 @@ def test_train_steps_quick(model_dir, tmp_path):
     base = _positive(rows[0]["env steps/s"])
     for row in rows:
         assert float(row[f"vs torch 1 / update 1 / reward 1 / waited for, {default}"]) == pytest.approx(_positive(row["env steps/s"]) / base, abs=0.01)
-    assert "flows/s (the machine's reference figure)" in (tmp_path / "train_steps.md").read_text()
+    text = (tmp_path / "train_steps.md").read_text()
+    reference = float(re.search(r"one thread: (\d+) flows/s \(the machine's reference figure\)", text).group(1))
+    per_env_step_ms, bound = (float(v) for v in re.search(r"([\d.]+) ms of CPU an env step\. .* at most ([\d.]+) env steps/s", text).groups())
+    # Each core's 1,000 ms a second over the CPU milliseconds of one env step's reward.
+    assert bound == pytest.approx(usable_cores() * 1000 / per_env_step_ms, rel=0.02)
+    # A second method: the flow encoder alone, at batch 8 (the reference), costs less a flow than
+    # it does at batch 2, and DIS and the cosine come on top.
+    assert per_env_step_ms > 1000 / reference
+    for row in rows:
+        assert float(row["vs the reward alone's bound"]) == pytest.approx(_positive(row["env steps/s"]) / bound, abs=0.01)
+
+
+def test_reward_train_quick(tmp_path):
+    from dance.data import extract, synth
+
+    corpus, store = tmp_path / "corpus", tmp_path / "store"
+    assert synth.main(["--out", str(corpus), "--songs", "4", "--dancers", "1", "--seconds", "4", "--size", "64"]) == 0
+    assert extract.main(["--corpus", str(corpus), "--out", str(store), "--test-fraction", "0.25"]) == 0
+    (rows,), record = _quick("bench.reward_train", None, tmp_path / "reward_train.md", "--data", str(store), "--beside-busy")
+    assert [(r["variant"], r["OpenMP wait"], r["beside"]) for r in rows] == [
+        (v, wait, beside) for beside in ("none", "a busy core") for v, wait in (("1", "passive"), ("2", "passive"), ("2s", "spin (OpenMP's default)"))]
+    base = _positive(rows[0]["ms a step (median of rounds)"])
+    for row in rows:
+        step_ms = _positive(row["ms a step (median of rounds)"])
+        assert float(row["pairs/s"]) == pytest.approx(16 / (step_ms / 1000), rel=0.01)
+        assert float(row["time vs 1 alone"]) == pytest.approx(step_ms / base, abs=0.01)
+    assert record["config"]["batch_size"] == 16
+
+
+def test_reward_train_names_a_missing_store(tmp_path):
+    done = _run("bench.reward_train", "--quick", "--data", str(tmp_path / "nothing"), timeout=120)
+    assert done.returncode == 1
+    assert "no store at" in done.stderr and "make demo" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_overload_client_reads_the_status_and_retry_after_of_a_real_answer():
