@@ -148,9 +148,9 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
     torch.set_num_threads(threads_before)
     base = rates[0][2]
     cores = usable_cores()
-    bound = cores * 1000.0 * config.n_envs / reward_ms  # env steps/s: reward_ms is a vectorised step's
+    bound = cores * 1000.0 / reward_ms
     reward_line = (f"The reward alone, scored in this process as `--reward-threads 1` scores it (DIS on {config.n_envs} pairs of {config.frame_size} px CartPole frames, "
-                   f"the flow encoder at batch {config.n_envs}, the cosine): {reward_ms / config.n_envs:.2f} ms of CPU an env step. With the "
+                   f"the flow encoder at batch {config.n_envs}, the cosine): {reward_ms:.2f} ms of CPU an env step. With the "
                    f"{cores} cores doing nothing else, training could make at most {fmt(bound)} env steps/s: the simulators, their drawing, the "
                    "policy and PPO's update come on top.\n")
     rows = [(t, u or f"{cores} (default)", r, "overlapped" if o else "waited for", _arch_name(arch), fmt(rate), fmt(rate / base, 2), fmt(rate / bound, 2))
@@ -163,10 +163,11 @@ def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
 
 
 def reward_ms_per_env_step(model: Path, song: Path, config: TrainStepsConfig) -> float:
-    """CPU milliseconds of one vectorised step's reward (``config.n_envs`` envs) scored in this
-    process with one thread per stage, as `--reward-model` with `--reward-threads 1` scores it: DIS flow of CartPole frame pairs, the
-    flow encoder and the cosine with the song's z^m. The 2 cores' CPU over this is a ceiling on
-    the in-process training rate that no overlap can lift."""
+    """CPU milliseconds of one env step's reward, scored in this process for ``config.n_envs``
+    envs at once with one thread per stage, as `--reward-model` with `--reward-threads 1` scores
+    it: DIS flow of CartPole frame pairs, the flow encoder and the cosine with the song's z^m.
+    The cores' CPU over this is a ceiling on the in-process training rate that no overlap can
+    lift."""
     import numpy as np
 
     from bench.common import WindowTiming, in_process_rate
@@ -193,7 +194,7 @@ def reward_ms_per_env_step(model: Path, song: Path, config: TrainStepsConfig) ->
     # OpenCV may spread one DIS call over more than one thread.
     started_cpu = time.process_time()
     in_process_rate(work, WindowTiming())
-    return 1000.0 * (time.process_time() - started_cpu) / calls
+    return 1000.0 * (time.process_time() - started_cpu) / (calls * n)
 
 
 def _arch_name(net_arch: tuple[int, ...]) -> str:
