@@ -115,7 +115,7 @@ def timed_training(config: TrainStepsConfig, music: Path, model: Path, out: Path
 def run(config: TrainStepsConfig, out: Path | None, command: str) -> None:
     import torch
 
-    from clients.rl.train import usable_cores
+    from dance import usable_cores
 
     machine = machine_info()
     threads_before = torch.get_num_threads()

@@ -9,3 +9,13 @@ import os
 # sittings the same day. OpenMP reads the variable when torch loads, so it is set here, before
 # any module of the package imports torch; a value the user set is kept.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may use: ``OMP_NUM_THREADS`` where set (Ray sets it to the CPUs
+    it reserved for a task, so several trainers on one node do not each take every core), else the
+    cores it may run on."""
+    omp = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if omp.isdigit() and int(omp) > 0:
+        return int(omp)
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import os
 import re
 import signal
 import sys
@@ -44,6 +43,7 @@ from clients.rl.model_identity import model_mismatch, record_model
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_wrapper import DanceRewardVecEnv
 from clients.rl.validation import ValidationCallback, validation_tracks
+from dance import usable_cores
 from dance.data.store import StoreError
 from flowdance_client import FlowClient, RewardScorer, ServiceError
 
@@ -208,16 +208,6 @@ class UpdateThreads(BaseCallback):
 
     def _on_step(self) -> bool:
         return True
-
-
-def usable_cores() -> int:
-    """The CPU cores this process may use: ``OMP_NUM_THREADS`` where set (Ray sets it to the CPUs
-    it reserved for a task, so several trainers on one node do not each take every core), else the
-    cores it may run on."""
-    omp = os.environ.get("OMP_NUM_THREADS", "").strip()
-    if omp.isdigit() and int(omp) > 0:
-        return int(omp)
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def update_threads(config: TrainConfig) -> int:

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from dance import usable_cores
 from dance.data.aist import AistEntry, AistError, AistWarning, build_index, split_by_music
 from dance.data.store import MANIFEST, StoreError, claim_config, remove_partial_files, save_json, save_npy
 from dance.flow import FlowBackend, FlowError, get_backend
@@ -45,6 +46,7 @@ class ExtractConfig:
     short_side: int = 64
     flow_side: int | None = None  # shrink frames to this short side before the flow (None: as decoded)
     chunk: int = 64  # frame pairs per backend call
+    threads: int = 0  # DIS frame pairs of a call computed at once (0: every usable core); the flows are the same
     test_fraction: float = 0.2
     seed: int = 0
     situation: str = "sBM"
@@ -63,7 +65,7 @@ class ExtractConfig:
 
 
 # Settings that change how a run goes, not what it writes: a rerun may change them.
-RUN_ONLY_FIELDS = ("chunk", "device", "strict")
+RUN_ONLY_FIELDS = ("chunk", "threads", "device", "strict")
 
 
 class VideoError(ValueError):
@@ -169,7 +171,9 @@ def extract(config: ExtractConfig, out: Path, progress: bool = True) -> dict:
         raise StoreError(f"no {config.situation}/{config.camera} videos with music in {config.corpus}")
     train, test = split_by_music(entries, config.test_fraction, config.seed)
     split = {e.music_id: "train" for e in train} | {e.music_id: "test" for e in test}
-    backend = get_backend(config.backend, **config.backend_options())
+    # Threads change how fast, not what: they stay out of backend_options, which the manifest records.
+    threads = {"threads": config.threads or usable_cores()} if config.backend == "dis" else {}
+    backend = get_backend(config.backend, **config.backend_options(), **threads)
     claim_config(out / CONFIG_FILE, config, RUN_ONLY_FIELDS)
     remove_partial_files(out)
 
@@ -268,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--short-side", type=int, default=d.short_side, help="stored flow's shorter side in pixels (default: %(default)s)")
     parser.add_argument("--flow-side", type=int, default=None, help="compute flow on frames shrunk to this short side (default: the video's own size; e.g. 256 for full-HD AIST videos)")
     parser.add_argument("--chunk", type=int, default=d.chunk, help="frame pairs per flow call (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=d.threads, help="DIS: frame pairs computed at once on this many threads; the flows are the same (default: 0, every usable core)")
     parser.add_argument("--test-fraction", type=float, default=d.test_fraction, help="fraction of music ids held out as test songs (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of the train/test split (default: %(default)s)")
     parser.add_argument("--situation", default=d.situation, help="AIST situation to select (default: %(default)s)")
@@ -276,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     usage = [
         f"--test-fraction (test_fraction) must be in [0, 1), got {args.test_fraction}" if not 0 <= args.test_fraction < 1 else "",
+        f"--threads must be >= 0 (0: every usable core), got {args.threads}" if args.threads < 0 else "",
         "--backend raft needs weights: give --raft-weights PATH (a state-dict file)" if args.backend == "raft" and not args.raft_weights else "",
     ]
     if any(usage):
@@ -284,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     config = ExtractConfig(
         corpus=str(args.corpus.resolve()), backend=args.backend, dis_preset=args.preset, dis_finest_scale=args.dis_finest_scale, raft_model=args.raft_model,
         raft_weights=args.raft_weights, raft_updates=args.raft_updates, device=args.device,
-        short_side=args.short_side, flow_side=args.flow_side, chunk=args.chunk, test_fraction=args.test_fraction, seed=args.seed,
+        short_side=args.short_side, flow_side=args.flow_side, chunk=args.chunk, threads=args.threads, test_fraction=args.test_fraction, seed=args.seed,
         situation=args.situation, camera=args.camera, strict=args.strict,
     )  # fmt: skip
     try:

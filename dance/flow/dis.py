@@ -29,13 +29,18 @@ class DISBackend:
         """``finest_scale``: the pyramid level DIS stops at (None: the preset's; medium stops at 1,
         half resolution). 0 follows thin limbs in small frames far better, at ~3x the time.
         ``threads``: pairs of one call computed on this many threads at once (OpenCV releases the
-        GIL; its own parallelism gains little on frames this small); the flows are the same."""
+        GIL); the flows are the same. Creating a backend turns OpenCV's own threads off."""
         if preset not in PRESETS:
             raise FlowError(f"unknown DIS preset {preset!r}; choose one of {', '.join(PRESETS)}")
         if finest_scale is not None and not 0 <= finest_scale <= 4:
             raise FlowError(f"DIS finest_scale must be 0..4, got {finest_scale}")
         if threads < 1:
             raise FlowError(f"DIS threads must be >= 1, got {threads}")
+        # OpenCV spreads each DIS call over its own thread pool: on 64 px frames that spent 1.7-2.2
+        # ms of CPU a pair against 0.9-1.2 ms on one thread, for the same flows bit for bit, and
+        # CartPole trained 1.1-1.16x faster in-process without it (bench.train_steps, 2 cores).
+        # Pairs run in parallel on ``threads`` instead. The setting is OpenCV's, for the process.
+        cv2.setNumThreads(1)
         self.preset = preset
         self.threads = threads
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="dis") if threads > 1 else None

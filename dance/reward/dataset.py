@@ -105,9 +105,13 @@ class PairSource:
 
     def flow_batch(self, clip_index: np.ndarray, frames: np.ndarray) -> np.ndarray:
         """Flows ``(N, 2, H, W)`` float32 of clips ``clip_index (N,)`` at ``frames (N,)``."""
-        return np.stack(
-            [np.asarray(self._flows[self.clips[c].video_id][t], dtype=np.float32) for c, t in zip(clip_index, frames)]
-        )
+        clip_index, frames = np.asarray(clip_index), np.asarray(frames)
+        flow = np.empty((len(frames), *self.flow_shape), np.float32)
+        # One read per clip (a batch holds a few clips at many times), not one per row.
+        for clip in np.unique(clip_index):
+            rows = clip_index == clip
+            flow[rows] = self._flows[self.clips[int(clip)].video_id][frames[rows]]
+        return flow
 
     def pairs(self, clip_index: np.ndarray, frames: np.ndarray, w: int, rates: np.ndarray | None = None) -> PairBatch:
         """Aligned pairs for clips ``clip_index (N,)`` at ``frames (N,)``. With ``rates (N,)``, each

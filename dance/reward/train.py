@@ -67,6 +67,9 @@ class Trainer:
             model = build_model(config.model)
             model.music_encoder.set_feature_stats(*music_stats([song.features for song in source.music]))
         self.model = model.to(device).train()
+        # The flow encoder's convolutions train 1.1-1.2x faster on channels-last tensors on CPU
+        # (bench.reward_train); the exported graphs and checkpoints do not depend on the layout.
+        self.model.flow_encoder.to(memory_format=torch.channels_last)
         self.optimizer = make_optimizer(self.model, config.train)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda step: lr_factor(step, self.config.train))
         self.amp = device.type == "cuda"
@@ -78,7 +81,8 @@ class Trainer:
         """One optimisation step; returns the loss."""
         train, m = self.config.train, self.config.model
         batch = self.source.sample(self.rng, train.batch_size, train.times_per_clip, m.window, train.tempo_stretch)
-        flow = random_crop_flow(batch.flow, m.input_size, self.rng, train.crop_min, train.crop_max).to(self.device)
+        flow = random_crop_flow(batch.flow, m.input_size, self.rng, train.crop_min, train.crop_max)
+        flow = flow.to(self.device, memory_format=torch.channels_last)
         if train.timbre_dropout:
             self._drop_timbre(batch.music)
         music = torch.from_numpy(batch.music).to(self.device)

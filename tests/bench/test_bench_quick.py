@@ -282,7 +282,7 @@ def test_env_steps_quick(model_dir, tmp_path):
 def test_train_steps_quick(model_dir, tmp_path):
     (rows,), record = _quick("bench.train_steps", model_dir, tmp_path / "train_steps.md", "--services", "--net-archs", "default,16x16")
     socket, http, waited, overlapped = "the reward service (/streams/ws)", "the reward service (POST /streams)", "waited for", "overlapped"
-    from clients.rl.train import usable_cores
+    from dance import usable_cores
 
     cores = f"{usable_cores()} (default)"
     variants = [("1", "1", "1", waited), ("1", "1", "1", overlapped), ("1", cores, "1", waited), ("1", cores, "1", overlapped), ("1", cores, "2", overlapped)]

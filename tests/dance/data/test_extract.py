@@ -162,11 +162,28 @@ def test_killed_extraction_resumes_to_a_complete_store(tiny_corpus, tmp_path):
     assert not list(out.rglob(".*"))
 
 
+def test_flow_threads_change_nothing_that_is_stored(tiny_corpus, tmp_path):
+    """--threads spreads a call's pairs over DIS objects on several threads: the store must be the
+    same bit for bit, and a store may be finished with another thread count (it is run-only)."""
+    _small_corpus(tiny_corpus, tmp_path / "c", 2)
+    stores = {}
+    for threads in ("1", "3"):
+        out = tmp_path / f"s{threads}"
+        assert main(["--corpus", str(tmp_path / "c"), "--out", str(out), "--short-side", "32", "--chunk", "16", "--threads", threads]) == 0
+        stores[threads] = out
+    one, three = (Store(stores[t]) for t in ("1", "3"))
+    assert one.manifest["backend_options"] == three.manifest["backend_options"] == {"preset": "medium"}
+    for v in one.videos():
+        assert np.array_equal(one.flows(v["video_id"]), three.flows(v["video_id"]))
+    (stores["1"] / "manifest.json").unlink()  # unfinished: a rerun with 2 threads may finish it
+    assert main(["--corpus", str(tmp_path / "c"), "--out", str(stores["1"]), "--short-side", "32", "--threads", "2"]) == 0
+
+
 def test_cli_help_and_errors(tiny_corpus, tiny_store, tmp_path, capsys):
     helped = subprocess.run([sys.executable, "-m", "dance.data.extract", "--help"], capture_output=True, text=True)
     assert helped.returncode == 0
     for flag in ("--corpus", "--out", "--backend", "--preset", "--dis-finest-scale", "--raft-model", "--raft-weights", "--raft-updates",
-                 "--device", "--short-side", "--chunk", "--test-fraction", "--seed", "--situation", "--camera",
+                 "--device", "--short-side", "--chunk", "--threads", "--test-fraction", "--seed", "--situation", "--camera",
                  "--strict"):  # fmt: skip
         assert flag in helped.stdout
     # 2: the command line is wrong whatever is on disk; 1: the work failed on what it found.
@@ -175,6 +192,7 @@ def test_cli_help_and_errors(tiny_corpus, tiny_store, tmp_path, capsys):
         (["--corpus", str(tiny_corpus), "--backend", "raft"], "needs weights", 2),
         (["--corpus", str(tiny_corpus), "--out", str(tiny_store), "--short-side", "32"], "other settings", 1),
         (["--corpus", str(tiny_corpus), "--test-fraction", "1.5"], "test_fraction", 2),
+        (["--corpus", str(tiny_corpus), "--threads", "-1"], "--threads must be >= 0", 2),
     ]:
         code = main(["--out", str(tmp_path / "s"), *args])
         assert code == status and message in capsys.readouterr().err

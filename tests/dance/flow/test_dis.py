@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -159,3 +160,20 @@ def test_pairs_on_several_threads_give_the_same_flows_as_on_one():
         np.testing.assert_array_equal(three.estimate(base, moved), one.estimate(base, moved))
     with pytest.raises(FlowError, match="threads must be >= 1"):
         get_backend("dis", threads=0)
+
+
+def test_the_backend_turns_opencvs_own_threads_off_without_changing_a_flow():
+    """OpenCV's thread pool costs twice the CPU of one thread on small frames; the backend turns it
+    off. The flows must be what DIS gives with OpenCV's pool on (4 threads), bit for bit."""
+    rng = np.random.default_rng(9)
+    frames = (rng.random((3, 96, 128, 3)) * 255).astype(np.uint8)
+    moved = np.roll(frames, (2, -1), axis=(1, 2))
+    cv2.setNumThreads(4)
+    pooled = np.stack([
+        cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        .calc(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cv2.cvtColor(b, cv2.COLOR_RGB2GRAY), None).transpose(2, 0, 1)
+        for a, b in zip(frames, moved)
+    ])  # fmt: skip
+    backend = get_backend("dis")
+    assert cv2.getNumThreads() == 1
+    np.testing.assert_array_equal(backend.estimate(frames, moved), pooled)
