@@ -5,7 +5,8 @@
     python -m bench.reward_train --quick
 
 Each variant trains the `small` config on the store (`make demo`'s by default) for ``--steps``
-optimisation steps after ``--warmup`` steps, in a fresh process: OpenMP reads its wait policy
+optimisation steps after ``--warmup`` steps, in a fresh process, and times each step in two
+parts: drawing the batch (pairs read, cropped, music windows cut) and the model's update. Fresh: OpenMP reads its wait policy
 once, when torch loads. A variant is a thread count (`--threads`), with ``s`` after those whose
 idle OpenMP threads spin as OpenMP does when ``OMP_WAIT_POLICY`` is unset (torch loaded before
 `dance`, which sets it to PASSIVE otherwise). The variants run in turn, round after round, so that
@@ -46,12 +47,15 @@ config = load_config("small").with_train(batch_size=settings["batch_size"])
 trainer = Trainer(config, PairSource(open_store(settings["data"], FEATURE_VERSION), "train"), torch.device("cpu"))
 for _ in range(settings["warmup"]):
     trainer.step()
-seconds = []
+parts = {"batch": [], "update": []}
 for _ in range(settings["steps"]):
     started = time.perf_counter()
-    trainer.step()
-    seconds.append(time.perf_counter() - started)
-print(json.dumps(seconds))
+    batch = trainer.next_batch()
+    drawn = time.perf_counter()
+    trainer.update(batch)
+    parts["batch"].append(drawn - started)
+    parts["update"].append(time.perf_counter() - drawn)
+print(json.dumps(parts))
 """
 
 
@@ -75,8 +79,10 @@ def variant_name(variant: tuple[int, bool]) -> str:
     return f"{threads}{'s' if spin else ''}"
 
 
-def step_seconds(config: RewardTrainConfig, variant: tuple[int, bool]) -> list[float]:
-    """Seconds of each timed step of one variant, in a fresh process."""
+def step_seconds(config: RewardTrainConfig, variant: tuple[int, bool]) -> dict[str, list[float]]:
+    """Seconds of each timed step of one variant, in a fresh process, in two parts: ``batch``
+    (`Trainer.next_batch`: pairs drawn, cropped, timbre dropout) and ``update`` (`Trainer.update`:
+    forward, backward, optimizer)."""
     threads, spin = variant
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     if not spin:
@@ -107,8 +113,8 @@ def run(config: RewardTrainConfig, out: Path | None, command: str) -> None:
         raise BenchError(f"no store at {store} (no manifest.json): run `make demo` (or python -m dance.data.extract) first, or give --data")
     machine = machine_info()
     neighbours = ("none", "a busy core") if config.beside_busy else ("none",)
-    # (neighbour, variant) -> the median step of each round
-    medians: dict[tuple[str, tuple[int, bool]], list[float]] = {}
+    # (neighbour, variant) -> each round's median step, drawing of the batch and update
+    medians: dict[tuple[str, tuple[int, bool]], list[tuple[float, float, float]]] = {}
     for round_index in range(config.rounds):
         for neighbour in neighbours:
             for variant in config.variants:
@@ -118,15 +124,19 @@ def run(config: RewardTrainConfig, out: Path | None, command: str) -> None:
                 else:
                     with BusyCore():
                         seconds = step_seconds(config, variant)
-                medians.setdefault((neighbour, variant), []).append(statistics.median(seconds))
-    base = statistics.median(medians[("none", config.variants[0])])
+                steps = [b + u for b, u in zip(seconds["batch"], seconds["update"])]
+                medians.setdefault((neighbour, variant), []).append(
+                    (statistics.median(steps), statistics.median(seconds["batch"]), statistics.median(seconds["update"])))
+    base = statistics.median(r[0] for r in medians[("none", config.variants[0])])
     rows = []
     for (neighbour, variant), per_round in medians.items():
-        step = statistics.median(per_round)
+        step, batch, update = (statistics.median(r[k] for r in per_round) for k in range(3))
         threads, spin = variant
-        rows.append((variant_name(variant), threads, "spin (OpenMP's default)" if spin else "passive", neighbour, fmt(step * 1000), " / ".join(fmt(s * 1000) for s in per_round),
+        rows.append((variant_name(variant), threads, "spin (OpenMP's default)" if spin else "passive", neighbour, fmt(step * 1000),
+                     " / ".join(fmt(r[0] * 1000) for r in per_round), fmt(batch * 1000), fmt(update * 1000),
                      fmt(config.batch_size / step), fmt(step / base, 2)))
-    table = markdown_table(["variant", "torch threads", "OpenMP wait", "beside", "ms a step (median of rounds)", "each round's median", "pairs/s",
+    table = markdown_table(["variant", "torch threads", "OpenMP wait", "beside", "ms a step (median of rounds)", "each round's median",
+                            "of it: drawing the batch, ms", "forward, backward, update, ms", "pairs/s",
                             f"time vs {variant_name(config.variants[0])} alone"], rows)
     write_report("\n".join([report_header("Reward-model training step, `small` config, by torch threads and OpenMP wait policy", command, config, machine), table]),
                  out, config, machine, command)

@@ -18,6 +18,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,16 @@ def make_optimizer(model: RewardModel, train: RewardTrainConfig) -> torch.optim.
     return torch.optim.AdamW(groups, lr=train.lr)
 
 
+@dataclass
+class TrainBatch:
+    """One step's input on the CPU: ``flow (N, 2, S, S)`` cropped and resized, ``music (N, 2w+1, F)``
+    windows, ``ignore (N, N)`` bool, the pairs that share a music moment (not each other's negatives)."""
+
+    flow: torch.Tensor
+    music: torch.Tensor
+    ignore: torch.Tensor
+
+
 class Trainer:
     """Holds the model, optimizer, schedule and random state of one run; ``step()`` trains on one batch."""
 
@@ -78,17 +89,23 @@ class Trainer:
         self.step_count = 0
 
     def step(self) -> float:
-        """One optimisation step; returns the loss."""
+        """One optimisation step on a fresh batch; returns the loss."""
+        return self.update(self.next_batch())
+
+    def next_batch(self) -> TrainBatch:
+        """Draws the next training batch: pairs, crops, timbre dropout and the same-moment mask."""
         train, m = self.config.train, self.config.model
         batch = self.source.sample(self.rng, train.batch_size, train.times_per_clip, m.window, train.tempo_stretch)
         flow = random_crop_flow(batch.flow, m.input_size, self.rng, train.crop_min, train.crop_max)
-        flow = flow.to(self.device, memory_format=torch.channels_last)
         if train.timbre_dropout:
             self._drop_timbre(batch.music)
-        music = torch.from_numpy(batch.music).to(self.device)
-        ignore = same_moment_mask(
-            torch.from_numpy(batch.music_index), torch.from_numpy(batch.frames), train.same_moment_frames
-        ).to(self.device)
+        ignore = same_moment_mask(torch.from_numpy(batch.music_index), torch.from_numpy(batch.frames), train.same_moment_frames)
+        return TrainBatch(flow, torch.from_numpy(batch.music), ignore)
+
+    def update(self, batch: TrainBatch) -> float:
+        """One optimisation step on ``batch``; returns the loss."""
+        flow = batch.flow.to(self.device, memory_format=torch.channels_last)
+        music, ignore = batch.music.to(self.device), batch.ignore.to(self.device)
         with torch.autocast(self.device.type, dtype=torch.float16, enabled=self.amp):
             _, z_flow = self.model.encode_flow(flow)
             _, z_music = self.model.encode_music(music)
@@ -96,7 +113,7 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.unscale_(self.optimizer)
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), train.grad_clip)
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.train.grad_clip)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()

@@ -319,6 +319,9 @@ def test_reward_train_quick(tmp_path):
         step_ms = _positive(row["ms a step (median of rounds)"])
         assert float(row["pairs/s"]) == pytest.approx(16 / (step_ms / 1000), rel=0.01)
         assert float(row["time vs 1 alone"]) == pytest.approx(step_ms / base, abs=0.01)
+        # --quick times 2 steps in one round, whose median is their mean: the parts add up to it.
+        parts = _positive(row["of it: drawing the batch, ms"]) + _positive(row["forward, backward, update, ms"])
+        assert parts == pytest.approx(step_ms, rel=0.02, abs=0.15)
     assert record["config"]["batch_size"] == 16
 
 
