@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -49,17 +47,6 @@ def prepare_flow(flow: np.ndarray | torch.Tensor, size: int) -> np.ndarray:
         return _resize(_as_flow_tensor(flow), size).numpy()
 
 
-@functools.lru_cache(maxsize=512)
-def _resize_matrix(length: int, size: int) -> np.ndarray:
-    """``(size, length)`` float32: the linear map `_resize` applies along an axis of ``length`` samples.
-
-    Its (antialiased) bilinear resize is separable, and a resize to the same size is the identity,
-    so resizing an identity matrix along one axis gives the map itself."""
-    with torch.no_grad():
-        eye = torch.eye(length)[None, None]
-        return F.interpolate(eye, size=(size, length), mode="bilinear", align_corners=False, antialias=True)[0, 0].numpy()
-
-
 def random_crop_flow(
     flow: np.ndarray | torch.Tensor,
     size: int,
@@ -68,20 +55,14 @@ def random_crop_flow(
     crop_max: float = 1.0,
 ) -> torch.Tensor:
     """Training view: per sample, a random crop keeping ``crop_min..crop_max`` of each side (drawn
-    independently for height and width) at a random place, resized to ``(N, 2, size, size)``.
-
-    The same as cropping and `_resize`-ing each sample (to float rounding), done as one batched
-    product ``rows @ flow @ cols^T`` with each sample's crop folded into its resize matrices: 128
-    separate resizes took 7 % of a training step. The draws: ``(N, 2)`` crop sides (height, width),
-    then ``(N, 2)`` top-left corners."""
+    independently for height and width) at a random place, resized to ``(N, 2, size, size)``."""
     flow = _as_flow_tensor(flow)
-    n, _, height, width = flow.shape
-    sides = np.array([height, width])
-    crop = np.maximum(1, np.round(sides * rng.uniform(crop_min, crop_max, (n, 2)))).astype(np.int64)
-    corner = rng.integers(0, sides - crop + 1)
-    rows, cols = np.zeros((n, 1, size, height), np.float32), np.zeros((n, 1, size, width), np.float32)
-    for i, ((crop_h, crop_w), (top, left)) in enumerate(zip(crop.tolist(), corner.tolist())):
-        rows[i, 0, :, top : top + crop_h] = _resize_matrix(crop_h, size)
-        cols[i, 0, :, left : left + crop_w] = _resize_matrix(crop_w, size)
-    gain = torch.from_numpy((size / crop[:, ::-1]).astype(np.float32)).view(n, 2, 1, 1)  # x by width, y by height
-    return torch.from_numpy(rows) @ flow @ torch.from_numpy(cols).transpose(-1, -2) * gain
+    height, width = flow.shape[-2:]
+    views = []
+    for sample in flow:
+        crop_h = max(1, round(height * rng.uniform(crop_min, crop_max)))
+        crop_w = max(1, round(width * rng.uniform(crop_min, crop_max)))
+        top = int(rng.integers(0, height - crop_h + 1))
+        left = int(rng.integers(0, width - crop_w + 1))
+        views.append(_resize(sample[None, :, top : top + crop_h, left : left + crop_w], size))
+    return torch.cat(views)

@@ -78,9 +78,6 @@ class Trainer:
             model = build_model(config.model)
             model.music_encoder.set_feature_stats(*music_stats([song.features for song in source.music]))
         self.model = model.to(device).train()
-        # The flow encoder's convolutions train 1.1-1.2x faster on channels-last tensors on CPU
-        # (bench.reward_train); the exported graphs and checkpoints do not depend on the layout.
-        self.model.flow_encoder.to(memory_format=torch.channels_last)
         self.optimizer = make_optimizer(self.model, config.train)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda step: lr_factor(step, self.config.train))
         self.amp = device.type == "cuda"
@@ -104,7 +101,7 @@ class Trainer:
 
     def update(self, batch: TrainBatch) -> float:
         """One optimisation step on ``batch``; returns the loss."""
-        flow = batch.flow.to(self.device, memory_format=torch.channels_last)
+        flow = batch.flow.to(self.device)
         music, ignore = batch.music.to(self.device), batch.ignore.to(self.device)
         with torch.autocast(self.device.type, dtype=torch.float16, enabled=self.amp):
             _, z_flow = self.model.encode_flow(flow)

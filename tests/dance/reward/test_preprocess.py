@@ -58,18 +58,3 @@ def test_flow_at_the_model_size_skips_the_resize_with_the_same_bits():
         np.testing.assert_array_equal(out, flow.astype(np.float32))
     with pytest.raises(ValueError, match=r"\(N, 2, H, W\)"):
         prepare_flow(np.zeros((3, 3, 32, 32)), 32)
-
-
-@pytest.mark.parametrize("shape, size, crop_min", [((7, 2, 64, 64), 64, 0.7), ((5, 2, 40, 80), 16, 0.3), ((3, 2, 9, 5), 12, 0.5)])
-def test_batched_random_crop_matches_cropping_and_resizing_each_sample(shape, size, crop_min):
-    """Second method: the same crops (same draws from the same seed) cut out and resized one by one
-    with torch's antialiased bilinear interpolation, up- and downsampling."""
-    flow = np.random.default_rng(2).normal(size=shape).astype(np.float32)
-    out = random_crop_flow(flow, size, np.random.default_rng(5), crop_min).numpy()
-    rng, (n, _, height, width) = np.random.default_rng(5), shape
-    sides = rng.uniform(crop_min, 1.0, (n, 2))
-    crops = [(max(1, round(height * h)), max(1, round(width * w))) for h, w in sides]
-    corners = rng.integers(0, np.array([height, width]) - np.array(crops) + 1)
-    for sample, got, (crop_h, crop_w), (top, left) in zip(torch.from_numpy(flow), out, crops, corners):
-        expected = _resize(sample[None, :, top : top + crop_h, left : left + crop_w], size)[0].numpy()
-        np.testing.assert_allclose(got, expected, atol=1e-5)
