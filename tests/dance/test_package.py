@@ -1,4 +1,5 @@
-"""Importing ``dance`` makes torch's OpenMP threads wait passively, unless the user said otherwise."""
+"""Importing ``dance`` makes torch's OpenMP threads wait passively, unless the user said otherwise;
+``usable_cores`` says how many cores the process may use."""
 
 from __future__ import annotations
 
@@ -37,3 +38,13 @@ def test_a_wait_policy_the_user_set_is_kept_and_reaches_torch() -> None:
     policy, idle_cpu = _policy_and_idle_cpu({**os.environ, "OMP_WAIT_POLICY": "ACTIVE"})
     assert policy == "ACTIVE"
     assert idle_cpu > 0.1
+
+
+def test_usable_cores_follow_omp_num_threads_else_the_affinity(monkeypatch):
+    from dance import usable_cores
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert usable_cores() == 3
+    for unset in ("", "0", "two"):  # not a positive count: the cores this process may run on
+        monkeypatch.setenv("OMP_NUM_THREADS", unset)
+        assert usable_cores() == len(os.sched_getaffinity(0))
