@@ -5,9 +5,9 @@
     python -m bench.reward_train --quick
 
 Each variant trains the `small` config on the store (`make demo`'s by default) for ``--steps``
-optimisation steps after ``--warmup`` steps, in a fresh process, and times each step in two
-parts: drawing the batch (pairs read, cropped, music windows cut) and the model's update. Fresh: OpenMP reads its wait policy
-once, when torch loads. A variant is a thread count (`--threads`), with ``s`` after those whose
+optimisation steps after ``--warmup`` steps, in a fresh process (OpenMP reads its wait policy
+once, when torch loads), and times each step in two parts: drawing the batch (pairs read,
+cropped, music windows cut) and the model's update. A variant is a thread count (`--threads`), with ``s`` after those whose
 idle OpenMP threads spin as OpenMP does when ``OMP_WAIT_POLICY`` is unset (torch loaded before
 `dance`, which sets it to PASSIVE otherwise). The variants run in turn, round after round, so that
 a machine shared with other work slows them alike; the table gives each one's median over the

@@ -191,7 +191,7 @@ def reward_ms_per_env_step(model: Path, song: Path, config: TrainStepsConfig) ->
         return 1
 
     # The process's CPU, not wall time: on shared cores a step waits for CPU it does not use, and
-    # OpenCV may spread one DIS call over more than one thread.
+    # the CPU counts every thread a stage runs on.
     started_cpu = time.process_time()
     in_process_rate(work, WindowTiming())
     return 1000.0 * (time.process_time() - started_cpu) / (calls * n)

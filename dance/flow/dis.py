@@ -38,7 +38,7 @@ class DISBackend:
             raise FlowError(f"DIS threads must be >= 1, got {threads}")
         # OpenCV spreads each DIS call over its own thread pool: on 64 px frames that spent 1.7-2.2
         # ms of CPU a pair against 0.9-1.2 ms on one thread, for the same flows bit for bit, and
-        # CartPole trained 1.1-1.16x faster in-process without it (bench.train_steps, 2 cores).
+        # CartPole trained 1.05-1.16x faster in-process without it (bench.train_steps, 2 cores).
         # Pairs run in parallel on ``threads`` instead. The setting is OpenCV's, for the process.
         cv2.setNumThreads(1)
         self.preset = preset
