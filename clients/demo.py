@@ -40,7 +40,7 @@ import httpx
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of every stage; the defaults took 21.3 min on 2 idle CPU cores after the install (README, "What `make demo` does")."""
+    """Sizes of every stage; the time the defaults take is in README, "What `make demo` does"."""
 
     out: Path = Path("demo-out")
     songs: int = 24
@@ -56,6 +56,9 @@ class DemoConfig:
     # corpus nor among the test songs evaluate scores: its 200k checkpoint, F1@1/16 0.448 against the
     # random policy's 0.351 (README). 1.25M steps danced better still (0.474) at 5x the time.
     rl_steps: int = 250_000
+    # Past rl_steps, a validation round at a time, while no round dances better than random dances
+    # of the same songs: whether 250k steps get there depends even on the reward model's float sums.
+    rl_extend_to: int = 500_000
     rl_validate_every: int = 50_000
     validate_songs: int = 5
     validate_seconds: float = 20.0
@@ -70,7 +73,7 @@ class DemoConfig:
     def tiny(cls, out: Path) -> "DemoConfig":
         """Smallest sizes that still run every stage: for the end-to-end test."""
         return cls(out=out, songs=3, dancers=1, seconds=4.0, video_size=64, reward_steps=20,
-                   reward_batch=16, rl_steps=256, rl_envs=2, rl_n_steps=64, rl_batch=64,
+                   reward_batch=16, rl_steps=256, rl_extend_to=512, rl_envs=2, rl_n_steps=64, rl_batch=64,
                    frame_size=32, eval_seconds=3.0, rl_validate_every=128, validate_songs=2, validate_seconds=2.0)
 
 
@@ -252,6 +255,8 @@ class Pipeline:
                       "--n-envs", str(c.rl_envs), "--total-steps", str(c.rl_steps),
                       "--ppo-n-steps", str(c.rl_n_steps), "--batch-size", str(c.rl_batch),
                       "--frame-size", str(c.frame_size), "--seed", str(c.seed),
+                      # A --rl-steps past rl_extend_to leaves nothing to extend.
+                      "--extend-to", str(max(c.rl_extend_to, c.rl_steps) if c.rl_extend_to else 0),
                       "--validate-every", str(c.rl_validate_every), "--validate-seconds", str(c.validate_seconds),
                       "--validate-music", str(validation_music), "--validate-songs", str(c.validate_songs)]
         self.stage("rl-train", train_args, [dancer / "model.zip"], self.continue_training("rl-train", train_args, dancer))
@@ -289,6 +294,7 @@ OVERRIDES = {
     "seconds": "length of each corpus song in seconds",
     "reward_steps": "training steps of the reward model",
     "rl_steps": "env steps the CartPole dancer trains for",
+    "rl_extend_to": "env steps it may train for in all (if more than --rl-steps) while no validation round beats random dances; 0 stops at --rl-steps",
     "rl_envs": "CartPole envs stepped side by side",
     "seed": "seed of the corpus, the held-out songs, the reward model and the dancer",
 }
@@ -306,7 +312,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     config = DemoConfig.tiny(args.out) if args.tiny else DemoConfig(out=args.out)
     overrides = {f: getattr(args, f) for f in OVERRIDES if getattr(args, f) is not None}
-    small = [f"--{f.replace('_', '-')} {v:g}" for f, v in overrides.items() if f != "seed" and not v > 0]
+    if overrides.get("rl_extend_to", 0) < 0:
+        parser.error("--rl-extend-to must be 0 or more")
+    small = [f"--{f.replace('_', '-')} {v:g}" for f, v in overrides.items() if f not in ("seed", "rl_extend_to") and not v > 0]
     if small:
         parser.error(f"{', '.join(small)}: sizes must be above 0")
     config = DemoConfig(**{**asdict(config), **overrides})

@@ -42,7 +42,7 @@ from clients.rl.local_reward import reward_scorer
 from clients.rl.model_identity import model_mismatch, record_model
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_wrapper import DanceRewardVecEnv
-from clients.rl.validation import ValidationCallback, validation_tracks
+from clients.rl.validation import RANDOM_DANCES, ValidationCallback, validation_tracks
 from dance import usable_cores
 from dance.data.store import StoreError
 from flowdance_client import FlowClient, RewardScorer, ServiceError
@@ -223,16 +223,16 @@ class DanceProgress(BaseCallback):
     steps/s (``time/fps``).
     """
 
-    def __init__(self, total_steps: int):
+    def __init__(self) -> None:
         super().__init__()
-        self.total_steps = total_steps
         # The info dicts themselves: with overlap_reward a step's ``dance`` is filled in a step later.
         self.recent: deque[dict[str, float]] = deque(maxlen=RECENT)
         self._bar: tqdm | None = None
         self._start = 0.0
 
     def _on_training_start(self) -> None:
-        self._bar = tqdm(total=self.total_steps, initial=self.num_timesteps, unit="step", desc="training", dynamic_ncols=True)
+        # learn()'s target in env steps: --total-steps, or the end of an --extend-to round.
+        self._bar = tqdm(total=self.locals["total_timesteps"], initial=self.num_timesteps, unit="step", desc="training", dynamic_ncols=True)
         self._start = time.monotonic()
 
     def _on_step(self) -> bool:
@@ -308,7 +308,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     # A mistyped music folder fails now, not after waiting for the services to come up.
     songs, held_out = training_songs(config), validation_songs(config)
     client, flow = connect(config)
-    venv = None
+    venv = validation = None
     try:
         model_info = client.model_info()
         problem = model_mismatch(out, model_info, f"the run in {out}") if resume else None
@@ -328,39 +328,49 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         else:
             model = make_model(config, venv, algo)
         config.save(out)
-        remaining = config.total_steps - model.num_timesteps
         with_buffer = algo == "sac" and config.save_replay_buffer
-        if remaining > 0:
-            checkpoints = KeepLatestReplayBuffer(
-                save_freq=max(config.checkpoint_every // config.n_envs, 1),
-                save_path=str(out / "checkpoints"),
-                name_prefix="model",
-                save_replay_buffer=with_buffer,
-            )
-            callbacks = [checkpoints, DanceProgress(config.total_steps)]
-            if algo == "ppo":
-                callbacks.append(UpdateThreads(config.torch_threads, update_threads(config)))
-            if config.validate_every and config.reward == "l1-flow":
-                tqdm.write("note: no validation rounds: a w/o RM policy hears raw music features, which they do not give it")
-            elif config.validate_every:
-                callbacks.append(ValidationCallback(
-                    validation_library, validation_tracks(validation_library, config.validate_songs), client, config.env,
-                    config.frame_size, config.validate_every, config.validate_seconds, config.validate_penalty_limit, out))
+        checkpoints = KeepLatestReplayBuffer(
+            save_freq=max(config.checkpoint_every // config.n_envs, 1),
+            save_path=str(out / "checkpoints"),
+            name_prefix="model",
+            save_replay_buffer=with_buffer,
+        )
+        callbacks = [checkpoints, DanceProgress()]
+        if algo == "ppo":
+            callbacks.append(UpdateThreads(config.torch_threads, update_threads(config)))
+        if config.validate_every and config.reward == "l1-flow":
+            tqdm.write("note: no validation rounds: a w/o RM policy hears raw music features, which they do not give it")
+        elif config.validate_every:
+            validation = ValidationCallback(
+                validation_library, validation_tracks(validation_library, config.validate_songs), client, config.env,
+                config.frame_size, config.validate_every, config.validate_seconds, config.validate_penalty_limit, out,
+                random_dances=RANDOM_DANCES if config.extend_to else 0)
+            callbacks.append(validation)
+            validation.prepare()
+
+        def learn(steps: int) -> None:
             try:
-                model.learn(
-                    total_timesteps=remaining,
-                    callback=CallbackList(callbacks),
-                    reset_num_timesteps=checkpoint is None,
-                    tb_log_name=algo,
-                )
+                model.learn(total_timesteps=steps, callback=CallbackList(callbacks),
+                            reset_num_timesteps=model.num_timesteps == 0 and checkpoint is None, tb_log_name=algo)
             except KeyboardInterrupt:
                 saved = save_interrupted(model, out, algo, with_buffer)
                 tqdm.write(f"interrupted at step {model.num_timesteps}: saved {saved}")
                 raise
+
+        if config.total_steps > model.num_timesteps:
+            learn(config.total_steps - model.num_timesteps)
+        # --extend-to: a validation round at a time, until the best one dances better than chance.
+        while validation is not None and model.num_timesteps < config.extend_to and not validation.beats_random():
+            best = validation.best.beat_align if validation.best is not None and validation.best.qualified else float("nan")
+            tqdm.write(f"at {model.num_timesteps} steps the best validation BeatAlign ({best:.3f}) is not above random dances' "
+                       f"{validation.random.bar:.3f}: training on (--extend-to {config.extend_to})")
+            learn(min(config.validate_every, config.extend_to - model.num_timesteps))
         final = out / "model.zip"
         model.save(final)
         return final
     finally:
+        if validation is not None:
+            validation.close()
         if venv is not None:
             venv.close()
         client.close()

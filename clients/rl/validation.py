@@ -10,13 +10,20 @@ a folder the policy is not trained on) or else training songs; the test split (`
 table) is never danced here, so that table stays a test. A round also scores the reward model's
 similarity of the dance, the reward the policy is trained on, beside the beat metrics it is judged by.
 
-Each round is a line of ``validation.jsonl`` in the run folder; a resumed run reads it back so a
-worse checkpoint never replaces the best one.
+The same songs are danced, before the first round, `RANDOM_DANCES` times by `RandomPolicy` (the
+evaluation table's random row), and `ValidationCallback.beats_random` says whether the best round
+is above `RandomReference.bar`: the random dances' mean BeatAlign plus `RANDOM_MARGIN` standard
+deviations of it, so that a checkpoint that is the luckiest of a few random-level ones does not
+pass for a dance. A run of a few hundred thousand steps does not always get there (one demo, whose
+reward model differed from another's only in its float sums, ended its 250k steps with rounds at
+BeatAlign 0.21-0.26, the random dances' level, and a test table below the random policy), so
+``--extend-to`` trains on, a round at a time, until it does.
 """
 
 from __future__ import annotations
 
 import json
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,9 +33,10 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm import tqdm
 
+from clients.rl.baselines import RandomPolicy
 from clients.rl.envs import make_dance_env
 from clients.rl.music_library import LibraryTrack, MusicLibrary
-from clients.rl.rollouts import frame_similarity, rollout
+from clients.rl.rollouts import Rollout, frame_similarity, rollout
 from clients.rl.table import score_record
 from dance.metrics import kinematic_beats
 from dance.music import FPS, MusicFeatures, music_features
@@ -36,6 +44,24 @@ from flowdance_client import RewardScorer
 
 BEST_MODEL = "best_model.zip"
 LOG = "validation.jsonl"
+RANDOM_DANCES = 8
+"""Random dances of the validation songs, each a mean over the songs, that `RandomReference` rests on
+(they cost as much as 8 rounds: 30 s for CartPole's 5 x 20 s songs, over half an hour for a UR5e's)."""
+RANDOM_MARGIN = 2.0
+"""Standard deviations of a random dance's BeatAlign that the best round must be above their mean."""
+
+
+@dataclass(frozen=True)
+class RandomReference:
+    """Mean and standard deviation (ddof 1) of the mean BeatAlign of `RANDOM_DANCES` random dances of the validation songs."""
+
+    mean: float
+    std: float
+
+    @property
+    def bar(self) -> float:
+        """The BeatAlign a round must be above to dance better than chance: ``mean + RANDOM_MARGIN * std``."""
+        return self.mean + RANDOM_MARGIN * self.std
 
 
 def validation_tracks(library: MusicLibrary, count: int) -> list[LibraryTrack]:
@@ -74,11 +100,13 @@ class ValidationCallback(BaseCallback):
     ``tracks``: validation tracks of ``library`` (`validation_tracks`), registered with ``client``, the
     run's reward, which scores each dance's similarity; ``env_id`` and ``frame_size`` as the run's envs;
     ``seconds`` of each song from its start; ``penalty_limit`` the largest penalised fraction of steps
-    a saved checkpoint may have.
+    a saved checkpoint may have; ``random_dances`` (`RANDOM_DANCES` for `beats_random`, 0 for none)
+    random dances of the songs that `random` rests on.
     """
 
     def __init__(self, library: MusicLibrary, tracks: list[LibraryTrack], client: RewardScorer, env_id: str, frame_size: int,
-                 every: int, seconds: float, penalty_limit: float, out: Path, env_options: dict[str, Any] | None = None):
+                 every: int, seconds: float, penalty_limit: float, out: Path, env_options: dict[str, Any] | None = None,
+                 random_dances: int = 0):
         super().__init__()
         self.library, self.client, self.every, self.penalty_limit, self.out = library, client, every, penalty_limit, out
         self.songs = [(track, min(track.frames, int(seconds * FPS) + 1)) for track in tracks]
@@ -86,10 +114,19 @@ class ValidationCallback(BaseCallback):
         self.best: ValidationRound | None = None
         self._music: dict[str, MusicFeatures] = {}
         self._env: gym.Env | None = None
+        self.random_dances = random_dances
+        self.random: RandomReference | None = None
         self._last = 0
 
     def _on_training_start(self) -> None:
         self._last = self.num_timesteps
+        self.prepare()
+
+    def prepare(self) -> None:
+        """Read back a resumed run's rounds, load the songs, and dance them at random for `random`;
+        once per callback (a run extended by ``--extend-to`` starts training again)."""
+        if self._env is not None:
+            return
         log = self.out / LOG
         if log.is_file() and (self.out / BEST_MODEL).is_file():
             for line in log.read_text().splitlines():
@@ -101,6 +138,31 @@ class ValidationCallback(BaseCallback):
             self._music[track.info.track_id] = music_features(track.path)
         self._env = make_dance_env(self.env_id, tracks=[(track.info.track_id, frames) for track, frames in self.songs],
                                    frame_size=self.frame_size, env_options=self.env_options)
+        if not self.random_dances:
+            return
+        # Seeded by dance and song as evaluate seeds its random row, in generators of their own:
+        # the training's draws are untouched.
+        dances = [np.mean([self._beat_scores(RandomPolicy(self._env.action_space, seed=zlib.crc32(f"{k}:{track.path.name}".encode())),
+                                             track, frames)[0]["align"] for track, frames in self.songs])
+                  for k in range(self.random_dances)]
+        self.random = RandomReference(float(np.mean(dances)), float(np.std(dances, ddof=1)))
+        tqdm.write(f"validation songs danced by a random policy {self.random_dances} times: BeatAlign {self.random.mean:.3f} "
+                   f"± {self.random.std:.3f}; a round dances better than chance above {self.random.bar:.3f}")
+
+    def beats_random(self) -> bool:
+        """Whether the best round so far (a resumed run's too, once `prepare` has read them back) is
+        within the penalty limit and has a BeatAlign above the random dances' `RandomReference.bar`."""
+        if self.random is None:
+            raise RuntimeError("beats_random needs the random dances: give random_dances and call prepare first")
+        return self.best is not None and self.best.qualified and self.best.beat_align > self.random.bar
+
+    def _beat_scores(self, policy: Any, track: LibraryTrack, frames: int) -> tuple[dict[str, float], np.ndarray, Rollout]:
+        """``policy`` dancing the first ``frames`` of ``track`` from the round's start: its beat
+        scores (`score_record`'s ``beat``), the frames ``(T, H, W, 3)`` and the rollout."""
+        run = rollout(policy, self._env, self.library, track.info.track_id, frames, seed=0)
+        video = np.stack(run.frames)
+        speed, _ = run.speed(video)
+        return score_record(kinematic_beats(speed), self._music[track.info.track_id], frames)["beat"], video, run
 
     def _on_step(self) -> bool:
         if self.num_timesteps - self._last >= self.every:
@@ -112,15 +174,11 @@ class ValidationCallback(BaseCallback):
         """Dance every validation song now; save the policy as `BEST_MODEL` if it is the best yet."""
         beat_aligns, beat_f1s, similarities, penalised, steps = [], [], [], 0, 0
         for track, frames in self.songs:
-            track_id = track.info.track_id
-            run = rollout(self.model, self._env, self.library, track_id, frames, seed=0)
-            video = np.stack(run.frames)
-            speed, _ = run.speed(video)
-            beat = score_record(kinematic_beats(speed), self._music[track_id], frames)["beat"]
+            beat, video, run = self._beat_scores(self.model, track, frames)
             beat_aligns.append(beat["align"])
             beat_f1s.append(beat["f1_16"])
             # Each step's similarity as the training reward scored it, so a song weighs by its length.
-            similarities.append(frame_similarity(self.client, video, track_id))
+            similarities.append(frame_similarity(self.client, video, track.info.track_id))
             penalised, steps = penalised + run.penalised, steps + frames - 1
         fraction = penalised / max(steps, 1)
         done = ValidationRound(int(self.num_timesteps), float(np.mean(beat_aligns)), fraction, fraction <= self.penalty_limit,
@@ -129,17 +187,21 @@ class ValidationCallback(BaseCallback):
         if saved:
             self.best = done
             self.model.save(self.out / BEST_MODEL)
+        reference = {} if self.random is None else {"random_beat_align": self.random.mean, "random_beat_align_std": self.random.std}
         with (self.out / LOG).open("a") as log:
-            log.write(json.dumps({**done.__dict__, "saved": saved, "songs": [t.path.name for t, _ in self.songs]}) + "\n")
+            log.write(json.dumps({**done.__dict__, "saved": saved, **reference, "songs": [t.path.name for t, _ in self.songs]}) + "\n")
         self.logger.record("validation/beat_align", done.beat_align)
         self.logger.record("validation/penalised_fraction", fraction)
         self.logger.record("validation/beat_f1_16", done.beat_f1)
         self.logger.record("validation/similarity", done.similarity)
-        tqdm.write(f"validation at {done.steps} steps: BeatAlign {done.beat_align:.3f}, Beat F1@1/16 {done.beat_f1:.3f}, "
+        chance = "" if self.random is None else f" (chance {self.random.bar:.3f})"
+        tqdm.write(f"validation at {done.steps} steps: BeatAlign {done.beat_align:.3f}{chance}, Beat F1@1/16 {done.beat_f1:.3f}, "
                    f"similarity {done.similarity:.3f}, {100 * fraction:.1f} % of steps "
                    f"penalised{' -> ' + BEST_MODEL if saved else ''}")
         return done
 
-    def _on_training_end(self) -> None:
+    def close(self) -> None:
+        """Close the validation env; the run calls this once it has trained for the last time."""
         if self._env is not None:
             self._env.close()
+            self._env = None

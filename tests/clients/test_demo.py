@@ -52,3 +52,13 @@ def test_a_flag_overrides_one_size_of_tiny_and_keeps_the_rest(tmp_path, monkeypa
     tiny = DemoConfig.tiny(tmp_path)
     assert (config.rl_steps, config.seed) == (512, -3)
     assert (config.songs, config.reward_steps, config.rl_envs, config.out) == (tiny.songs, tiny.reward_steps, tiny.rl_envs, tmp_path)
+
+
+def test_rl_extend_to_may_be_zero_but_not_below(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(demo, "Pipeline", _Recorder)
+    _Recorder.configs = []
+    assert demo.main(["--tiny", "--out", str(tmp_path), "--rl-extend-to", "0"]) == 0
+    assert _Recorder.configs[0].rl_extend_to == 0
+    with pytest.raises(SystemExit) as done:
+        demo.main(["--tiny", "--out", str(tmp_path), "--rl-extend-to", "-5"])
+    assert done.value.code == 2 and "--rl-extend-to must be 0 or more" in capsys.readouterr().err

@@ -72,6 +72,8 @@ def test_every_artefact_is_written(demo_run):
     corpus_songs = {wav.name for wav in (out / "corpus" / "music").glob("*.wav")}
     rounds = [json.loads(line) for line in (out / "cartpole" / "validation.jsonl").read_text().splitlines()]
     assert rounds and all(len(r["songs"]) == 2 and not set(r["songs"]) & corpus_songs for r in rounds)
+    # The stage trains with --extend-to, so its rounds are logged beside random dances of the songs.
+    assert all(0 < r["random_beat_align"] <= 1 for r in rounds)
     # Every stage finished: a marker of what it ran, none of a stage still to continue.
     assert not list((out / ".stages").glob("*.started.json"))
     assert (out / ".stages" / "rl-train.json").is_file()

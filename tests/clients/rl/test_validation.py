@@ -11,7 +11,7 @@ from clients.rl import train
 from clients.rl.config import ConfigError, TrainConfig
 from clients.rl.local_reward import LocalRewardModel
 from clients.rl.music_library import LibraryTrack, MusicLibrary
-from clients.rl.validation import BEST_MODEL, LOG, ValidationRound, validation_tracks
+from clients.rl.validation import BEST_MODEL, LOG, RandomReference, ValidationCallback, ValidationRound, validation_tracks
 from dance.data.synth_music import synth_track
 from flowdance_client import TrackInfo
 
@@ -95,12 +95,72 @@ def test_best_model_is_the_checkpoint_of_the_best_round_and_a_resume_keeps_a_bet
     assert (out / BEST_MODEL).read_bytes() == kept
 
 
-def test_a_run_without_validation_writes_no_best_model(model_dir, music_dir, tmp_path):
+def test_a_run_without_validation_writes_no_best_model_and_validation_leaves_the_training_alone(model_dir, music_dir, tmp_path):
     out = tmp_path / "plain"
-    args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), "--out", str(out), *SHORT[:-6],
-            "--total-steps", "256"]
-    assert train.main(args) == 0
+    args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), *SHORT[:-6], "--total-steps", "512"]
+    assert train.main([*args, "--out", str(out)]) == 0
     assert not (out / BEST_MODEL).exists() and not (out / LOG).exists()
+    # The rounds and the random dances (--extend-to, here with nothing to extend) dance in envs and
+    # generators of their own: the policy trained beside them is the same, bit for bit.
+    validated = tmp_path / "validated"
+    assert train.main([*args, "--out", str(validated), *SHORT[-6:], "--extend-to", "512"]) == 0
+    assert [r["steps"] for r in _rounds(validated)] == [256, 512] and "random_beat_align" in _rounds(validated)[0]
+    assert _same(_weights(out / "model.zip"), _weights(validated / "model.zip"))
+
+
+def _rounds(out):
+    return [json.loads(line) for line in (out / LOG).read_text().splitlines()]
+
+
+def test_extend_to_trains_on_a_round_at_a_time_until_the_best_round_beats_the_random_policy(model_dir, music_dir, tmp_path):
+    args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), *SHORT, "--total-steps", "256",
+            "--extend-to", "1024"]
+    out = tmp_path / "real"
+    assert train.main([*args, "--out", str(out)]) == 0
+    rows = _rounds(out)
+    mean, std = rows[0]["random_beat_align"], rows[0]["random_beat_align_std"]
+    assert 0 < mean <= 1 and std > 0 and all((r["random_beat_align"], r["random_beat_align_std"]) == (mean, std) for r in rows)
+    reference = mean + 2 * std
+    # Worked out from the log: a round at a time past 256 steps, stopping after the first round at
+    # which the best so far is qualified and above the random dances' mean + 2 std, or at 1024 steps.
+    expected, best = [], None
+    for steps in (256, 512, 768, 1024):
+        expected.append(steps)
+        row = next(r for r in rows if r["steps"] == steps)
+        this = ValidationRound(steps, row["beat_align"], row["penalised_fraction"], row["qualified"])
+        best = this if this.better_than(best) else best
+        if best.qualified and best.beat_align > reference:
+            break
+    assert [r["steps"] for r in rows] == expected
+
+    def reference_at(value):
+        def prepare(self):
+            ready = self._env is not None
+            prepare.original(self)
+            if not ready:
+                self.random = RandomReference(value, 0.0)
+        prepare.original = ValidationCallback.prepare
+        return prepare
+
+    # No dance reaches a BeatAlign above 1: the run trains on to --extend-to and no further.
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ValidationCallback, "prepare", reference_at(1.5))
+        assert train.main([*args, "--out", str(tmp_path / "never")]) == 0
+    assert [r["steps"] for r in _rounds(tmp_path / "never")] == [256, 512, 768, 1024]
+    assert PPO.load(tmp_path / "never" / "model.zip", device="cpu").num_timesteps == 1024
+    # Every dance beats a reference below 0: the run stops at --total-steps.
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ValidationCallback, "prepare", reference_at(-1.0))
+        assert train.main([*args, "--out", str(tmp_path / "beaten")]) == 0
+    assert [r["steps"] for r in _rounds(tmp_path / "beaten")] == [256]
+
+
+def test_extend_to_needs_validation_rounds_and_a_target_past_total_steps():
+    with pytest.raises(ConfigError, match="extend_to"):
+        TrainConfig(total_steps=1000, extend_to=500, validate_every=100)
+    with pytest.raises(ConfigError, match="extend_to"):
+        TrainConfig(total_steps=1000, extend_to=2000)
+    assert TrainConfig(total_steps=1000, extend_to=2000, validate_every=100).extend_to == 2000
 
 
 def test_held_out_validation_songs_are_danced_and_never_trained_on(model_dir, music_dir, tmp_path):
