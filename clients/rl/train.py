@@ -42,7 +42,7 @@ from clients.rl.local_reward import reward_scorer
 from clients.rl.model_identity import model_mismatch, record_model
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_wrapper import DanceRewardVecEnv
-from clients.rl.validation import RANDOM_DANCES, ValidationCallback, validation_tracks
+from clients.rl.validation import BEST_MODEL, RANDOM_DANCES, ValidationCallback, validation_tracks
 from dance import usable_cores
 from dance.data.store import StoreError
 from flowdance_client import FlowClient, RewardScorer, ServiceError
@@ -359,12 +359,15 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
 
         if config.total_steps > model.num_timesteps:
             learn(config.total_steps - model.num_timesteps)
-        # --extend-to: a validation round at a time, until the best one dances better than chance.
+        # --extend-to: a whole validation round at a time (a shorter one would end before its round),
+        # until the best round dances better than chance.
         while validation is not None and model.num_timesteps < config.extend_to and not validation.beats_random():
-            best = validation.best.beat_align if validation.best is not None and validation.best.qualified else float("nan")
-            tqdm.write(f"at {model.num_timesteps} steps the best validation BeatAlign ({best:.3f}) is not above random dances' "
-                       f"{validation.random.bar:.3f}: training on (--extend-to {config.extend_to})")
-            learn(min(config.validate_every, config.extend_to - model.num_timesteps))
+            tqdm.write(f"at {model.num_timesteps} steps {validation.shortfall()}: training on (--extend-to {config.extend_to})")
+            learn(config.validate_every)
+        if validation is not None and validation.random is not None and not validation.beats_random():
+            tqdm.write(f"warning: at {model.num_timesteps} steps {validation.shortfall()}, so {BEST_MODEL} may dance no "
+                       "better than chance; PPO can settle on motion that the reward model scores as it scores random "
+                       "motion, and a run with another --seed is an independent try")
         final = out / "model.zip"
         model.save(final)
         return final

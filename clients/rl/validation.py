@@ -156,6 +156,11 @@ class ValidationCallback(BaseCallback):
             raise RuntimeError("beats_random needs the random dances: give random_dances and call prepare first")
         return self.best is not None and self.best.qualified and self.best.beat_align > self.random.bar
 
+    def shortfall(self) -> str:
+        """Why `beats_random` is False, in words, for the run's log."""
+        best = f"{self.best.beat_align:.3f}" if self.best is not None and self.best.qualified else "none within the penalty limit"
+        return f"the best validation BeatAlign ({best}) is not above random dances' {self.random.bar:.3f}"
+
     def _beat_scores(self, policy: Any, track: LibraryTrack, frames: int) -> tuple[dict[str, float], np.ndarray, Rollout]:
         """``policy`` dancing the first ``frames`` of ``track`` from the round's start: its beat
         scores (`score_record`'s ``beat``), the frames ``(T, H, W, 3)`` and the rollout."""

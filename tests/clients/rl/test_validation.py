@@ -112,7 +112,7 @@ def _rounds(out):
     return [json.loads(line) for line in (out / LOG).read_text().splitlines()]
 
 
-def test_extend_to_trains_on_a_round_at_a_time_until_the_best_round_beats_the_random_policy(model_dir, music_dir, tmp_path):
+def test_extend_to_trains_on_a_round_at_a_time_until_the_best_round_beats_the_random_policy(model_dir, music_dir, tmp_path, capsys):
     args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), *SHORT, "--total-steps", "256",
             "--extend-to", "1024"]
     out = tmp_path / "real"
@@ -143,10 +143,13 @@ def test_extend_to_trains_on_a_round_at_a_time_until_the_best_round_beats_the_ra
         return prepare
 
     # No dance reaches a BeatAlign above 1: the run trains on to --extend-to and no further.
+    capsys.readouterr()
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(ValidationCallback, "prepare", reference_at(1.5))
         assert train.main([*args, "--out", str(tmp_path / "never")]) == 0
     assert [r["steps"] for r in _rounds(tmp_path / "never")] == [256, 512, 768, 1024]
+    printed = "".join(capsys.readouterr())
+    assert printed.count("training on (--extend-to 1024)") == 3 and "warning: at 1024 steps the best validation BeatAlign" in printed
     assert PPO.load(tmp_path / "never" / "model.zip", device="cpu").num_timesteps == 1024
     # Every dance beats a reference below 0: the run stops at --total-steps.
     with pytest.MonkeyPatch.context() as patch:
