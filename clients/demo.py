@@ -57,7 +57,8 @@ class DemoConfig:
     # random policy's 0.351 (README). 1.25M steps danced better still (0.474) at 5x the time.
     rl_steps: int = 250_000
     # Past rl_steps, a validation round at a time, while no round dances better than random dances
-    # of the same songs: whether 250k steps get there depends even on the reward model's float sums.
+    # of the same songs: whether 250k steps get there depends on the PPO seed and even on the reward
+    # model's float sums (README, "What `make demo` does").
     rl_extend_to: int = 500_000
     rl_validate_every: int = 50_000
     validate_songs: int = 5

@@ -10,14 +10,18 @@ a folder the policy is not trained on) or else training songs; the test split (`
 table) is never danced here, so that table stays a test. A round also scores the reward model's
 similarity of the dance, the reward the policy is trained on, beside the beat metrics it is judged by.
 
-The same songs are danced, before the first round, `RANDOM_DANCES` times by `RandomPolicy` (the
-evaluation table's random row), and `ValidationCallback.beats_random` says whether the best round
-is above `RandomReference.bar`: the random dances' mean BeatAlign plus `RANDOM_MARGIN` standard
-deviations of it, so that a checkpoint that is the luckiest of a few random-level ones does not
-pass for a dance. A run of a few hundred thousand steps does not always get there (one demo, whose
-reward model differed from another's only in its float sums, ended its 250k steps with rounds at
-BeatAlign 0.21-0.26, the random dances' level, and a test table below the random policy), so
-``--extend-to`` trains on, a round at a time, until it does.
+Each round is a line of ``validation.jsonl`` in the run folder; a resumed run reads it back so a
+worse checkpoint never replaces the best one.
+
+With ``random_dances`` (``--extend-to``), the same songs are first danced that many times by
+`RandomPolicy` (the evaluation table's random row), and `ValidationCallback.beats_random` says
+whether the best round is above `RandomReference.bar`: the random dances' mean BeatAlign plus
+`RANDOM_MARGIN` standard deviations of it, so that a checkpoint that is the luckiest of a few
+random-level ones does not pass for a dance. 250k PPO steps of CartPole do not always get there:
+on the demo's corpus two of four runs (two PPO seeds, two reward models that differ only in their
+float sums) ended at the random dances' level, with test tables at or below the random policy;
+trained on, one passed 50k steps later and the other did not by 500k (README, "What `make demo`
+does").
 """
 
 from __future__ import annotations
