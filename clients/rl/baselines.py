@@ -13,6 +13,8 @@ restarted mid-song (CartPole leaving the view) keeps the song's clock, since the
 
 from __future__ import annotations
 
+import zlib
+
 import gymnasium as gym
 import numpy as np
 
@@ -105,6 +107,12 @@ class RandomPolicy:
     ) -> tuple[np.ndarray, None]:
         """Independent draws for each of the ``N`` observations."""
         return np.stack([np.asarray(_uniform_action(self.action_space, self._rng)) for _ in range(_batch_size(observation))]), None
+
+
+def song_seed(seed: int, song: str) -> int:
+    """A `RandomPolicy` seed of its own for each ``song`` of a run seeded ``seed``: with one seed for
+    all songs, every song would get the same dance."""
+    return zlib.crc32(f"{seed}:{song}".encode())
 
 
 def _uniform_action(space: gym.Space, rng: np.random.Generator) -> np.ndarray | int:

@@ -26,7 +26,6 @@ import hashlib
 import html
 import json
 import sys
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +36,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from clients.rl.baselines import BPMPolicy, RandomPolicy
+from clients.rl.baselines import BPMPolicy, RandomPolicy, song_seed
 from clients.rl.config import service_api_key
 from clients.rl.envs import SHORT_NAMES, make_dance_env, resolve_env_id
 from clients.rl.envs.frames import resize_frame
@@ -301,7 +300,7 @@ class Evaluation:
         if method.name == "random":
             # Its own actions for each song: with one seed for all, every song would get the same
             # dance, and the other-song control would score that one dance again.
-            return RandomPolicy(self.action_space, seed=zlib.crc32(f"{seed}:{song.name}".encode()))
+            return RandomPolicy(self.action_space, seed=song_seed(seed, song.name))
         model = self._loaded.get(method.checkpoint)
         if model is None:
             model = self._loaded[method.checkpoint] = load_policy(method.checkpoint, self.env_id, find_run_config(method.checkpoint))

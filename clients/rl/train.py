@@ -346,7 +346,6 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
                 config.frame_size, config.validate_every, config.validate_seconds, config.validate_penalty_limit, out,
                 random_dances=RANDOM_DANCES if config.extend_to else 0)
             callbacks.append(validation)
-            validation.prepare()
 
         def learn(steps: int) -> None:
             try:

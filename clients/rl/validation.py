@@ -27,7 +27,6 @@ does").
 from __future__ import annotations
 
 import json
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,7 +36,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm import tqdm
 
-from clients.rl.baselines import RandomPolicy
+from clients.rl.baselines import RandomPolicy, song_seed
 from clients.rl.envs import make_dance_env
 from clients.rl.music_library import LibraryTrack, MusicLibrary
 from clients.rl.rollouts import Rollout, frame_similarity, rollout
@@ -146,7 +145,7 @@ class ValidationCallback(BaseCallback):
             return
         # Seeded by dance and song as evaluate seeds its random row, in generators of their own:
         # the training's draws are untouched.
-        dances = [np.mean([self._beat_scores(RandomPolicy(self._env.action_space, seed=zlib.crc32(f"{k}:{track.path.name}".encode())),
+        dances = [np.mean([self._beat_scores(RandomPolicy(self._env.action_space, seed=song_seed(k, track.path.name)),
                                              track, frames)[0]["align"] for track, frames in self.songs])
                   for k in range(self.random_dances)]
         self.random = RandomReference(float(np.mean(dances)), float(np.std(dances, ddof=1)))
@@ -154,10 +153,11 @@ class ValidationCallback(BaseCallback):
                    f"± {self.random.std:.3f}; a round dances better than chance above {self.random.bar:.3f}")
 
     def beats_random(self) -> bool:
-        """Whether the best round so far (a resumed run's too, once `prepare` has read them back) is
-        within the penalty limit and has a BeatAlign above the random dances' `RandomReference.bar`."""
+        """Whether the best round so far (a resumed run's too: `prepare` reads them back) is within
+        the penalty limit and has a BeatAlign above the random dances' `RandomReference.bar`."""
+        self.prepare()
         if self.random is None:
-            raise RuntimeError("beats_random needs the random dances: give random_dances and call prepare first")
+            raise RuntimeError("beats_random needs the random dances: give the callback random_dances")
         return self.best is not None and self.best.qualified and self.best.beat_align > self.random.bar
 
     def shortfall(self) -> str:
