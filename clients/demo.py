@@ -60,6 +60,9 @@ class DemoConfig:
     # of the same songs: whether 250k steps get there depends on the PPO seed and even on the reward
     # model's float sums (README, "What `make demo` does").
     rl_extend_to: int = 500_000
+    # And when rl_extend_to does not get there either, a fresh PPO seed is an independent try (one
+    # rescued the reward model whose seed 0 fell below random dances by 508k steps).
+    rl_seed_retries: int = 1
     rl_validate_every: int = 50_000
     validate_songs: int = 5
     validate_seconds: float = 20.0
@@ -163,7 +166,11 @@ class Pipeline:
         marker = self._started_marker(name)
         started = json.loads(marker.read_text()) if marker.exists() else {}
         same = started.get("command") == args and started.get("code") == code_version(args[0])
-        if same and any((run / "checkpoints").glob("model_*_steps.zip")):
+        # Imported here, as BEST_MODEL below: the module brings torch and SB3.
+        from clients.rl.train import BELOW_CHANCE
+
+        # A --seed-retries try may have set earlier tries aside before its own first checkpoint.
+        if same and (any((run / "checkpoints").glob("model_*_steps.zip")) or (run / BELOW_CHANCE).is_dir()):
             return ("--resume",)
         if run.exists():
             shutil.rmtree(run)
@@ -258,6 +265,7 @@ class Pipeline:
                       "--frame-size", str(c.frame_size), "--seed", str(c.seed),
                       # A --rl-steps past rl_extend_to leaves nothing to extend.
                       "--extend-to", str(max(c.rl_extend_to, c.rl_steps) if c.rl_extend_to else 0),
+                      "--seed-retries", str(c.rl_seed_retries if c.rl_extend_to else 0),
                       "--validate-every", str(c.rl_validate_every), "--validate-seconds", str(c.validate_seconds),
                       "--validate-music", str(validation_music), "--validate-songs", str(c.validate_songs)]
         self.stage("rl-train", train_args, [dancer / "model.zip"], self.continue_training("rl-train", train_args, dancer))
@@ -296,9 +304,13 @@ OVERRIDES = {
     "reward_steps": "training steps of the reward model",
     "rl_steps": "env steps the CartPole dancer trains for",
     "rl_extend_to": "env steps it may train for in all (if more than --rl-steps) while no validation round beats random dances; 0 stops at --rl-steps",
+    "rl_seed_retries": "fresh PPO seeds tried when a run still dances no better than random dances at --rl-extend-to (each a whole run more); 0 for none",
     "rl_envs": "CartPole envs stepped side by side",
     "seed": "seed of the corpus, the held-out songs, the reward model and the dancer",
 }
+
+ZERO_ALLOWED = ("rl_extend_to", "rl_seed_retries")
+"""Overrides for which 0 turns a stage's option off rather than sizing it to nothing."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -313,9 +325,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     config = DemoConfig.tiny(args.out) if args.tiny else DemoConfig(out=args.out)
     overrides = {f: getattr(args, f) for f in OVERRIDES if getattr(args, f) is not None}
-    if overrides.get("rl_extend_to", 0) < 0:
-        parser.error("--rl-extend-to must be 0 or more")
-    small = [f"--{f.replace('_', '-')} {v:g}" for f, v in overrides.items() if f not in ("seed", "rl_extend_to") and not v > 0]
+    for field in ZERO_ALLOWED:
+        if overrides.get(field, 0) < 0:
+            parser.error(f"--{field.replace('_', '-')} must be 0 or more")
+    small = [f"--{f.replace('_', '-')} {v:g}" for f, v in overrides.items() if f not in ("seed", *ZERO_ALLOWED) and not v > 0]
     if small:
         parser.error(f"{', '.join(small)}: sizes must be above 0")
     config = DemoConfig(**{**asdict(config), **overrides})

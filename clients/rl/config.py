@@ -98,6 +98,7 @@ class TrainConfig:
     validate_seconds: float = field(default=20.0, metadata=_help("seconds of each validation song danced, from its start"))
     validate_penalty_limit: float = field(default=0.05, metadata=_help("largest fraction of penalised steps (UR5e: a link below the base) a best_model.zip may have"))
     extend_to: int = field(default=0, metadata=_help("with --validate-every: train past --total-steps, a validation round at a time, while no round within --validate-penalty-limit has a BeatAlign above random dances of the same songs (their mean + 2 standard deviations over 8 random dances, which cost as much as 8 rounds), while fewer than this many env steps are done (the last round may end past it); 0 stops at --total-steps whatever the rounds say"))
+    seed_retries: int = field(default=0, metadata=_help("with --extend-to: when a run still dances no better than its random dances at --extend-to, set it aside in OUT/below-chance/seed-<seed>/ and train again from scratch with the next seed, up to this many times (a fresh seed is an independent try; each costs a whole run); when no try gets there, the one with the best validation round is moved back into OUT"))
     recovery_starts: float = field(default=0.0, metadata=_help(f"UR5e: fraction of training episodes that start with a link below the base, so that the policy learns to climb out of the penalty (default {UR5E_RECOVERY_STARTS} for the UR5e, 0 for other agents; validation, evaluate and dance always start standing)"))
     save_replay_buffer: bool = field(default=False, metadata=_help("SAC: save the replay buffer with the checkpoints (only the newest is kept; the whole buffer's size, 1.3 GB at 300k, 13 GB at 3M) so that --resume continues exactly; without it a resumed run refills the buffer"))
     hyperparams: dict[str, Any] = field(default_factory=dict, metadata=_help("other arguments of the SB3 algorithm, as RL Zoo takes them: --hyperparams ent_coef:0.01 gae_lambda:0.9 (values read as YAML); they win over the fields above"))
@@ -141,6 +142,9 @@ class TrainConfig:
         if self.extend_to and (self.extend_to < self.total_steps or not self.validate_every):
             raise ConfigError(f"extend_to ({self.extend_to}) trains past total_steps ({self.total_steps}) by validation "
                               f"rounds: it must be 0 or >= total_steps, with validate_every > 0 (got {self.validate_every})")
+        if self.seed_retries < 0 or (self.seed_retries and not self.extend_to):
+            raise ConfigError(f"seed_retries ({self.seed_retries}) retries a run that ends below its random dances, "
+                              "which only --extend-to dances: it must be >= 0, and 0 without extend_to")
         if not 0 <= self.validate_penalty_limit <= 1:
             raise ConfigError(f"validate_penalty_limit is a fraction of steps in [0, 1], got {self.validate_penalty_limit}")
         if not 0 <= self.recovery_starts <= 1:

@@ -5,7 +5,8 @@ The reward comes from the reward service alone (paper §3.2): envs run in worker
 (or, with ``--reward-model``, the same reward model scores them here, with no services).
 PPO for discrete actions, SAC for continuous ones. Writes into ``--out``: ``config.yaml``,
 ``checkpoints/model_<steps>_steps.zip`` (+ SAC replay buffer), TensorBoard logs in ``tb/`` and
-the final ``model.zip``.
+the final ``model.zip``; with ``--validate-every``, ``best_model.zip`` and ``validation.jsonl``;
+with ``--seed-retries``, the runs it set aside in ``below-chance/seed-<seed>/``.
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import json
 import re
+import shutil
 import signal
 import sys
 import time
@@ -42,13 +45,15 @@ from clients.rl.local_reward import reward_scorer
 from clients.rl.model_identity import model_mismatch, record_model
 from clients.rl.music_library import MusicLibrary, MusicLibraryError, audio_files, keep_split
 from clients.rl.reward_wrapper import DanceRewardVecEnv
-from clients.rl.validation import BEST_MODEL, RANDOM_DANCES, ValidationCallback, validation_tracks
+from clients.rl.validation import BEST_MODEL, LOG, RANDOM_DANCES, RandomReference, ValidationCallback, ValidationRound, best_round, validation_tracks
 from dance import usable_cores
 from dance.data.store import StoreError
 from flowdance_client import FlowClient, RewardScorer, ServiceError
 
 ACTIVATIONS = {"gelu": torch.nn.GELU, "relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
 CHECKPOINT = re.compile(r"^model_(\d+)_steps\.zip$")
+BELOW_CHANCE = "below-chance"
+"""Subfolder of ``--out`` where ``--seed-retries`` sets aside the runs that ended below their random dances."""
 RECENT = 1000
 """Steps the logged similarity and penalty are averaged over."""
 
@@ -278,7 +283,7 @@ def check_out_folder(out: Path, resume: bool) -> None:
     """Refuse to start a new run over an earlier one's files (it would mix their checkpoints)."""
     if resume or not out.exists():
         return
-    earlier = [name for name in (CONFIG_FILE, "model.zip", "checkpoints") if (out / name).exists()]
+    earlier = [name for name in (CONFIG_FILE, "model.zip", "checkpoints", BELOW_CHANCE) if (out / name).exists()]
     if earlier:
         raise TrainError(f"{out} already holds a run ({', '.join(earlier)}): continue it with --resume, "
                          "or give another --out")
@@ -295,14 +300,95 @@ def save_interrupted(model: BaseAlgorithm, out: Path, algo: str, with_buffer: bo
     return path
 
 
+@dataclasses.dataclass(frozen=True)
+class TrainOutcome:
+    """What one run (one seed) came to: its ``final`` model, its env ``steps``, the random dances'
+    ``reference`` when ``--extend-to`` danced them, and its ``best`` validation round."""
+
+    final: Path
+    steps: int
+    reference: RandomReference | None
+    best: ValidationRound | None
+
+    @property
+    def below_chance(self) -> bool:
+        """Whether the run was measured against random dances and its best round is not above them."""
+        return self.reference is not None and not self.reference.beaten_by(self.best)
+
+
+def set_aside(out: Path, seed: int) -> Path:
+    """Move the run in ``out`` (all but `BELOW_CHANCE`) into ``out/below-chance/seed-<seed>/``; returns that folder."""
+    aside = out / BELOW_CHANCE / f"seed-{seed}"
+    if aside.exists():
+        raise TrainError(f"{aside} already holds a run set aside: move it away, or give another --out")
+    aside.mkdir(parents=True)
+    for entry in out.iterdir():
+        if entry.name != BELOW_CHANCE:
+            entry.rename(aside / entry.name)
+    return aside
+
+
+def keep_best_try(out: Path, seed: int) -> int:
+    """Of the run in ``out`` (seed ``seed``) and those set aside in `BELOW_CHANCE`, move the one whose
+    best validation round is best into ``out`` (the one there wins ties); returns its seed."""
+    tries = sorted((out / BELOW_CHANCE).glob("seed-*"), key=lambda folder: int(folder.name.removeprefix("seed-")))
+    best_seed, best = seed, best_round(out)
+    for folder in tries:
+        this = best_round(folder)
+        if this is not None and this.better_than(best):
+            best_seed, best = int(folder.name.removeprefix("seed-")), this
+    if best_seed != seed:
+        set_aside(out, seed)
+        kept = out / BELOW_CHANCE / f"seed-{best_seed}"
+        for entry in kept.iterdir():
+            entry.rename(out / entry.name)
+        kept.rmdir()
+    return best_seed
+
+
 def train(config: TrainConfig, resume: bool = False) -> Path:
     """Train (or continue) the run in ``config.out_dir``; returns the final model's path.
 
-    Ctrl-C saves a checkpoint at the step it stopped (then raises `KeyboardInterrupt`)."""
+    With ``seed_retries``, a run that ends below its random dances is set aside (`set_aside`) and
+    the next seed trains from scratch, up to that many times; when none gets above them, the try
+    with the best round ends in ``out`` (`keep_best_try`). Ctrl-C saves a checkpoint at the step it
+    stopped (then raises `KeyboardInterrupt`); ``--resume`` continues the try it stopped in."""
     out = config.out_dir
-    check_out_folder(out, resume)
+    outcome = train_run(config, resume)
+    while outcome.below_chance and config.seed_retries:
+        aside = set_aside(out, config.seed)
+        config = dataclasses.replace(config, seed=config.seed + 1, seed_retries=config.seed_retries - 1)
+        tqdm.write(f"at {outcome.steps} steps {outcome.reference.shortfall(outcome.best)}: set that run aside in {aside} "
+                   f"and training again from scratch with --seed {config.seed} ({config.seed_retries} retries left after it)")
+        outcome = train_run(config, reference=outcome.reference, retry=True)
+    if not outcome.below_chance:
+        return outcome.final
+    kept, steps = keep_best_try(out, config.seed), outcome.steps
+    if kept != config.seed:
+        steps = json.loads((out / LOG).read_text().splitlines()[-1])["steps"]
+        tqdm.write(f"no seed's run beat the random dances; seed {kept}'s, whose best round was the best, is back in "
+                   f"{out} (the others are in {out / BELOW_CHANCE})")
+    tqdm.write(f"warning: at {steps} steps {outcome.reference.shortfall(best_round(out))}, so {BEST_MODEL} may dance no "
+               "better than chance; PPO can settle on motion that the reward model scores as it scores random "
+               "motion, and a run with another --seed (or --seed-retries) is an independent try")
+    return out / "model.zip"
+
+
+def train_run(config: TrainConfig, resume: bool = False, reference: RandomReference | None = None,
+              retry: bool = False) -> TrainOutcome:
+    """Train (or continue) one run, of ``config.seed``, in ``config.out_dir``; ``reference``: random
+    dances of the validation songs that an earlier try danced (they do not depend on the seed);
+    ``retry``: ``out`` holds only the runs `set_aside` has just moved out of the way."""
+    out = config.out_dir
+    check_out_folder(out, resume or retry)
     checkpoint = latest_checkpoint(out) if resume else None
-    if resume and checkpoint is None:
+    if resume and checkpoint is None and (out / BELOW_CHANCE).is_dir():
+        # A --seed-retries try stopped before its first checkpoint: the seed starts over, as it would have.
+        for entry in out.iterdir():
+            if entry.name not in (BELOW_CHANCE, CONFIG_FILE):
+                shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        tqdm.write(f"no checkpoint yet of the try with --seed {config.seed}: it starts from scratch")
+    elif resume and checkpoint is None:
         raise TrainError(f"nothing to resume: no checkpoints in {out / 'checkpoints'}")
     torch.set_num_threads(config.torch_threads)
     # A mistyped music folder fails now, not after waiting for the services to come up.
@@ -344,7 +430,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
             validation = ValidationCallback(
                 validation_library, validation_tracks(validation_library, config.validate_songs), client, config.env,
                 config.frame_size, config.validate_every, config.validate_seconds, config.validate_penalty_limit, out,
-                random_dances=RANDOM_DANCES if config.extend_to else 0)
+                random_dances=RANDOM_DANCES if config.extend_to else 0, random=reference)
             callbacks.append(validation)
 
         def learn(steps: int) -> None:
@@ -361,15 +447,15 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         # --extend-to: a whole validation round at a time (a shorter one would end before its round),
         # until the best round dances better than chance.
         while validation is not None and model.num_timesteps < config.extend_to and not validation.beats_random():
-            tqdm.write(f"at {model.num_timesteps} steps {validation.shortfall()}: training on (--extend-to {config.extend_to})")
+            tqdm.write(f"at {model.num_timesteps} steps {validation.random.shortfall(validation.best)}: training on "
+                       f"(--extend-to {config.extend_to})")
             learn(config.validate_every)
-        if validation is not None and validation.random is not None and not validation.beats_random():
-            tqdm.write(f"warning: at {model.num_timesteps} steps {validation.shortfall()}, so {BEST_MODEL} may dance no "
-                       "better than chance; PPO can settle on motion that the reward model scores as it scores random "
-                       "motion, and a run with another --seed is an independent try")
         final = out / "model.zip"
         model.save(final)
-        return final
+        if validation is None:
+            return TrainOutcome(final, model.num_timesteps, None, None)
+        validation.prepare()  # a resumed run with nothing left to train has not read its rounds back yet
+        return TrainOutcome(final, model.num_timesteps, validation.random, validation.best)
     finally:
         if validation is not None:
             validation.close()

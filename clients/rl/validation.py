@@ -66,6 +66,15 @@ class RandomReference:
         """The BeatAlign a round must be above to dance better than chance: ``mean + RANDOM_MARGIN * std``."""
         return self.mean + RANDOM_MARGIN * self.std
 
+    def beaten_by(self, best: ValidationRound | None) -> bool:
+        """Whether ``best`` (a run's best round) is within the penalty limit and above `bar`."""
+        return best is not None and best.qualified and best.beat_align > self.bar
+
+    def shortfall(self, best: ValidationRound | None) -> str:
+        """Why `beaten_by` is False, in words, for the run's log."""
+        said = f"{best.beat_align:.3f}" if best is not None and best.qualified else "none within the penalty limit"
+        return f"the best validation BeatAlign ({said}) is not above random dances' {self.bar:.3f}"
+
 
 def validation_tracks(library: MusicLibrary, count: int) -> list[LibraryTrack]:
     """``count`` tracks spread evenly over the library's tracks sorted by file name (all when fewer)."""
@@ -97,6 +106,18 @@ class ValidationRound:
         return self.penalised_fraction < other.penalised_fraction
 
 
+def best_round(run: Path) -> ValidationRound | None:
+    """The best round logged in the run folder ``run`` whose `BEST_MODEL` it is; None without one."""
+    log, best = run / LOG, None
+    if log.is_file() and (run / BEST_MODEL).is_file():
+        for line in log.read_text().splitlines():
+            row = json.loads(line)
+            done = ValidationRound(row["steps"], row["beat_align"], row["penalised_fraction"], row["qualified"])
+            if done.better_than(best):
+                best = done
+    return best
+
+
 class ValidationCallback(BaseCallback):
     """Dances the validation songs every ``every`` env steps and saves the best policy in ``out``.
 
@@ -104,12 +125,13 @@ class ValidationCallback(BaseCallback):
     run's reward, which scores each dance's similarity; ``env_id`` and ``frame_size`` as the run's envs;
     ``seconds`` of each song from its start; ``penalty_limit`` the largest penalised fraction of steps
     a saved checkpoint may have; ``random_dances`` (`RANDOM_DANCES` for `beats_random`, 0 for none)
-    random dances of the songs that `random` rests on.
+    random dances of the songs that `random` rests on, unless ``random`` is given: the reference an
+    earlier run danced on the same songs (their seeds do not depend on the run's).
     """
 
     def __init__(self, library: MusicLibrary, tracks: list[LibraryTrack], client: RewardScorer, env_id: str, frame_size: int,
                  every: int, seconds: float, penalty_limit: float, out: Path, env_options: dict[str, Any] | None = None,
-                 random_dances: int = 0):
+                 random_dances: int = 0, random: RandomReference | None = None):
         super().__init__()
         self.library, self.client, self.every, self.penalty_limit, self.out = library, client, every, penalty_limit, out
         self.songs = [(track, min(track.frames, int(seconds * FPS) + 1)) for track in tracks]
@@ -118,7 +140,7 @@ class ValidationCallback(BaseCallback):
         self._music: dict[str, MusicFeatures] = {}
         self._env: gym.Env | None = None
         self.random_dances = random_dances
-        self.random: RandomReference | None = None
+        self.random = random
         self._last = 0
 
     def _on_training_start(self) -> None:
@@ -130,18 +152,12 @@ class ValidationCallback(BaseCallback):
         once per callback (a run extended by ``--extend-to`` starts training again)."""
         if self._env is not None:
             return
-        log = self.out / LOG
-        if log.is_file() and (self.out / BEST_MODEL).is_file():
-            for line in log.read_text().splitlines():
-                row = json.loads(line)
-                done = ValidationRound(row["steps"], row["beat_align"], row["penalised_fraction"], row["qualified"])
-                if done.better_than(self.best):
-                    self.best = done
+        self.best = best_round(self.out)
         for track, _ in self.songs:
             self._music[track.info.track_id] = music_features(track.path)
         self._env = make_dance_env(self.env_id, tracks=[(track.info.track_id, frames) for track, frames in self.songs],
                                    frame_size=self.frame_size, env_options=self.env_options)
-        if not self.random_dances:
+        if not self.random_dances or self.random is not None:
             return
         # Seeded by dance and song as evaluate seeds its random row, in generators of their own:
         # the training's draws are untouched.
@@ -158,12 +174,7 @@ class ValidationCallback(BaseCallback):
         self.prepare()
         if self.random is None:
             raise RuntimeError("beats_random needs the random dances: give the callback random_dances")
-        return self.best is not None and self.best.qualified and self.best.beat_align > self.random.bar
-
-    def shortfall(self) -> str:
-        """Why `beats_random` is False, in words, for the run's log."""
-        best = f"{self.best.beat_align:.3f}" if self.best is not None and self.best.qualified else "none within the penalty limit"
-        return f"the best validation BeatAlign ({best}) is not above random dances' {self.random.bar:.3f}"
+        return self.random.beaten_by(self.best)
 
     def _beat_scores(self, policy: Any, track: LibraryTrack, frames: int) -> tuple[dict[str, float], np.ndarray, Rollout]:
         """``policy`` dancing the first ``frames`` of ``track`` from the round's start: its beat

@@ -4,6 +4,9 @@ refused before any stage starts, and flags that override --tiny's sizes one by o
 The pipeline itself runs end to end in tests/e2e/test_demo.py; here a recorder stands in for it,
 since these tests are about which config the command line asks for, not about running it."""
 
+import json
+import shutil
+
 import pytest
 
 from clients import demo
@@ -54,11 +57,33 @@ def test_a_flag_overrides_one_size_of_tiny_and_keeps_the_rest(tmp_path, monkeypa
     assert (config.songs, config.reward_steps, config.rl_envs, config.out) == (tiny.songs, tiny.reward_steps, tiny.rl_envs, tmp_path)
 
 
-def test_rl_extend_to_may_be_zero_but_not_below(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("flag", ["--rl-extend-to", "--rl-seed-retries"])
+def test_rl_extend_to_and_seed_retries_may_be_zero_but_not_below(flag, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(demo, "Pipeline", _Recorder)
     _Recorder.configs = []
-    assert demo.main(["--tiny", "--out", str(tmp_path), "--rl-extend-to", "0"]) == 0
-    assert _Recorder.configs[0].rl_extend_to == 0
+    assert demo.main(["--tiny", "--out", str(tmp_path), flag, "0"]) == 0
+    assert getattr(_Recorder.configs[0], flag[2:].replace("-", "_")) == 0
     with pytest.raises(SystemExit) as done:
-        demo.main(["--tiny", "--out", str(tmp_path), "--rl-extend-to", "-5"])
-    assert done.value.code == 2 and "--rl-extend-to must be 0 or more" in capsys.readouterr().err
+        demo.main(["--tiny", "--out", str(tmp_path), flag, "-5"])
+    assert done.value.code == 2 and f"{flag} must be 0 or more" in capsys.readouterr().err
+
+
+def test_a_stopped_training_stage_continues_when_it_has_a_checkpoint_or_tries_set_aside(tmp_path):
+    pipeline = demo.Pipeline(DemoConfig.tiny(tmp_path / "out"))
+    args, run = ["clients.rl.train", "cartpole", "--seed-retries", "1"], tmp_path / "out" / "cartpole"
+
+    def stopped(*paths):
+        if run.exists():
+            shutil.rmtree(run)
+        for path in paths:
+            (run / path).parent.mkdir(parents=True, exist_ok=True)
+            (run / path).write_text("")
+        pipeline.stages_dir.mkdir(parents=True, exist_ok=True)
+        pipeline._started_marker("rl-train").write_text(json.dumps({"command": args, "code": demo.code_version(args[0])}))
+        return pipeline.continue_training("rl-train", args, run)
+
+    assert stopped("checkpoints/model_128_steps.zip") == ("--resume",)
+    # A retry stopped before its first checkpoint: the try set aside must not be thrown away.
+    assert stopped("config.yaml", "below-chance/seed-0/model.zip") == ("--resume",) and run.exists()
+    # Neither: nothing worth keeping, the run starts afresh.
+    assert stopped("config.yaml") == () and not run.exists()

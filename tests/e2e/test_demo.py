@@ -76,7 +76,8 @@ def test_every_artefact_is_written(demo_run):
     assert all(0 < r["random_beat_align"] <= 1 for r in rounds)
     # Every stage finished: a marker of what it ran, none of a stage still to continue.
     assert not list((out / ".stages").glob("*.started.json"))
-    assert (out / ".stages" / "rl-train.json").is_file()
+    command = json.loads((out / ".stages" / "rl-train.json").read_text())["command"]
+    assert command[command.index("--seed-retries") + 1] == "1"  # a try below its random dances gets one more seed
 
 
 def test_no_service_left_running(demo_run):

@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 from stable_baselines3 import PPO
 
 from clients.rl import train
@@ -156,6 +157,95 @@ def test_extend_to_trains_on_a_round_at_a_time_until_the_best_round_beats_the_ra
         patch.setattr(ValidationCallback, "prepare", reference_at(-1.0))
         assert train.main([*args, "--out", str(tmp_path / "beaten")]) == 0
     assert [r["steps"] for r in _rounds(tmp_path / "beaten")] == [256]
+
+
+def _reference_at(value):
+    """ValidationCallback.prepare, with random dances whose bar is ``value`` (the real ones are danced too)."""
+    original = ValidationCallback.prepare
+
+    def prepare(self):
+        ready = self._env is not None
+        original(self)
+        if not ready:
+            self.random = RandomReference(value, 0.0)
+    return prepare
+
+
+def _best(folder):
+    best = None
+    for r in _rounds(folder):
+        this = ValidationRound(r["steps"], r["beat_align"], r["penalised_fraction"], r["qualified"])
+        best = this if this.better_than(best) else best
+    return best
+
+
+def test_seed_retries_train_the_next_seeds_afresh_and_keep_the_try_with_the_best_round(model_dir, music_dir, tmp_path, capsys):
+    args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), *SHORT, "--total-steps", "256",
+            "--extend-to", "512"]
+    out = tmp_path / "retried"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ValidationCallback, "prepare", _reference_at(1.5))  # no dance gets above 1
+        capsys.readouterr()
+        assert train.main([*args, "--out", str(out), "--seed-retries", "2"]) == 0
+        printed = "".join(capsys.readouterr())
+        # A retry is a fresh run of the next seed: the same weights as that seed trained on its own.
+        assert train.main([*args, "--out", str(tmp_path / "seed1"), "--seed", "1"]) == 0
+    assert "training again from scratch with --seed 1 (1 retries left" in printed
+    assert "training again from scratch with --seed 2 (0 retries left" in printed
+    assert printed.count("warning: at 512 steps") == 1
+    # Three tries, each trained to --extend-to; worked out from their logs: the try whose best round
+    # beats the others' (the last try wins ties) is in out, the other two are set aside by seed.
+    folders = {int(yaml.safe_load((f / "config.yaml").read_text())["seed"]): f
+               for f in [out, *(out / "below-chance").iterdir()]}
+    assert sorted(folders) == [0, 1, 2]
+    assert sorted(f.name for f in (out / "below-chance").iterdir()) == sorted(f"seed-{s}" for s in folders if folders[s] != out)
+    for folder in folders.values():
+        assert [r["steps"] for r in _rounds(folder)] == [256, 512]
+        assert PPO.load(folder / "model.zip", device="cpu").num_timesteps == 512
+    kept = 2
+    for seed in (0, 1):
+        if _best(folders[seed]).better_than(_best(folders[kept])):
+            kept = seed
+    assert folders[kept] == out
+    assert _same(_weights(folders[1] / "model.zip"), _weights(tmp_path / "seed1" / "model.zip"))
+
+    # A try that beats its random dances ends the retries: no run is set aside.
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ValidationCallback, "prepare", _reference_at(-1.0))
+        assert train.main([*args, "--out", str(tmp_path / "first"), "--seed-retries", "2"]) == 0
+    assert [r["steps"] for r in _rounds(tmp_path / "first")] == [256] and not (tmp_path / "first" / "below-chance").exists()
+
+
+def test_a_retry_stopped_before_its_first_checkpoint_resumes_from_scratch(model_dir, music_dir, tmp_path, capsys):
+    # As set_aside leaves it, with the next try's config saved and one round logged before any checkpoint.
+    out = tmp_path / "run"
+    args = ["cartpole", "--reward-model", str(model_dir), "--music", str(music_dir), *SHORT, "--total-steps", "256",
+            "--extend-to", "256", "--checkpoint-every", "100000"]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ValidationCallback, "prepare", _reference_at(-1.0))
+        assert train.main([*args, "--out", str(tmp_path / "seed0")]) == 0
+        assert train.main([*args, "--out", str(tmp_path / "seed1"), "--seed", "1"]) == 0
+        (out / "below-chance").mkdir(parents=True)
+        shutil.copytree(tmp_path / "seed0", out / "below-chance" / "seed-0")
+        for name in ("config.yaml", LOG, BEST_MODEL):
+            shutil.copy(tmp_path / "seed1" / name, out / name)
+        capsys.readouterr()
+        assert train.main(["cartpole", "--resume", "--out", str(out)]) == 0
+    assert "no checkpoint yet of the try with --seed 1: it starts from scratch" in "".join(capsys.readouterr())
+    assert _rounds(out) == _rounds(tmp_path / "seed1")  # the old round was cleared, not kept beside the new one
+    assert _same(_weights(out / "model.zip"), _weights(tmp_path / "seed1" / "model.zip"))
+    # Without --resume, a folder with runs set aside is another run's.
+    shutil.copytree(out / "below-chance", tmp_path / "aside-only" / "below-chance")
+    assert train.main([*args, "--out", str(tmp_path / "aside-only")]) == 1
+    assert "already holds a run (below-chance)" in "".join(capsys.readouterr())
+
+
+def test_seed_retries_need_random_dances_to_beat():
+    with pytest.raises(ConfigError, match="seed_retries"):
+        TrainConfig(seed_retries=1)
+    with pytest.raises(ConfigError, match="seed_retries"):
+        TrainConfig(total_steps=1000, extend_to=2000, validate_every=100, seed_retries=-1)
+    assert TrainConfig(total_steps=1000, extend_to=2000, validate_every=100, seed_retries=2).seed_retries == 2
 
 
 def test_extend_to_needs_validation_rounds_and_a_target_past_total_steps():
