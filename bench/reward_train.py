@@ -1,7 +1,8 @@
-"""Reward-model training speed (`dance.reward.train`'s step) by torch threads and OpenMP wait policy.
+"""Reward-model training speed (`dance.reward.train`'s step) by torch threads, OpenMP wait policy and batches drawn ahead.
 
     python -m bench.reward_train --out bench/results/reward_train.md
     python -m bench.reward_train --variants 1,2,2s --beside-busy --rounds 3
+    python -m bench.reward_train --variants 2,2a,2,2a --rounds 3
     python -m bench.reward_train --quick
 
 Each variant trains the `small` config on the store (`make demo`'s by default) for ``--steps``
@@ -9,7 +10,10 @@ optimisation steps after ``--warmup`` steps, in a fresh process (OpenMP reads it
 once, when torch loads), and times each step in two parts: drawing the batch (pairs read,
 cropped, music windows cut) and the model's update. A variant is a thread count (`--threads`), with ``s`` after those whose
 idle OpenMP threads spin as OpenMP does when ``OMP_WAIT_POLICY`` is unset (torch loaded before
-`dance`, which sets it to PASSIVE otherwise). The variants run in turn, round after round, so that
+`dance`, which sets it to PASSIVE otherwise), and with ``a`` after those whose next batch is
+drawn on a thread while the model trains on this one (`Trainer`'s ``prefetch``, what
+`dance.reward.train` does; the others draw each batch in turn, and only they time the two parts
+apart). The variants run in turn, round after round, so that
 a machine shared with other work slows them alike; the table gives each one's median over the
 rounds. With ``--beside-busy`` every variant also runs beside a process that keeps one core busy,
 as a second training or a simulator would.
@@ -44,17 +48,24 @@ from dance.reward.train import Trainer
 torch.set_num_threads(settings["threads"])
 torch.manual_seed(0)
 config = load_config("small").with_train(batch_size=settings["batch_size"])
-trainer = Trainer(config, PairSource(open_store(settings["data"], FEATURE_VERSION), "train"), torch.device("cpu"))
+config = config.with_train(steps=settings["warmup"] + settings["steps"])
+trainer = Trainer(config, PairSource(open_store(settings["data"], FEATURE_VERSION), "train"), torch.device("cpu"),
+                  prefetch=settings["ahead"])
 for _ in range(settings["warmup"]):
     trainer.step()
-parts = {"batch": [], "update": []}
+parts = {"batch": [], "update": [], "step": []}
 for _ in range(settings["steps"]):
     started = time.perf_counter()
-    batch = trainer.next_batch()
-    drawn = time.perf_counter()
-    trainer.update(batch)
-    parts["batch"].append(drawn - started)
-    parts["update"].append(time.perf_counter() - drawn)
+    if settings["ahead"]:
+        trainer.step()
+    else:
+        batch = trainer.next_batch()
+        drawn = time.perf_counter()
+        trainer.update(batch)
+        parts["batch"].append(drawn - started)
+        parts["update"].append(time.perf_counter() - drawn)
+    parts["step"].append(time.perf_counter() - started)
+trainer.close()
 print(json.dumps(parts))
 """
 
@@ -64,8 +75,9 @@ class RewardTrainConfig:
     """Everything that shapes a reward_train run; saved as <out>.json next to the report."""
 
     data: str = "demo-out/store"
-    # (torch threads, spin): spin = OpenMP's own wait policy, as before `dance` set PASSIVE
-    variants: tuple[tuple[int, bool], ...] = ((1, False), (2, False), (2, True))
+    # (torch threads, spin, ahead): spin = OpenMP's own wait policy, as before `dance` set PASSIVE;
+    # ahead = the next batch drawn on a thread during the update
+    variants: tuple[tuple[int, bool, bool], ...] = ((1, False, False), (2, False, False), (2, True, False), (2, False, True))
     steps: int = 20
     warmup: int = 3
     rounds: int = 2
@@ -74,20 +86,20 @@ class RewardTrainConfig:
     quick: bool = False
 
 
-def variant_name(variant: tuple[int, bool]) -> str:
-    threads, spin = variant
-    return f"{threads}{'s' if spin else ''}"
+def variant_name(variant: tuple[int, bool, bool]) -> str:
+    threads, spin, ahead = variant
+    return f"{threads}{'s' if spin else ''}{'a' if ahead else ''}"
 
 
-def step_seconds(config: RewardTrainConfig, variant: tuple[int, bool]) -> dict[str, list[float]]:
-    """Seconds of each timed step of one variant, in a fresh process, in two parts: ``batch``
-    (`Trainer.next_batch`: pairs drawn, cropped, timbre dropout) and ``update`` (`Trainer.update`:
-    forward, backward, optimizer)."""
-    threads, spin = variant
+def step_seconds(config: RewardTrainConfig, variant: tuple[int, bool, bool]) -> dict[str, list[float]]:
+    """Seconds of each timed ``step`` of one variant, in a fresh process, and (batches drawn in
+    turn only) its two parts: ``batch`` (`Trainer.next_batch`: pairs drawn, cropped, timbre
+    dropout) and ``update`` (`Trainer.update`: forward, backward, optimizer)."""
+    threads, spin, ahead = variant
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     if not spin:
         env["OMP_WAIT_POLICY"] = "PASSIVE"
-    settings = {"threads": threads, "data": config.data, "batch_size": config.batch_size,
+    settings = {"threads": threads, "ahead": ahead, "data": config.data, "batch_size": config.batch_size,
                 "warmup": config.warmup, "steps": config.steps}  # fmt: skip
     done = subprocess.run([sys.executable, "-c", CHILD, json.dumps(settings)], env=env, capture_output=True, text=True)
     if done.returncode != 0:
@@ -114,7 +126,7 @@ def run(config: RewardTrainConfig, out: Path | None, command: str) -> None:
     machine = machine_info()
     neighbours = ("none", "a busy core") if config.beside_busy else ("none",)
     # (neighbour, variant) -> each round's median step, drawing of the batch and update
-    medians: dict[tuple[str, tuple[int, bool]], list[tuple[float, float, float]]] = {}
+    medians: dict[tuple[str, tuple[int, bool, bool]], list[tuple[float, float, float]]] = {}
     for round_index in range(config.rounds):
         for neighbour in neighbours:
             for variant in config.variants:
@@ -124,32 +136,33 @@ def run(config: RewardTrainConfig, out: Path | None, command: str) -> None:
                 else:
                     with BusyCore():
                         seconds = step_seconds(config, variant)
-                steps = [b + u for b, u in zip(seconds["batch"], seconds["update"])]
                 medians.setdefault((neighbour, variant), []).append(
-                    (statistics.median(steps), statistics.median(seconds["batch"]), statistics.median(seconds["update"])))
+                    tuple(statistics.median(seconds[part]) if seconds[part] else float("nan") for part in ("step", "batch", "update")))
     base = statistics.median(r[0] for r in medians[("none", config.variants[0])])
     rows = []
     for (neighbour, variant), per_round in medians.items():
         step, batch, update = (statistics.median(r[k] for r in per_round) for k in range(3))
-        threads, spin = variant
-        rows.append((variant_name(variant), threads, "spin (OpenMP's default)" if spin else "passive", neighbour, fmt(step * 1000),
-                     " / ".join(fmt(r[0] * 1000) for r in per_round), fmt(batch * 1000), fmt(update * 1000),
+        threads, spin, ahead = variant
+        rows.append((variant_name(variant), threads, "spin (OpenMP's default)" if spin else "passive", "ahead" if ahead else "in turn",
+                     neighbour, fmt(step * 1000), " / ".join(fmt(r[0] * 1000) for r in per_round),
+                     "-" if ahead else fmt(batch * 1000), "-" if ahead else fmt(update * 1000),
                      fmt(config.batch_size / step), fmt(step / base, 2)))
-    table = markdown_table(["variant", "torch threads", "OpenMP wait", "beside", "ms a step (median of rounds)", "each round's median",
+    table = markdown_table(["variant", "torch threads", "OpenMP wait", "next batch drawn", "beside", "ms a step (median of rounds)", "each round's median",
                             "of it: drawing the batch, ms", "forward, backward, update, ms", "pairs/s",
                             f"time vs {variant_name(config.variants[0])} alone"], rows)
-    write_report("\n".join([report_header("Reward-model training step, `small` config, by torch threads and OpenMP wait policy", command, config, machine), table]),
+    write_report("\n".join([report_header("Reward-model training step, `small` config, by torch threads, OpenMP wait policy and batches drawn ahead", command, config, machine), table]),
                  out, config, machine, command)
 
 
-def _variants(text: str) -> tuple[tuple[int, bool], ...]:
+def _variants(text: str) -> tuple[tuple[int, bool, bool], ...]:
     variants = []
     for part in (p.strip() for p in text.split(",") if p.strip()):
-        spin = part.endswith("s")
-        digits = part[:-1] if spin else part
-        if not digits.isdigit() or int(digits) < 1:
-            raise argparse.ArgumentTypeError(f"expected thread counts like 1,2,2s (s: OpenMP's spinning wait), got {part!r}")
-        variants.append((int(digits), spin))
+        digits = part.rstrip("sa")
+        flags = part[len(digits):]
+        if not digits.isdigit() or int(digits) < 1 or flags not in ("", "s", "a", "sa"):
+            raise argparse.ArgumentTypeError(f"expected thread counts like 1,2,2s,2a (s: OpenMP's spinning wait, a: the next batch "
+                                             f"drawn ahead; both: sa), got {part!r}")
+        variants.append((int(digits), "s" in flags, "a" in flags))
     if not variants:
         raise argparse.ArgumentTypeError("give at least one variant, such as 1,2,2s")
     return tuple(variants)
@@ -161,7 +174,8 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RewardTrainConfig, Path | No
     parser.add_argument("--data", default=d.data, help="training store, as dance.data.extract writes it (default: %(default)s, what `make demo` builds)")
     parser.add_argument("--variants", type=_variants, default=d.variants,
                         help="comma-separated torch thread counts, with an s after those whose idle OpenMP threads spin (OMP_WAIT_POLICY unset, as before "
-                             "`dance` set it to PASSIVE); the first is the baseline of the ratios (default 1,2,2s)")
+                             "`dance` set it to PASSIVE) and an a after those that draw the next batch on a thread during the update, as "
+                             "dance.reward.train does (sa: both); the first is the baseline of the ratios (default 1,2,2s,2a)")
     parser.add_argument("--steps", type=int, default=d.steps, help="timed optimisation steps per variant and round (default %(default)s)")
     parser.add_argument("--warmup", type=int, default=d.warmup, help="untimed steps before them (default %(default)s)")
     parser.add_argument("--rounds", type=int, default=d.rounds, help="rounds of all variants in turn; the table gives the median (default %(default)s)")

@@ -14,10 +14,12 @@ random states), ``OUT/config.json`` and TensorBoard logs in ``OUT/tensorboard``.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import sys
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,9 +72,15 @@ class TrainBatch:
 
 
 class Trainer:
-    """Holds the model, optimizer, schedule and random state of one run; ``step()`` trains on one batch."""
+    """Holds the model, optimizer, schedule and random state of one run; ``step()`` trains on one batch.
 
-    def __init__(self, config: RewardConfig, source: PairSource, device: torch.device, model: RewardModel | None = None) -> None:
+    With ``prefetch``, each step draws the next batch on a thread while the model trains on this
+    one: the same batches in the same order (one thread draws them all, from the one generator), so
+    the same weights bit for bit, and a checkpoint keeps the generator's state from before the batch
+    drawn ahead, as if it had not been."""
+
+    def __init__(self, config: RewardConfig, source: PairSource, device: torch.device, model: RewardModel | None = None,
+                 prefetch: bool = True) -> None:
         self.config, self.source, self.device = config, source, device
         if model is None:
             model = build_model(config.model)
@@ -84,10 +92,24 @@ class Trainer:
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
         self.rng = np.random.default_rng(config.train.seed)
         self.step_count = 0
+        self._drawer = ThreadPoolExecutor(1, thread_name_prefix="next-batch") if prefetch else None
+        self._ahead: tuple[Future[TrainBatch], dict] | None = None  # the batch drawn ahead, and the generator's state before it
 
     def step(self) -> float:
         """One optimisation step on a fresh batch; returns the loss."""
-        return self.update(self.next_batch())
+        if self._ahead is None:
+            batch = self.next_batch()
+        else:
+            batch, self._ahead = self._ahead[0].result(), None
+        if self._drawer is not None and self.step_count + 1 < self.config.train.steps:
+            self._ahead = (self._drawer.submit(self.next_batch), copy.deepcopy(self.rng.bit_generator.state))
+        return self.update(batch)
+
+    def close(self) -> None:
+        """Stop the thread that draws batches ahead (a step after this draws its own)."""
+        if self._drawer is not None:
+            self._drawer.shutdown(wait=True)
+            self._drawer, self._ahead = None, None
 
     def next_batch(self) -> TrainBatch:
         """Draws the next training batch: pairs, crops, timbre dropout and the same-moment mask."""
@@ -130,7 +152,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
-            "numpy_rng": self.rng.bit_generator.state,
+            "numpy_rng": self.rng.bit_generator.state if self._ahead is None else self._ahead[1],
             "torch_rng": torch.get_rng_state(),
         }
         if torch.cuda.is_available():
@@ -143,6 +165,8 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
+        if self._ahead is not None:
+            raise RuntimeError("restore before the first step: a batch was already drawn from the old state")
         self.rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"].cpu())
         if "cuda_rng" in state and torch.cuda.is_available():
@@ -277,6 +301,8 @@ def run(args: argparse.Namespace) -> Path:
         bar.close()
         print(f"interrupted at step {trainer.step_count}; saved {save()} (continue with --resume)", file=sys.stderr)
         raise
+    finally:
+        trainer.close()
     bar.close()
     writer.close()
     return save()

@@ -312,13 +312,18 @@ def test_reward_train_quick(tmp_path):
     assert synth.main(["--out", str(corpus), "--songs", "4", "--dancers", "1", "--seconds", "4", "--size", "64"]) == 0
     assert extract.main(["--corpus", str(corpus), "--out", str(store), "--test-fraction", "0.25"]) == 0
     (rows,), record = _quick("bench.reward_train", None, tmp_path / "reward_train.md", "--data", str(store), "--beside-busy")
-    assert [(r["variant"], r["OpenMP wait"], r["beside"]) for r in rows] == [
-        (v, wait, beside) for beside in ("none", "a busy core") for v, wait in (("1", "passive"), ("2", "passive"), ("2s", "spin (OpenMP's default)"))]
+    variants = (("1", "passive", "in turn"), ("2", "passive", "in turn"), ("2s", "spin (OpenMP's default)", "in turn"),
+                ("2a", "passive", "ahead"))
+    assert [(r["variant"], r["OpenMP wait"], r["next batch drawn"], r["beside"]) for r in rows] == [
+        (*v, beside) for beside in ("none", "a busy core") for v in variants]
     base = _positive(rows[0]["ms a step (median of rounds)"])
     for row in rows:
         step_ms = _positive(row["ms a step (median of rounds)"])
         assert float(row["pairs/s"]) == pytest.approx(16 / (step_ms / 1000), rel=0.01)
         assert float(row["time vs 1 alone"]) == pytest.approx(step_ms / base, abs=0.01)
+        if row["next batch drawn"] == "ahead":  # drawn during the update: no parts to time apart
+            assert row["of it: drawing the batch, ms"] == row["forward, backward, update, ms"] == "-"
+            continue
         # --quick times 2 steps in one round, whose median is their mean: the parts add up to it.
         parts = _positive(row["of it: drawing the batch, ms"]) + _positive(row["forward, backward, update, ms"])
         assert parts == pytest.approx(step_ms, rel=0.02, abs=0.15)

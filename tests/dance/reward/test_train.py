@@ -63,10 +63,23 @@ def test_exported_model_evaluates_like_its_checkpoint(trained_run, tiny_store, t
     assert "| top-1 among 16 |" in (tmp_path / "a" / "metrics.md").read_text()
 
 
-def _trainer(source, steps=6):
+def _trainer(source, steps=6, prefetch=True):
     config = load_config(TINY_CONFIG).with_train(steps=steps, warmup_steps=2, batch_size=32)
     torch.manual_seed(config.train.seed)
-    return Trainer(config, source, torch.device("cpu"))
+    return Trainer(config, source, torch.device("cpu"), prefetch=prefetch)
+
+
+def test_drawing_the_next_batch_ahead_trains_the_same_weights_as_drawing_each_in_turn(tiny_store):
+    torch.set_num_threads(1)
+    source = PairSource(open_store(tiny_store, FEATURE_VERSION), "train")
+    ahead, in_turn = _trainer(source), _trainer(source, prefetch=False)
+    losses = [(ahead.step(), in_turn.step()) for _ in range(6)]
+    assert all(a == b for a, b in losses), losses
+    for (name, a), b in zip(ahead.model.state_dict().items(), in_turn.model.state_dict().values()):
+        assert torch.equal(a, b), name
+    # After the last step nothing is drawn ahead: the generators stand at the same state.
+    assert ahead.state()["numpy_rng"] == in_turn.state()["numpy_rng"] == ahead.rng.bit_generator.state
+    ahead.close()
 
 
 def test_resume_continues_at_the_same_step_with_the_same_optimizer_state(tiny_store, tmp_path):
