@@ -33,6 +33,9 @@ import yaml
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 from tqdm import tqdm
 
@@ -236,8 +239,9 @@ class DanceProgress(BaseCallback):
         self._start = 0.0
 
     def _on_training_start(self) -> None:
-        # learn()'s target in env steps: --total-steps, or the end of an --extend-to round.
-        self._bar = tqdm(total=self.locals["total_timesteps"], initial=self.num_timesteps, unit="step", desc="training", dynamic_ncols=True)
+        # learn()'s target (--total-steps, or the end of an --extend-to round) as it reaches it.
+        total = learn_end(self.model, self.locals["total_timesteps"])
+        self._bar = tqdm(total=total, initial=self.num_timesteps, unit="step", desc="training", dynamic_ncols=True)
         self._start = time.monotonic()
 
     def _on_step(self) -> bool:
@@ -259,6 +263,20 @@ class DanceProgress(BaseCallback):
 
     def _on_training_end(self) -> None:
         self._bar.close()
+
+
+def learn_end(model: BaseAlgorithm, target: int) -> int:
+    """The env step at which ``model.learn`` stops for a ``target`` of ``total_timesteps``: it
+    collects whole chunks until it is there, a rollout of ``n_steps`` per env (PPO) or ``train_freq``
+    steps per env (SAC), so 250k PPO steps of 8 x 2048 end at 262,144."""
+    if isinstance(model, OnPolicyAlgorithm):
+        chunk = model.n_steps * model.n_envs
+    elif isinstance(model, OffPolicyAlgorithm) and model.train_freq.unit == TrainFrequencyUnit.STEP:
+        chunk = model.train_freq.frequency * model.n_envs
+    else:  # a chunk of whole episodes: no telling
+        return target
+    start = model.num_timesteps
+    return start + max(0, -(-(target - start) // chunk)) * chunk
 
 
 class KeepLatestReplayBuffer(CheckpointCallback):

@@ -160,6 +160,22 @@ def test_an_interrupt_before_the_first_checkpoint_does_not_suggest_resuming(monk
     assert "no checkpoint to resume from" in err and "--resume" not in err
 
 
+@pytest.mark.parametrize("start", [0, 1000])
+def test_learn_end_is_where_sb3_stops_collecting(start):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    ppo = PPO("MlpPolicy", make_vec_env("CartPole-v1", n_envs=4), n_steps=64, batch_size=64, n_epochs=1, device="cpu")
+    sac = SAC("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2), train_freq=3, learning_starts=10_000, device="cpu")
+    # By hand: PPO collects rollouts of 4 x 64 = 256 steps, SAC chunks of 2 x 3 = 6, until past the target.
+    for model, target, end in ((ppo, 300, 512), (ppo, 256, 256), (sac, 100, 102), (sac, 96, 96)):
+        model.num_timesteps = start
+        assert train.learn_end(model, start + target) == start + end
+        # And SB3 itself stops there.
+        model.learn(target, reset_num_timesteps=False)
+        assert model.num_timesteps == start + end
+    assert train.learn_end(ppo, ppo.num_timesteps) == ppo.num_timesteps  # nothing left to collect
+
+
 def test_algorithm_follows_the_action_space():
     auto = TrainConfig()
     assert algorithm_for(auto, gym.spaces.Discrete(2)) == "ppo"
@@ -196,10 +212,12 @@ def test_reward_model_in_process_trains_without_any_service(model_dir, music_dir
     out = tmp_path / "local"
     # A reward URL where nothing listens: the run must not need it.
     args = ["cartpole", "--reward-model", str(model_dir), "--reward-url", f"http://127.0.0.1:{unused_port}",
-            "--music", str(music_dir), "--out", str(out), *SHORT_PPO, "--total-steps", "512"]
+            "--music", str(music_dir), "--out", str(out), *SHORT_PPO, "--total-steps", "300"]
     assert train.main(args) == 0
     model = PPO.load(out / "model.zip")
+    # Whole rollouts of 4 x 128 steps: 300 steps end at 512, and the progress bar says so.
     assert model.num_timesteps == 512 and model.observation_space.shape == (512 + 5,)
+    assert "512/512" in capsys.readouterr().err
     assert TrainConfig.load(out / "config.yaml").reward_model == str(model_dir)
     assert "dance/similarity" in tensorboard_tags(out / "tb")
 
