@@ -334,33 +334,40 @@ class TrainOutcome:
         return self.reference is not None and not self.reference.beaten_by(self.best)
 
 
+def _aside(out: Path, seed: int) -> Path:
+    return out / BELOW_CHANCE / f"seed-{seed}"
+
+
+def _move_run(source: Path, target: Path) -> None:
+    """Move every entry of ``source`` but `BELOW_CHANCE` into the folder ``target``."""
+    for entry in source.iterdir():
+        if entry.name != BELOW_CHANCE:
+            entry.rename(target / entry.name)
+
+
 def set_aside(out: Path, seed: int) -> Path:
     """Move the run in ``out`` (all but `BELOW_CHANCE`) into ``out/below-chance/seed-<seed>/``; returns that folder."""
-    aside = out / BELOW_CHANCE / f"seed-{seed}"
+    aside = _aside(out, seed)
     if aside.exists():
         raise TrainError(f"{aside} already holds a run set aside: move it away, or give another --out")
     aside.mkdir(parents=True)
-    for entry in out.iterdir():
-        if entry.name != BELOW_CHANCE:
-            entry.rename(aside / entry.name)
+    _move_run(out, aside)
     return aside
 
 
 def keep_best_try(out: Path, seed: int) -> int:
     """Of the run in ``out`` (seed ``seed``) and those set aside in `BELOW_CHANCE`, move the one whose
     best validation round is best into ``out`` (the one there wins ties); returns its seed."""
-    tries = sorted((out / BELOW_CHANCE).glob("seed-*"), key=lambda folder: int(folder.name.removeprefix("seed-")))
+    seeds = sorted(int(folder.name.removeprefix("seed-")) for folder in (out / BELOW_CHANCE).glob("seed-*"))
     best_seed, best = seed, best_round(out)
-    for folder in tries:
-        this = best_round(folder)
+    for other in seeds:
+        this = best_round(_aside(out, other))
         if this is not None and this.better_than(best):
-            best_seed, best = int(folder.name.removeprefix("seed-")), this
+            best_seed, best = other, this
     if best_seed != seed:
         set_aside(out, seed)
-        kept = out / BELOW_CHANCE / f"seed-{best_seed}"
-        for entry in kept.iterdir():
-            entry.rename(out / entry.name)
-        kept.rmdir()
+        _move_run(_aside(out, best_seed), out)
+        _aside(out, best_seed).rmdir()
     return best_seed
 
 

@@ -161,12 +161,12 @@ class Trainer:
 
     def restore(self, checkpoint: Checkpoint) -> None:
         """Continues from ``checkpoint`` at its step, with its optimizer, schedule and random states."""
+        if self._ahead is not None:
+            raise RuntimeError("restore before the first step: a batch was already drawn from the old state")
         state = checkpoint.training
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
-        if self._ahead is not None:
-            raise RuntimeError("restore before the first step: a batch was already drawn from the old state")
         self.rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"].cpu())
         if "cuda_rng" in state and torch.cuda.is_available():
